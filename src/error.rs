@@ -46,6 +46,11 @@ pub enum Error {
     /// A parameter is out of range or inconsistent.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+
+    /// A stage ran on valid input but could not produce its result (e.g.
+    /// SfM with no pair to initialise from); its `stage.json` says why.
+    #[error("{0}")]
+    Stage(String),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -119,6 +119,40 @@ enum Command {
         #[arg(long)]
         ground_truth: Option<PathBuf>,
     },
+    /// Choose keyframes of an ingested run: ORB + homography overlap, or LiDAR motion.
+    Keyframes {
+        /// The run folder: reads RUN/ingest (and RUN/lidar-map for --method motion), writes RUN/keyframes.
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long, value_enum, default_value_t = stages::keyframes::KeyframeMethod::Overlap)]
+        method: stages::keyframes::KeyframeMethod,
+        /// Overlap method: a frame whose overlap with the last keyframe falls below this becomes one.
+        #[arg(long, default_value_t = 0.3)]
+        overlap_threshold: f64,
+    },
+    /// Rig-aware spherical SfM on cube faces, exported as a COLMAP dataset (sparse/0 + images/).
+    Sfm {
+        /// A run folder: reads RUN/cubemap (and RUN/ingest for timestamps), writes RUN/sfm.
+        #[arg(long, conflicts_with_all = ["cubemap", "import"])]
+        run: Option<PathBuf>,
+        /// A cubemap stage folder (from `omnisplat cubemap`), with --out.
+        #[arg(long)]
+        cubemap: Option<PathBuf>,
+        /// Import an existing COLMAP model folder (cameras/images/points3D .bin or .txt) instead.
+        #[arg(long)]
+        import: Option<PathBuf>,
+        /// With --import: the folder holding the model's images, copied into images/.
+        #[arg(long, requires = "import")]
+        images: Option<PathBuf>,
+        /// Output stage folder (with --cubemap or --import).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// With --run: TUM trajectory of T_world_lidar at the frame times, for the pose accuracy.
+        #[arg(long, requires = "run")]
+        ground_truth_frames: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Run the pipeline on a log into a run folder, redoing only stages whose inputs changed.
     Run {
         #[arg(long)]
@@ -149,6 +183,12 @@ enum Command {
         /// PRISM: also tabulate these n (e.g. 1,5,10,20,30,50,100).
         #[arg(long, value_delimiter = ',')]
         prism_sweep: Vec<u32>,
+        /// Skip the SfM stage.
+        #[arg(long)]
+        no_sfm: bool,
+        /// Ground-truth TUM trajectory of the LiDAR at frame times (for the SfM pose accuracy).
+        #[arg(long)]
+        ground_truth_frames: Option<PathBuf>,
     },
 }
 
@@ -288,6 +328,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             keyframe_method,
             prism_n,
             prism_sweep,
+            no_sfm,
+            ground_truth_frames,
         } => {
             let options = omnisplat::pipeline::RunOptions {
                 log,
@@ -313,6 +355,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     sweep: prism_sweep,
                     ..Default::default()
                 },
+                sfm: (!no_sfm).then(Default::default),
+                ground_truth_frames,
             };
             let run = omnisplat::pipeline::run(&compute, &options)?;
             print!("{}", omnisplat::pipeline::table(&run));
@@ -375,12 +419,146 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             )?;
             println!("{} poses, counts {:?}", out.poses.len(), out.record.counts);
         }
+        Command::Keyframes {
+            run,
+            method,
+            overlap_threshold,
+        } => {
+            let ingested = stages::ingest::load(&run.join("ingest"))?;
+            let params = stages::keyframes::KeyframeParams {
+                method,
+                overlap_threshold,
+                ..Default::default()
+            };
+            let trajectory = match method {
+                stages::keyframes::KeyframeMethod::Motion => Some(
+                    stages::colorize::read_trajectory(&run.join("lidar-map/trajectory.json"))?,
+                ),
+                stages::keyframes::KeyframeMethod::Overlap => None,
+            };
+            let writer = omnisplat::artifacts::StageWriter::begin(
+                &run.join("keyframes"),
+                "keyframes",
+                serde_json::to_value(&params)?,
+                Vec::new(),
+                vec![("ingest".to_string(), upstream_fingerprint(&run, "ingest")?)],
+            )?;
+            let (keys, record) = stages::keyframes::run(
+                &compute,
+                &ingested,
+                trajectory.as_deref(),
+                &params,
+                writer,
+            )?;
+            println!(
+                "{} keyframes of {} frames (reuse ratio {}) -> {}",
+                keys.len(),
+                ingested.pairing.pairs.len(),
+                record.counts["keyframe_reuse_ratio"],
+                run.join("keyframes").display()
+            );
+        }
+        Command::Sfm {
+            run,
+            cubemap,
+            import,
+            images,
+            out,
+            ground_truth_frames,
+            seed,
+        } => {
+            let mut params = stages::sfm::SfmParams::default();
+            params.matching.ransac.seed = seed;
+            params.mapper.pnp.seed = seed;
+            let record = if let Some(model) = import {
+                let out = out.ok_or_else(|| anyhow::anyhow!("--import needs --out"))?;
+                let writer = omnisplat::artifacts::StageWriter::begin(
+                    &out,
+                    "sfm",
+                    serde_json::json!({ "import": model, "images": images }),
+                    Vec::new(),
+                    Vec::new(),
+                )?;
+                stages::sfm::import(&compute, &model, images.as_deref(), writer)?
+            } else if let Some(run) = run {
+                let ingested = stages::ingest::load(&run.join("ingest"))?;
+                let truth = match &ground_truth_frames {
+                    Some(p) => Some(omnisplat::io::trajectory::read_tum(p)?),
+                    None => None,
+                };
+                let inputs = match &ground_truth_frames {
+                    Some(gt) => vec![omnisplat::artifacts::digest_file(gt)?],
+                    None => Vec::new(),
+                };
+                let writer = omnisplat::artifacts::StageWriter::begin(
+                    &run.join("sfm"),
+                    "sfm",
+                    serde_json::to_value(&params)?,
+                    inputs,
+                    vec![(
+                        "cubemap".to_string(),
+                        upstream_fingerprint(&run, "cubemap")?,
+                    )],
+                )?;
+                stages::sfm::run(
+                    &compute,
+                    &run.join("cubemap"),
+                    &stages::sfm::frame_times(&ingested),
+                    truth.as_deref().map(|t| stages::sfm::Truth {
+                        world_from_lidar: t,
+                        lidar_from_cam: ingested.log.t_cam_lidar.inverse(),
+                    }),
+                    &params,
+                    writer,
+                )?
+                .1
+            } else {
+                let (Some(cubemap), Some(out)) = (cubemap, out) else {
+                    anyhow::bail!("sfm needs --run RUN, or --cubemap DIR --out DIR, or --import MODEL --out DIR");
+                };
+                let writer = omnisplat::artifacts::StageWriter::begin(
+                    &out,
+                    "sfm",
+                    serde_json::to_value(&params)?,
+                    Vec::new(),
+                    Vec::new(),
+                )?;
+                stages::sfm::run(
+                    &compute,
+                    &cubemap,
+                    &Default::default(),
+                    None,
+                    &params,
+                    writer,
+                )?
+                .1
+            };
+            let c = &record.counts;
+            let show = |k: &str| c.get(k).map_or("-".to_string(), |v| v.to_string());
+            println!(
+                "sfm: {} of {} keyframes, {} points, SfM rec. {}, reprojection median {} px",
+                show("registered_keyframes"),
+                show("keyframes"),
+                show("points"),
+                show("sfm_rec_ratio"),
+                show("reprojection_error_median_px"),
+            );
+        }
         Command::Demo { out } => {
             let summary = stages::demo::run(&compute, &out)?;
             print!("{summary}");
         }
     }
     Ok(())
+}
+
+/// The fingerprint recorded in RUN/<stage>/stage.json.
+fn upstream_fingerprint(run: &std::path::Path, stage: &str) -> anyhow::Result<String> {
+    let path = run.join(stage).join("stage.json");
+    let bytes = std::fs::read(&path).map_err(|e| omnisplat::Error::io(&path, e))?;
+    let record: omnisplat::artifacts::StageRecord = serde_json::from_slice(&bytes)
+        .map_err(|e| omnisplat::Error::bad_file(&path, format!("not a stage record: {e}")))?;
+    Ok(record.fingerprint)
 }
 
 fn main() -> ExitCode {

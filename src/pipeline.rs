@@ -30,6 +30,11 @@ pub struct RunOptions {
     pub gt_colours: Option<PathBuf>,
     pub prism: crate::stages::prism::PrismParams,
     pub keyframes: crate::stages::keyframes::KeyframeParams,
+    /// SfM on the keyframes' faces; None skips the stage (e.g. for logs
+    /// whose faces are too small to hold features).
+    pub sfm: Option<crate::stages::sfm::SfmParams>,
+    /// A TUM trajectory of `T_world_lidar` at the frame times, for the SfM pose accuracy.
+    pub ground_truth_frames: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -179,7 +184,7 @@ pub fn run(compute: &Compute, options: &RunOptions) -> Result<RunSummary> {
         .collect();
     let params = serde_json::json!({ "face_size": options.face_size, "filter": options.filter });
     let after_keys = ("keyframes".to_string(), key_record.fingerprint.clone());
-    stages.run(
+    let cube_record = stages.run(
         "cubemap",
         params,
         Vec::new(),
@@ -189,6 +194,40 @@ pub fn run(compute: &Compute, options: &RunOptions) -> Result<RunSummary> {
             w.commit(compute)
         },
     )?;
+
+    if let Some(sfm) = &options.sfm {
+        let truth = match &options.ground_truth_frames {
+            Some(p) => Some(crate::io::trajectory::read_tum(p)?),
+            None => None,
+        };
+        let inputs = options
+            .ground_truth_frames
+            .iter()
+            .map(|p| digest_file(p))
+            .collect::<Result<Vec<_>>>()?;
+        let after_cube = ("cubemap".to_string(), cube_record.fingerprint.clone());
+        stages.run(
+            "sfm",
+            json(sfm),
+            inputs,
+            vec![after_ingest.clone(), after_cube],
+            |w| {
+                let truth = truth.as_deref().map(|t| crate::stages::sfm::Truth {
+                    world_from_lidar: t,
+                    lidar_from_cam: ingested.log.t_cam_lidar.inverse(),
+                });
+                Ok(crate::stages::sfm::run(
+                    compute,
+                    &dir("cubemap"),
+                    &crate::stages::sfm::frame_times(&ingested),
+                    truth,
+                    sfm,
+                    w,
+                )?
+                .1)
+            },
+        )?;
+    }
 
     let mut gt_inputs = Vec::new();
     for path in [&options.gt_colours, &options.ground_truth]

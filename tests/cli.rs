@@ -110,7 +110,7 @@ fn synth_then_run_then_run_again() {
     assert!(log.join("stitching/000001.png").exists() && log.join("gt/rig_frames.tum").exists());
     let run = |args: &[&str]| {
         omnisplat()
-            .args(["--device", "cpu", "run", "--log"])
+            .args(["--device", "cpu", "run", "--no-sfm", "--log"])
             .arg(&log)
             .arg("--out")
             .arg(dir.path().join("run"))

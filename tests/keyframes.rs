@@ -35,6 +35,8 @@ fn keyframes_of(method: KeyframeMethod) -> Vec<u32> {
             method,
             ..Default::default()
         },
+        sfm: None,
+        ground_truth_frames: None,
     };
     pipeline::run(&Compute::Cpu, &options).unwrap();
     serde_json::from_slice(&std::fs::read(out.join("keyframes/keyframes.json")).unwrap()).unwrap()

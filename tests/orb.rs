@@ -137,3 +137,474 @@ fn descriptors_survive_rotation_and_matching_finds_the_partners() {
         );
     }
 }
+
+// ---------- pyramid ----------
+
+#[test]
+fn the_pyramid_averages_footprints_and_rejects_bad_sizes() {
+    use omnisplat::kernels::orb_pyramid::{downsample, level_size};
+    let img: Vec<u8> = (0..8 * 6).map(|i| (i * 5) as u8).collect();
+    for compute in common::all_devices("orb pyramid") {
+        // s = 2: exact 2x2 means (ties up).
+        let half = downsample(&compute, &img, 8, 6, 2.0).unwrap();
+        assert_eq!((half.width, half.height), (4, 3));
+        for y in 0..3usize {
+            for x in 0..4usize {
+                let s: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                    .iter()
+                    .map(|&(dx, dy)| img[(2 * y + dy) * 8 + 2 * x + dx] as u32)
+                    .sum();
+                assert_eq!(half.pixels[y * 4 + x] as u32, (s + 2) / 4, "({x}, {y})");
+            }
+        }
+        // A 1x1 image stays one pixel; an empty one stays empty.
+        assert_eq!(downsample(&compute, &[77], 1, 1, 1.2).unwrap().pixels, [77]);
+        assert!(downsample(&compute, &[], 0, 0, 1.2)
+            .unwrap()
+            .pixels
+            .is_empty());
+        // Bad sizes and scales are errors, not panics.
+        assert!(downsample(&compute, &img, 8, 5, 2.0).is_err());
+        for s in [1.0, 0.5, -2.0, f32::NAN, f32::INFINITY] {
+            assert!(downsample(&compute, &img, 8, 6, s).is_err(), "scale {s}");
+        }
+        assert!(downsample(&compute, &[0; 70_000], 70_000, 1, 2.0).is_err());
+    }
+    assert_eq!(level_size(1920, 1920, 1.2).unwrap(), (1600, 1600));
+    assert_eq!(level_size(1000, 501, 2.0).unwrap(), (500, 251));
+}
+
+#[test]
+fn a_pyramid_level_keeps_the_documented_geometry() {
+    // A bright 3x3 block: its centroid on a level maps back to level 0 by
+    // x0 = (x + 0.5) s - 0.5, within the quantisation of the resampler.
+    use omnisplat::kernels::orb_pyramid::downsample;
+    let (w, h) = (120u32, 90u32);
+    let (bx, by) = (61.0f64, 40.0f64);
+    let img: Vec<u8> = (0..w * h)
+        .map(|i| {
+            let (x, y) = ((i % w) as f64, (i / w) as f64);
+            if (x - bx).abs() <= 1.0 && (y - by).abs() <= 1.0 {
+                250
+            } else {
+                10
+            }
+        })
+        .collect();
+    for s in [1.2f32, 1.728, 2.5, 3.583] {
+        let l = downsample(&omnisplat::gpu::Compute::Cpu, &img, w, h, s).unwrap();
+        let (mut sum, mut mx, mut my) = (0.0, 0.0, 0.0);
+        for (i, &p) in l.pixels.iter().enumerate() {
+            let v = (p as f64 - 10.0).max(0.0);
+            sum += v;
+            mx += v * (i as u32 % l.width) as f64;
+            my += v * (i as u32 / l.width) as f64;
+        }
+        let (sx, sy) = (w as f64 / l.width as f64, h as f64 / l.height as f64);
+        let x0 = (mx / sum + 0.5) * sx - 0.5;
+        let y0 = (my / sum + 0.5) * sy - 0.5;
+        assert!(
+            (x0 - bx).abs() < 0.1 * s as f64 && (y0 - by).abs() < 0.1 * s as f64,
+            "s = {s}: centroid maps to ({x0:.2}, {y0:.2}), block at ({bx}, {by})"
+        );
+    }
+}
+
+// ---------- the SfM extractor ----------
+
+use glam::{DMat3, DVec2, DVec3};
+use omnisplat::gpu::Compute;
+use omnisplat::sfm::features::{extract, gray, Features, OrbParams};
+
+const FACE: u32 = 384;
+
+/// A cube face of the synthetic campus (rendered, never stored): the R face
+/// of the first frame, buildings, trees, road markings.
+fn campus_face() -> Vec<u8> {
+    use omnisplat::geometry::cubemap::Face;
+    use omnisplat::kernels::erp_cubemap::{erp_to_face_reference, Filter};
+    use omnisplat::synth::{render, scene::Scene, trajectory};
+    let scene = Scene::campus(1);
+    let pose = trajectory::rig_pose(0) * omnisplat::synth::true_extrinsic().inverse();
+    let (erp, _) = render::render_erp(&scene, &pose, 4 * FACE);
+    gray(&erp_to_face_reference(
+        &erp,
+        Face::R,
+        FACE,
+        Filter::Bilinear,
+    ))
+}
+
+/// Faces F and L of one real panorama in ../shared, when it is there:
+/// grey, shrunk to 1536x768 with the pyramid kernel, then cut.
+fn real_faces() -> Option<Vec<(String, Vec<u8>)>> {
+    use omnisplat::geometry::cubemap::Face;
+    use omnisplat::io::image::{load_image, PackedImage};
+    use omnisplat::kernels::erp_cubemap::{erp_to_face_reference, Filter};
+    use omnisplat::kernels::orb_pyramid::downsample;
+    // OMNISPLAT_SHARED_DIR points elsewhere when the checkout is not beside ../shared.
+    let shared = std::env::var_os("OMNISPLAT_SHARED_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let path = shared.join("data/real-erp/R0010939.jpg");
+    if !path.exists() {
+        eprintln!("skipped: ../shared not present (no {})", path.display());
+        return None;
+    }
+    let erp = load_image(&path).unwrap();
+    let small = downsample(&Compute::Cpu, &gray(&erp), erp.width, erp.height, 3.5).unwrap();
+    let packed = PackedImage::new(
+        small.width,
+        small.height,
+        small
+            .pixels
+            .iter()
+            .map(|&g| u32::from_le_bytes([g, g, g, 255]))
+            .collect(),
+    );
+    Some(
+        [Face::F, Face::L]
+            .iter()
+            .map(|&f| {
+                let face = erp_to_face_reference(&packed, f, FACE, Filter::Bilinear);
+                (format!("R0010939 face {}", f.letter()), gray(&face))
+            })
+            .collect(),
+    )
+}
+
+fn apply(h: &DMat3, p: DVec2) -> DVec2 {
+    let q = *h * DVec3::new(p.x, p.y, 1.0);
+    DVec2::new(q.x / q.z, q.y / q.z)
+}
+
+/// `m` (row-major) about the image centre.
+fn about_centre(m: [[f64; 3]; 3]) -> DMat3 {
+    let c = (FACE as f64 - 1.0) / 2.0;
+    let t = |d: f64| DMat3::from_cols(DVec3::X, DVec3::Y, DVec3::new(d, d, 1.0));
+    let m = DMat3::from_cols_array_2d(&m).transpose();
+    t(c) * m * t(-c)
+}
+
+fn rotation(deg: f64) -> DMat3 {
+    let (s, c) = deg.to_radians().sin_cos();
+    about_centre([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+}
+
+fn scaling(k: f64) -> DMat3 {
+    about_centre([[k, 0.0, 0.0], [0.0, k, 0.0], [0.0, 0.0, 1.0]])
+}
+
+fn perspective() -> DMat3 {
+    about_centre([[1.0, 0.06, 0.0], [-0.04, 0.97, 0.0], [4e-4, -3e-4, 1.0]])
+}
+
+/// B(q) = A(H^-1 q): bilinear, 3x3 supersampled (so the 0.7 shrink is not
+/// aliased), 128 outside A.
+fn warp(a: &[u8], h: &DMat3) -> Vec<u8> {
+    let n = FACE as usize;
+    let inv = h.inverse();
+    let sample = |p: DVec2| -> f64 {
+        if p.x < 0.0 || p.y < 0.0 || p.x > n as f64 - 1.0 || p.y > n as f64 - 1.0 {
+            return 128.0;
+        }
+        let (x0, y0) = (p.x.floor() as usize, p.y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(n - 1), (y0 + 1).min(n - 1));
+        let (fx, fy) = (p.x - x0 as f64, p.y - y0 as f64);
+        let v = |x: usize, y: usize| a[y * n + x] as f64;
+        (v(x0, y0) * (1.0 - fx) + v(x1, y0) * fx) * (1.0 - fy)
+            + (v(x0, y1) * (1.0 - fx) + v(x1, y1) * fx) * fy
+    };
+    (0..n * n)
+        .map(|i| {
+            let (x, y) = ((i % n) as f64, (i / n) as f64);
+            let mut s = 0.0;
+            for dy in [-1.0 / 3.0, 0.0, 1.0 / 3.0] {
+                for dx in [-1.0 / 3.0, 0.0, 1.0 / 3.0] {
+                    s += sample(apply(&inv, DVec2::new(x + dx, y + dy)));
+                }
+            }
+            (s / 9.0 + 0.5) as u8
+        })
+        .collect()
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Quality {
+    repeatability: f64,
+    precision: f64,
+    matches: usize,
+    features: (usize, usize),
+}
+
+/// Repeatability: the share of keypoints in the common region (20 px inside
+/// both images) with a keypoint of the other image within 2.5 px once
+/// warped (distances in B's level-0 pixels). Precision: the share of the
+/// mutual and ratio-test (0.8) matches whose A point lies in the common
+/// region that the homography confirms within 3 px.
+fn quality(a: &Features, b: &Features, h: &DMat3) -> Quality {
+    let inv = h.inverse();
+    let n = FACE as f64;
+    let inside = |p: DVec2| p.x >= 20.0 && p.y >= 20.0 && p.x <= n - 21.0 && p.y <= n - 21.0;
+    let pa: Vec<DVec2> = a
+        .keypoints
+        .iter()
+        .map(|k| DVec2::new(k.x as f64, k.y as f64))
+        .collect();
+    let pb: Vec<DVec2> = b
+        .keypoints
+        .iter()
+        .map(|k| DVec2::new(k.x as f64, k.y as f64))
+        .collect();
+    let wa: Vec<DVec2> = pa.iter().map(|&p| apply(h, p)).collect();
+    let common_a: Vec<bool> = pa
+        .iter()
+        .zip(&wa)
+        .map(|(&p, &q)| inside(p) && inside(q))
+        .collect();
+    let common_b: Vec<bool> = pb
+        .iter()
+        .map(|&q| inside(q) && inside(apply(&inv, q)))
+        .collect();
+    let near = |q: DVec2, set: &[DVec2]| set.iter().any(|&r| r.distance(q) <= 2.5);
+    let mut hits = 0;
+    for (i, &q) in wa.iter().enumerate() {
+        if common_a[i] && near(q, &pb) {
+            hits += 1;
+        }
+    }
+    for (j, &q) in pb.iter().enumerate() {
+        if common_b[j] && near(q, &wa) {
+            hits += 1;
+        }
+    }
+    let eligible =
+        common_a.iter().filter(|&&c| c).count() + common_b.iter().filter(|&&c| c).count();
+    let matches: Vec<(u32, u32, u32)> = omnisplat::kernels::orb_match::match_descriptors(
+        &Compute::Cpu,
+        &a.descriptors,
+        &b.descriptors,
+        0.8,
+    )
+    .unwrap()
+    .into_iter()
+    .filter(|&(i, _, _)| common_a[i as usize])
+    .collect();
+    let good = matches
+        .iter()
+        .filter(|&&(i, j, _)| wa[i as usize].distance(pb[j as usize]) <= 3.0)
+        .count();
+    Quality {
+        repeatability: hits as f64 / eligible.max(1) as f64,
+        precision: good as f64 / matches.len().max(1) as f64,
+        matches: matches.len(),
+        features: (a.len(), b.len()),
+    }
+}
+
+fn measure(name: &str, img: &[u8], warp_name: &str, h: &DMat3, params: &OrbParams) -> Quality {
+    let b = warp(img, h);
+    let fa = extract(&Compute::Cpu, img, FACE, FACE, params).unwrap();
+    let fb = extract(&Compute::Cpu, &b, FACE, FACE, params).unwrap();
+    let q = quality(&fa, &fb, h);
+    eprintln!(
+        "{name}, {warp_name}, {} levels: repeatability {:.3}, precision {:.3} of {} matches, {:?} features",
+        params.levels, q.repeatability, q.precision, q.matches, q.features
+    );
+    q
+}
+
+// Floors, calibrated on the campus face and the two real faces (measured
+// values in the comments of the tests below). With level coordinates left
+// unscaled, or levels shrunk by one scale step more than they are mapped
+// back by, repeatability falls to 0.26-0.61 or precision to 0.00-0.62;
+// with the orientation fixed at (1, 0), the 30° rotation keeps 3-4 matches.
+const REPEATABILITY: f64 = 0.65;
+const PRECISION: f64 = 0.9;
+const MIN_MATCHES: usize = 100;
+/// Measured +0.11 to +0.18 at scale 0.7 over one level.
+const REPEATABILITY_GAIN: f64 = 0.07;
+/// Correct matches at scale 0.7: measured 9x to 140x those of one level.
+const MATCH_GAIN: f64 = 4.0;
+
+/// Checks the three warps against the floors, then that one level instead
+/// of the pyramid loses clearly at scale 0.7.
+fn check_warps(name: &str, img: &[u8]) {
+    let params = OrbParams::default();
+    let warps = [
+        ("rotation 30°", rotation(30.0)),
+        ("scale 0.7", scaling(0.7)),
+        ("perspective", perspective()),
+    ];
+    let mut at_07 = None;
+    for (warp_name, h) in &warps {
+        let q = measure(name, img, warp_name, h, &params);
+        assert!(
+            q.repeatability >= REPEATABILITY
+                && q.precision >= PRECISION
+                && q.matches >= MIN_MATCHES,
+            "{name}, {warp_name}: {q:?} below the floors \
+             ({REPEATABILITY}, {PRECISION}, {MIN_MATCHES} matches)"
+        );
+        if *warp_name == "scale 0.7" {
+            at_07 = Some(q);
+        }
+    }
+    let with = at_07.unwrap();
+    let single = OrbParams {
+        levels: 1,
+        ..params
+    };
+    let without = measure(name, img, "scale 0.7", &scaling(0.7), &single);
+    assert!(
+        with.repeatability >= without.repeatability + REPEATABILITY_GAIN,
+        "{name}: the pyramid does not help at scale 0.7: {with:?} vs one level {without:?}"
+    );
+    let correct = |q: Quality| q.precision * q.matches as f64;
+    assert!(
+        correct(with) >= MATCH_GAIN * correct(without),
+        "{name}: the pyramid does not help matching at scale 0.7: {with:?} vs one level {without:?}"
+    );
+}
+
+/// Measured (CPU): rotation 30° 0.777 / 0.988 of 241 matches, scale 0.7
+/// 0.823 / 0.991 of 212, perspective 0.870 / 0.976 of 248; one level at 0.7:
+/// 0.642 / 0.957 of 23.
+#[test]
+fn orb_features_repeat_under_rotation_scale_and_perspective_on_the_synthetic_campus() {
+    check_warps("campus face", &campus_face());
+}
+
+/// Measured (CPU), face F: 0.862 / 0.997 of 632, 0.822 / 0.998 of 429,
+/// 0.882 / 0.997 of 668, one level 0.708 / 0.500 of 6; face L: 0.902 / 0.980
+/// of 553, 0.906 / 0.996 of 484, 0.914 / 0.991 of 634, one level 0.739 /
+/// 0.867 of 15.
+#[test]
+fn orb_features_repeat_on_real_panorama_faces() {
+    let Some(faces) = real_faces() else {
+        return;
+    };
+    for (name, img) in faces {
+        check_warps(&name, &img);
+    }
+}
+
+#[test]
+fn level_keypoints_map_back_to_level_0_exactly() {
+    // Doubling every pixel of A makes A the exact level 1 (s = 2) of the
+    // doubled image, so its level-1 keypoints are A's level-0 keypoints at
+    // x0 = (x + 0.5) 2 - 0.5, with the same descriptors.
+    let a = campus_face();
+    let n = FACE as usize;
+    let big: Vec<u8> = (0..4 * n * n)
+        .map(|i| a[(i / (2 * n) / 2) * n + (i % (2 * n)) / 2])
+        .collect();
+    let all = |levels| OrbParams {
+        levels,
+        scale_factor: 2.0,
+        max_features: 1_000_000,
+        grid: 1,
+        ..Default::default()
+    };
+    let fa = extract(&Compute::Cpu, &a, FACE, FACE, &all(1)).unwrap();
+    let fb = extract(&Compute::Cpu, &big, 2 * FACE, 2 * FACE, &all(2)).unwrap();
+    let key = |k: &omnisplat::sfm::features::Keypoint| (k.x.to_bits(), k.y.to_bits());
+    let mut want: Vec<_> = fa
+        .keypoints
+        .iter()
+        .zip(&fa.descriptors)
+        .map(|(k, d)| ((2.0 * k.x + 0.5).to_bits(), (2.0 * k.y + 0.5).to_bits(), *d))
+        .collect();
+    let mut got: Vec<_> = fb
+        .keypoints
+        .iter()
+        .zip(&fb.descriptors)
+        .filter(|(k, _)| k.level == 1)
+        .map(|(k, d)| (key(k).0, key(k).1, *d))
+        .collect();
+    want.sort_unstable();
+    got.sort_unstable();
+    assert!(want.len() > 100, "{} keypoints", want.len());
+    assert_eq!(got.len(), want.len());
+    assert!(got == want, "level-1 keypoints do not map onto level 0");
+}
+
+#[test]
+fn the_cpu_and_gpu_extractors_find_the_same_keypoints() {
+    let Some(gpu) = common::gpu_or_skip("orb extractor") else {
+        return;
+    };
+    let a = campus_face();
+    let b = warp(&a, &rotation(30.0));
+    for (name, img) in [("campus face", &a), ("rotated campus face", &b)] {
+        let params = OrbParams::default();
+        let c = extract(&Compute::Cpu, img, FACE, FACE, &params).unwrap();
+        let g = extract(&gpu, img, FACE, FACE, &params).unwrap();
+        assert!(c.len() > 300, "{name}: {} keypoints", c.len());
+        let pos = |f: &Features| -> Vec<(u8, u32, u32)> {
+            f.keypoints
+                .iter()
+                .map(|k| (k.level, k.x.to_bits(), k.y.to_bits()))
+                .collect()
+        };
+        assert_eq!(pos(&c), pos(&g), "{name}: keypoints differ");
+        for (i, (kc, kg)) in c.keypoints.iter().zip(&g.keypoints).enumerate() {
+            let bits =
+                omnisplat::kernels::orb_describe::hamming(&c.descriptors[i], &g.descriptors[i]);
+            assert!(
+                bits <= 4
+                    && (kc.cos - kg.cos).abs() <= 1e-4
+                    && (kc.sin - kg.sin).abs() <= 1e-4
+                    && (kc.score - kg.score).abs() <= 1e-4 * kc.score.abs().max(1.0),
+                "{name}, keypoint {i}: cpu {kc:?} vs gpu {kg:?}, descriptors {bits} bits apart"
+            );
+        }
+        eprintln!("{name}: {} keypoints, identical on cpu and gpu", c.len());
+    }
+}
+
+#[test]
+fn the_extractor_rejects_bad_input_and_handles_tiny_images() {
+    let c = Compute::Cpu;
+    let p = OrbParams::default();
+    assert!(extract(&c, &[0; 10], 4, 4, &p).is_err());
+    for bad in [
+        OrbParams {
+            levels: 0,
+            ..p.clone()
+        },
+        OrbParams {
+            scale_factor: 1.0,
+            ..p.clone()
+        },
+        OrbParams {
+            scale_factor: f32::NAN,
+            ..p.clone()
+        },
+        OrbParams {
+            grid: 0,
+            ..p.clone()
+        },
+    ] {
+        assert!(extract(&c, &[0; 64 * 64], 64, 64, &bad).is_err(), "{bad:?}");
+    }
+    assert!(extract(&c, &[], 0, 0, &p).unwrap().is_empty());
+    assert!(extract(&c, &[9; 20 * 20], 20, 20, &p).unwrap().is_empty());
+    // Budget and order: at most max_features, strongest first.
+    let img = campus_face();
+    let few = OrbParams {
+        max_features: 150,
+        ..p
+    };
+    let f = extract(&c, &img, FACE, FACE, &few).unwrap();
+    assert_eq!(f.len(), 150);
+    assert_eq!(f.descriptors.len(), 150);
+    assert!(f.keypoints.windows(2).all(|w| w[0].score >= w[1].score));
+    assert!(f.keypoints.iter().any(|k| k.level > 0));
+    // Spread: no 8x8 cell of the face holds more than a fifth of them.
+    let mut cells = [0usize; 64];
+    for k in &f.keypoints {
+        cells[(k.y as usize * 8 / FACE as usize) * 8 + k.x as usize * 8 / FACE as usize] += 1;
+    }
+    assert!(cells.iter().all(|&n| n <= 30), "{cells:?}");
+}

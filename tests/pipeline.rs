@@ -37,6 +37,8 @@ fn options(log: &Path, out: &Path) -> RunOptions {
         gt_colours: Some(log.join("gt/surface_samples.ply")),
         prism: Default::default(),
         keyframes: Default::default(),
+        sfm: None,
+        ground_truth_frames: None,
     }
 }
 
@@ -179,7 +181,7 @@ fn a_run_killed_mid_stage_recovers_without_corrupt_artifacts() {
     let run_dir = tmp.path().join("run");
     let run = |fault: Option<&str>, face: &str| {
         let mut c = omnisplat();
-        c.args(["run", "--face-size", face, "--log"])
+        c.args(["run", "--no-sfm", "--face-size", face, "--log"])
             .arg(&log_dir)
             .arg("--out")
             .arg(&run_dir);

@@ -4,3 +4,4 @@ pub mod cubemap;
 pub mod erp;
 pub mod kdtree;
 pub mod pose;
+pub mod similarity;

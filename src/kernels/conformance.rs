@@ -17,8 +17,8 @@ use std::sync::Arc;
 use serde::Deserialize;
 
 use super::{
-    colorize, compact, cubemap_erp, erp_cubemap, orb_describe, orb_fast, orb_match, prefix_sum,
-    prism, radix_sort, voxel_grid,
+    colorize, compact, cubemap_erp, erp_cubemap, orb_describe, orb_fast, orb_match, orb_pyramid,
+    prefix_sum, prism, radix_sort, voxel_grid,
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
@@ -393,6 +393,7 @@ pub fn run_case(
         "orb_fast" => orb_fast::conformance_case(&ctx, case),
         "orb_describe" => orb_describe::conformance_case(&ctx, case),
         "orb_match" => orb_match::conformance_case(&ctx, case),
+        "orb_pyramid" => orb_pyramid::conformance_case(&ctx, spec, case),
         other => return Err(format!("no conformance runner for kernel '{other}'")),
     }
     .map_err(|e| format!("{}/{}: {e}", spec.name, case.name))?;

@@ -9,6 +9,7 @@ pub mod erp_cubemap;
 pub mod orb_describe;
 pub mod orb_fast;
 pub mod orb_match;
+pub mod orb_pyramid;
 pub mod prefix_sum;
 pub mod prism;
 pub mod radix_sort;

@@ -23,9 +23,12 @@ struct Params {
     _pad1: u32,
 }
 
+/// Parallel over queries (each query's answer is independent, so the
+/// result does not depend on the split).
 pub fn nearest_reference(query: &[Descriptor], train: &[Descriptor]) -> Vec<Nearest> {
+    use rayon::prelude::*;
     query
-        .iter()
+        .par_iter()
         .map(|q| {
             let (mut bi, mut bd, mut sd) = (NONE, 257u32, 257u32);
             for (t, d) in train.iter().enumerate() {

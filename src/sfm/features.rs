@@ -1,1 +1,266 @@
-//! (in progress)
+//! The ORB extractor SfM uses: a scale pyramid (`orb_pyramid`), FAST-9 +
+//! Harris + 3x3 NMS on every level (`orb_fast`), a per-level budget spread
+//! over a grid of cells, and intensity-centroid orientation + rotated BRIEF
+//! (`orb_describe`) on each keypoint's own level.
+//!
+//! Coordinates are level-0 pixel-index coordinates: an integer is a pixel
+//! centre, as for [`crate::geometry::cubemap::FaceIntrinsics::ray`]. A level
+//! with sides (w_l, h_l) maps its pixel (x, y) to level 0 by
+//! x0 = (x + 0.5) s_x - 0.5, y0 = (y + 0.5) s_y - 0.5 with s_x = w_0 / w_l and
+//! s_y = h_0 / h_l: the exact geometry of the area resampler, which shrinks
+//! every level from level 0 by scale_factor^l.
+//!
+//! The CPU path (`Compute::Cpu`) and the GPU path run the same steps; the
+//! pyramid is bit-identical on both and FAST is an integer test, so they
+//! find the same keypoints (Harris scores agree to f32 rounding, which could
+//! only reorder two corners whose scores tie to within it).
+
+use crate::error::{Error, Result};
+use crate::gpu::Compute;
+use crate::io::image::{unpack, PackedImage};
+use crate::kernels::orb_describe::{describe, Descriptor};
+use crate::kernels::orb_fast::{detect, Corner, BORDER};
+use crate::kernels::orb_pyramid::{self, GrayImage};
+
+/// Extractor settings.
+///
+/// The defaults suit cube faces of 512 to 1920 px: 8 levels of 1.2 span a
+/// 3.6x scale range (a 1920 face's top level is 536 px, a 512 face's 143 px,
+/// both still wide enough for the 31 px ORB patch); 2,000 features on an
+/// 8 x 8 grid give every cell of a 1920 face about 30 and keep a 512 face's
+/// cells filled with what FAST finds; the FAST threshold of 20 grey levels
+/// is the one the keyframe stage uses; keypoints keep 16 px from each
+/// level's border, so the radius-15 orientation disc lies inside the image.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OrbParams {
+    /// Pyramid levels, level 0 included (1 = no pyramid).
+    pub levels: u32,
+    /// Scale between consecutive levels (> 1).
+    pub scale_factor: f32,
+    /// FAST-9 intensity threshold.
+    pub fast_threshold: u8,
+    /// At most this many keypoints in all, shared out in proportion to level area.
+    pub max_features: usize,
+    /// Cells per side of the grid each level's budget is spread over (>= 1).
+    pub grid: u32,
+    /// Keypoints closer than this many level pixels to a level's border are dropped.
+    pub edge: u32,
+}
+
+impl Default for OrbParams {
+    fn default() -> Self {
+        OrbParams {
+            levels: 8,
+            scale_factor: 1.2,
+            fast_threshold: 20,
+            max_features: 2000,
+            grid: 8,
+            edge: 16,
+        }
+    }
+}
+
+impl OrbParams {
+    fn validate(&self) -> Result<()> {
+        if !(1..=32).contains(&self.levels) {
+            return Err(Error::InvalidArgument(format!(
+                "ORB levels must be 1 to 32, got {}",
+                self.levels
+            )));
+        }
+        if self.levels > 1 && !(self.scale_factor.is_finite() && self.scale_factor > 1.0) {
+            return Err(Error::InvalidArgument(format!(
+                "the ORB scale factor must be finite and greater than 1, got {}",
+                self.scale_factor
+            )));
+        }
+        if self.grid == 0 {
+            return Err(Error::InvalidArgument(
+                "the ORB grid needs at least 1 cell per side".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One keypoint: level-0 pixel-index position, pyramid level, Harris score
+/// (on its level) and orientation (cos, sin) of the intensity centroid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Keypoint {
+    pub x: f32,
+    pub y: f32,
+    pub level: u8,
+    pub score: f32,
+    pub cos: f32,
+    pub sin: f32,
+}
+
+/// Keypoints and their descriptors, index for index; strongest first
+/// (score, then level, y, x).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Features {
+    pub keypoints: Vec<Keypoint>,
+    pub descriptors: Vec<Descriptor>,
+}
+
+impl Features {
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+}
+
+/// Full-resolution grey levels: Rec. 601 luma (0.299 R + 0.587 G + 0.114 B),
+/// rounded, in integers.
+pub fn gray(img: &PackedImage) -> Vec<u8> {
+    img.pixels
+        .iter()
+        .map(|&p| {
+            let c = unpack(p);
+            ((299 * c[0] as u32 + 587 * c[1] as u32 + 114 * c[2] as u32 + 500) / 1000) as u8
+        })
+        .collect()
+}
+
+/// Level sizes (level 0 first) and the scales they were shrunk by, stopping
+/// before the first level too small to hold a keypoint.
+fn level_plan(width: u32, height: u32, params: &OrbParams) -> Result<Vec<((u32, u32), f32)>> {
+    let margin = params.edge.max(BORDER as u32);
+    let usable = |(w, h): (u32, u32)| w > 2 * margin && h > 2 * margin;
+    let mut plan = vec![((width, height), 1.0f32)];
+    for l in 1..params.levels {
+        let s = params.scale_factor.powi(l as i32);
+        let size = orb_pyramid::level_size(width, height, s)?;
+        if !usable(size) {
+            break;
+        }
+        plan.push((size, s));
+    }
+    Ok(plan)
+}
+
+/// Keep the strongest `budget` corners, at most ceil(budget / cells) per grid
+/// cell first, then the strongest of the rest until the budget is full.
+fn spread(mut corners: Vec<Corner>, w: u32, h: u32, grid: u32, budget: usize) -> Vec<Corner> {
+    corners.sort_by(|a, b| {
+        b.score
+            .total_cmp(&a.score)
+            .then((a.y, a.x).cmp(&(b.y, b.x)))
+    });
+    if corners.len() <= budget {
+        return corners;
+    }
+    let cells = (grid * grid) as usize;
+    let quota = budget.div_ceil(cells);
+    let mut taken = vec![0usize; cells];
+    let (mut chosen, mut rest) = (Vec::with_capacity(budget), Vec::new());
+    for c in corners {
+        let cx = (c.x as u64 * grid as u64 / w as u64) as usize;
+        let cy = (c.y as u64 * grid as u64 / h as u64) as usize;
+        let cell = cy * grid as usize + cx;
+        if taken[cell] < quota {
+            taken[cell] += 1;
+            chosen.push(c);
+        } else {
+            rest.push(c);
+        }
+    }
+    // `chosen` and `rest` are each still strongest first.
+    chosen.truncate(budget);
+    let missing = budget - chosen.len();
+    chosen.extend(rest.into_iter().take(missing));
+    chosen
+}
+
+/// ORB features of a `width` x `height` grey image, on whichever device
+/// `compute` holds (pyramid, detection and description all follow it).
+pub fn extract(
+    compute: &Compute,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    params: &OrbParams,
+) -> Result<Features> {
+    params.validate()?;
+    if gray.len() as u64 != width as u64 * height as u64 {
+        return Err(Error::InvalidArgument(format!(
+            "{} pixels for a {width}x{height} grey image",
+            gray.len()
+        )));
+    }
+    if width > orb_pyramid::MAX_SIDE || height > orb_pyramid::MAX_SIDE {
+        return Err(Error::InvalidArgument(format!(
+            "a {width}x{height} image is too large for ORB (at most {} per side)",
+            orb_pyramid::MAX_SIDE
+        )));
+    }
+    let margin = params.edge.max(BORDER as u32);
+    if params.max_features == 0 || width <= 2 * margin || height <= 2 * margin {
+        return Ok(Features::default());
+    }
+    let plan = level_plan(width, height, params)?;
+    let scales: Vec<f32> = plan[1..].iter().map(|&(_, s)| s).collect();
+    let mut images = vec![GrayImage {
+        width,
+        height,
+        pixels: Vec::new(),
+    }];
+    images.extend(orb_pyramid::pyramid(compute, gray, width, height, &scales)?);
+
+    // Budgets in proportion to level area; the rounding remainder goes to level 0.
+    let areas: Vec<f64> = plan
+        .iter()
+        .map(|&((w, h), _)| w as f64 * h as f64)
+        .collect();
+    let total: f64 = areas.iter().sum();
+    let mut budgets: Vec<usize> = areas
+        .iter()
+        .map(|a| (params.max_features as f64 * a / total).floor() as usize)
+        .collect();
+    budgets[0] += params.max_features - budgets.iter().sum::<usize>();
+
+    let mut all: Vec<(Keypoint, u32, u32, Descriptor)> = Vec::new();
+    for (level, img) in images.iter().enumerate() {
+        let (w, h) = (img.width, img.height);
+        let pixels: &[u8] = if level == 0 { gray } else { &img.pixels };
+        let corners: Vec<Corner> = detect(compute, pixels, w, h, params.fast_threshold)?
+            .into_iter()
+            .filter(|c| {
+                let e = params.edge;
+                c.x >= e && c.y >= e && c.x + e < w && c.y + e < h
+            })
+            .collect();
+        let kept = spread(corners, w, h, params.grid, budgets[level]);
+        if kept.is_empty() {
+            continue;
+        }
+        let positions: Vec<(u32, u32)> = kept.iter().map(|c| (c.x, c.y)).collect();
+        let (descriptors, angles) = describe(compute, pixels, w, h, &positions)?;
+        let sx = width as f64 / w as f64;
+        let sy = height as f64 / h as f64;
+        for ((c, d), (cos, sin)) in kept.iter().zip(descriptors).zip(angles) {
+            let kp = Keypoint {
+                x: ((c.x as f64 + 0.5) * sx - 0.5) as f32,
+                y: ((c.y as f64 + 0.5) * sy - 0.5) as f32,
+                level: level as u8,
+                score: c.score,
+                cos,
+                sin,
+            };
+            all.push((kp, c.x, c.y, d));
+        }
+    }
+    all.sort_by(|a, b| {
+        b.0.score
+            .total_cmp(&a.0.score)
+            .then((a.0.level, a.2, a.1).cmp(&(b.0.level, b.2, b.1)))
+    });
+    all.truncate(params.max_features);
+    Ok(Features {
+        keypoints: all.iter().map(|a| a.0).collect(),
+        descriptors: all.into_iter().map(|a| a.3).collect(),
+    })
+}

@@ -8,3 +8,4 @@ pub mod ingest;
 pub mod keyframes;
 pub mod lidar_map;
 pub mod prism;
+pub mod sfm;

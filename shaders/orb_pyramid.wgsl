@@ -1,0 +1,66 @@
+// One level of the ORB image pyramid: a grey image (one u32 per pixel,
+// 0..255) shrunk to out_width x out_height by area (box) resampling.
+//
+// Output pixel (X, Y) is the mean of the source over its footprint
+// [X sx, (X + 1) sx) x [Y sy, (Y + 1) sy), sx = in_width / out_width,
+// sy = in_height / out_height, each source pixel weighted by the area it
+// shares with the footprint. Everything is integer: coordinates are counted
+// in units of 1/out_width (1/out_height) source pixel, so a footprint starts
+// at X * in_width, a source column i spans [i out_width, (i + 1) out_width),
+// and the overlaps are exact. Each footprint row is averaged first, rounded
+// to 1/256 grey level, then the rows are averaged and rounded to a grey
+// level (ties up). With both sides at most 65,535 every intermediate fits a
+// u32, so the shader and the CPU reference agree bit for bit.
+
+const WG: u32 = 256u;
+
+struct Params {
+    in_width: u32,
+    in_height: u32,
+    out_width: u32,
+    out_height: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> src: array<u32>;
+@group(0) @binding(2) var<storage, read_write> dst: array<u32>;
+
+@compute @workgroup_size(256)
+fn downsample(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let o = (wid.x + wid.y * nwg.x) * WG + lid;
+    let iw = params.in_width;
+    let ih = params.in_height;
+    let ow = params.out_width;
+    let oh = params.out_height;
+    if o >= ow * oh {
+        return;
+    }
+    let ox = o % ow;
+    let oy = o / ow;
+    // Footprint, in 1/ow (1/oh) source-pixel units, and the pixels it touches.
+    let xa = ox * iw;
+    let xb = xa + iw;
+    let ya = oy * ih;
+    let yb = ya + ih;
+    let i0 = xa / ow;
+    let i1 = (xb - 1u) / ow;
+    let j0 = ya / oh;
+    let j1 = (yb - 1u) / oh;
+    var acc = 0u;
+    for (var j = j0; j <= j1; j = j + 1u) {
+        let wy = min(yb, (j + 1u) * oh) - max(ya, j * oh);
+        var row = 0u;
+        for (var i = i0; i <= i1; i = i + 1u) {
+            let wx = min(xb, (i + 1u) * ow) - max(xa, i * ow);
+            row = row + wx * src[j * iw + i];
+        }
+        // Row mean in 1/256 grey levels (weights sum to iw), rounded.
+        acc = acc + wy * ((row * 256u + iw / 2u) / iw);
+    }
+    // Rows' weights sum to ih.
+    dst[o] = (acc + ih * 128u) / (ih * 256u);
+}

@@ -1,0 +1,358 @@
+//! ORB image pyramid: a grey image shrunk by a scale factor s > 1 to
+//! (round(w / s), round(h / s)) with area (box) resampling. Host wrapper
+//! (`shaders/orb_pyramid.wgsl`) and CPU reference side by side.
+//!
+//! Why area resampling: each output pixel is the exact mean of the source
+//! over its footprint, which is what a camera with s-times larger pixels
+//! would record. That is the anti-aliasing a pyramid needs (a box of the
+//! output pixel's width), it needs no tuning (unlike a Gaussian prefilter's
+//! sigma), it preserves mean brightness, and it can be computed entirely in
+//! integers: overlaps are counted in units of 1/out_width source pixel, so
+//! the shader and the reference produce identical bytes. That makes the SfM
+//! extractor (`crate::sfm::features`) find the same keypoints on both paths.
+//!
+//! Geometry: the horizontal ratio is sx = w / round(w / s) and the vertical
+//! one sy = h / round(h / s) (so the output covers the input exactly); the
+//! output pixel-index coordinate x maps to the input's (x + 0.5) sx - 0.5.
+//! Images are one u32 per pixel on the device, as for the other ORB kernels.
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::gpu::Binding as B;
+use crate::gpu::{fold_workgroups, Compute, GpuContext};
+
+pub const SHADER: &str = "orb_pyramid";
+const SOURCE: &str = include_str!("../../shaders/orb_pyramid.wgsl");
+const WG: u64 = 256;
+/// The largest side either path accepts: it keeps every integer the
+/// resampler forms below 2^32.
+pub const MAX_SIDE: u32 = 65_535;
+
+/// A grey image, one byte per pixel, row-major.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GrayImage {
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<u8>,
+}
+
+#[derive(encase::ShaderType)]
+struct Params {
+    in_width: u32,
+    in_height: u32,
+    out_width: u32,
+    out_height: u32,
+}
+
+fn check_input(gray: &[u8], width: u32, height: u32) -> Result<()> {
+    if gray.len() as u64 != width as u64 * height as u64 {
+        return Err(Error::InvalidArgument(format!(
+            "{} pixels for a {width}x{height} grey image",
+            gray.len()
+        )));
+    }
+    if width > MAX_SIDE || height > MAX_SIDE {
+        return Err(Error::InvalidArgument(format!(
+            "a {width}x{height} image is too large for the pyramid (at most {MAX_SIDE} per side)"
+        )));
+    }
+    Ok(())
+}
+
+/// The size of an image `width` x `height` shrunk by `scale`:
+/// (round(width / scale), round(height / scale)). `scale` must be finite and > 1.
+pub fn level_size(width: u32, height: u32, scale: f32) -> Result<(u32, u32)> {
+    if !scale.is_finite() || scale <= 1.0 {
+        return Err(Error::InvalidArgument(format!(
+            "a pyramid scale factor must be finite and greater than 1, got {scale}"
+        )));
+    }
+    let side = |n: u32| (n as f64 / scale as f64).round() as u32;
+    Ok((side(width), side(height)))
+}
+
+fn sizes(width: u32, height: u32, scales: &[f32]) -> Result<Vec<(u32, u32)>> {
+    scales
+        .iter()
+        .map(|&s| level_size(width, height, s))
+        .collect()
+}
+
+/// CPU reference: `gray` (`width` x `height`) area-resampled to
+/// `out_width` x `out_height` (each at most the input's side), with the
+/// shader's integer steps.
+pub fn resample_reference(
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    out_width: u32,
+    out_height: u32,
+) -> Result<Vec<u8>> {
+    check_input(gray, width, height)?;
+    if out_width > width || out_height > height {
+        return Err(Error::InvalidArgument(format!(
+            "the pyramid only shrinks: {width}x{height} -> {out_width}x{out_height}"
+        )));
+    }
+    let (iw, ih, ow, oh) = (width, height, out_width, out_height);
+    let mut out = vec![0u8; ow as usize * oh as usize];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    out.par_chunks_mut(ow as usize)
+        .enumerate()
+        .for_each(|(oy, row_out)| {
+            let oy = oy as u32;
+            let (ya, yb) = (oy * ih, oy * ih + ih);
+            for (ox, px) in row_out.iter_mut().enumerate() {
+                let ox = ox as u32;
+                let (xa, xb) = (ox * iw, ox * iw + iw);
+                let mut acc = 0u32;
+                for j in ya / oh..=(yb - 1) / oh {
+                    let wy = yb.min((j + 1) * oh) - ya.max(j * oh);
+                    let mut row = 0u32;
+                    for i in xa / ow..=(xb - 1) / ow {
+                        let wx = xb.min((i + 1) * ow) - xa.max(i * ow);
+                        row += wx * gray[(j * iw + i) as usize] as u32;
+                    }
+                    acc += wy * ((row * 256 + iw / 2) / iw);
+                }
+                *px = ((acc + ih * 128) / (ih * 256)) as u8;
+            }
+        });
+    Ok(out)
+}
+
+/// CPU reference: `gray` shrunk by `scale` (see [`level_size`]).
+pub fn downsample_reference(gray: &[u8], width: u32, height: u32, scale: f32) -> Result<GrayImage> {
+    let (w, h) = level_size(width, height, scale)?;
+    Ok(GrayImage {
+        width: w,
+        height: h,
+        pixels: resample_reference(gray, width, height, w, h)?,
+    })
+}
+
+/// `gray` shrunk by `scale`, on whichever device `compute` holds.
+pub fn downsample(
+    compute: &Compute,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    scale: f32,
+) -> Result<GrayImage> {
+    let mut levels = pyramid(compute, gray, width, height, &[scale])?;
+    Ok(levels.remove(0))
+}
+
+/// One image per scale, each shrunk from the full-resolution input (not
+/// from the previous level, so no rounding accumulates). On the GPU the
+/// input is uploaded once and all levels run in one submission.
+pub fn pyramid(
+    compute: &Compute,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    scales: &[f32],
+) -> Result<Vec<GrayImage>> {
+    match compute {
+        Compute::Cpu => scales
+            .iter()
+            .map(|&s| downsample_reference(gray, width, height, s))
+            .collect(),
+        Compute::Gpu(ctx) => pyramid_gpu(ctx, gray, width, height, scales),
+    }
+}
+
+pub fn downsample_gpu(
+    ctx: &GpuContext,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    scale: f32,
+) -> Result<GrayImage> {
+    let mut levels = pyramid_gpu(ctx, gray, width, height, &[scale])?;
+    Ok(levels.remove(0))
+}
+
+pub fn pyramid_gpu(
+    ctx: &GpuContext,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    scales: &[f32],
+) -> Result<Vec<GrayImage>> {
+    check_input(gray, width, height)?;
+    let sizes = sizes(width, height, scales)?;
+    let mut levels: Vec<GrayImage> = sizes
+        .iter()
+        .map(|&(w, h)| GrayImage {
+            width: w,
+            height: h,
+            pixels: Vec::new(),
+        })
+        .collect();
+    let work: Vec<usize> = (0..sizes.len())
+        .filter(|&l| sizes[l].0 as u64 * sizes[l].1 as u64 > 0)
+        .collect();
+    if work.is_empty() {
+        return Ok(levels);
+    }
+    ctx.check_binding(
+        &format!("a {width}x{height} grey image"),
+        gray.len() as u64 * 4,
+    )?;
+    let kernel = ctx.kernel(
+        SHADER,
+        SOURCE,
+        "downsample",
+        &[
+            (0, B::Uniform),
+            (1, B::StorageRead),
+            (2, B::StorageReadWrite),
+        ],
+    )?;
+    let words: Vec<u32> = gray.iter().map(|&g| g as u32).collect();
+    let src = ctx.upload_words("pyramid source", &words)?;
+    let mut encoder = ctx.encoder("orb pyramid");
+    let mut outputs = Vec::with_capacity(work.len());
+    for &l in &work {
+        let (w, h) = sizes[l];
+        let n = w as u64 * h as u64;
+        ctx.check_binding(&format!("a {w}x{h} pyramid level"), n * 4)?;
+        let dst = ctx.storage_buffer("pyramid level", n * 4)?;
+        let params = ctx.uniform(
+            "orb_pyramid params",
+            &Params {
+                in_width: width,
+                in_height: height,
+                out_width: w,
+                out_height: h,
+            },
+        )?;
+        let group = kernel.bind(
+            ctx,
+            &[
+                params.as_entire_binding(),
+                src.as_entire_binding(),
+                dst.as_entire_binding(),
+            ],
+        )?;
+        let grid = fold_workgroups(
+            n.div_ceil(WG),
+            ctx.limits().max_compute_workgroups_per_dimension,
+        )?;
+        kernel.dispatch(&mut encoder, &group, grid);
+        outputs.push((l, dst, params));
+    }
+    ctx.submit_and_wait(encoder, "orb_pyramid downsample")?;
+    for (l, dst, _params) in &outputs {
+        let n = sizes[*l].0 as u64 * sizes[*l].1 as u64;
+        let words = ctx.read_words(dst, 0, n)?;
+        levels[*l].pixels = words.iter().map(|&v| v.min(255) as u8).collect();
+    }
+    Ok(levels)
+}
+
+// ---------- conformance ----------
+
+use crate::kernels::conformance::{random_words, CaseReport, CaseSpec, KernelSpec};
+
+/// Conformance inputs: random bytes, a smooth ramp with texture, all 0,
+/// all 255, or a 0/255 checkerboard ("extremes").
+fn case_gray(w: u32, h: u32, data: &str, seed: u64) -> Result<Vec<u8>> {
+    let n = w as u64 * h as u64;
+    Ok(match data {
+        "random" => random_words(n, seed).iter().map(|r| *r as u8).collect(),
+        "smooth" => (0..n)
+            .map(|i| {
+                let (x, y) = ((i % w as u64) as f64, (i / w as u64) as f64);
+                (127.5 + 100.0 * (x * 0.05).sin() * (y * 0.031).cos() + 20.0 * (x * 0.7).sin())
+                    as u8
+            })
+            .collect(),
+        "zeros" => vec![0; n as usize],
+        "max" => vec![255; n as usize],
+        "extremes" => (0..n)
+            .map(|i| {
+                if (i % w as u64 + i / w as u64) & 1 == 0 {
+                    0
+                } else {
+                    255
+                }
+            })
+            .collect(),
+        other => {
+            return Err(Error::InvalidArgument(format!(
+                "unknown grey data '{other}'"
+            )))
+        }
+    })
+}
+
+pub(crate) fn conformance_case(
+    ctx: &GpuContext,
+    spec: &KernelSpec,
+    case: &CaseSpec,
+) -> Result<CaseReport> {
+    case.allow(&["width", "height", "scale"])?;
+    let (w, h) = (case.u32_or("width", 67)?, case.u32_or("height", 45)?);
+    let scale = case.f64_or("scale", 1.2)? as f32;
+    let gray = case_gray(w, h, &case.data, case.seed)?;
+    let got = downsample_gpu(ctx, &gray, w, h, scale)?;
+    let want = downsample_reference(&gray, w, h, scale)?;
+    let mut report = CaseReport {
+        elements: want.pixels.len() as u64,
+        compared: want.pixels.len() as u64,
+        segments: 1,
+        ..Default::default()
+    };
+    if (got.width, got.height) != (want.width, want.height) || got.pixels.len() != want.pixels.len()
+    {
+        report.mismatch = Some(format!(
+            "gpu level {}x{} ({} pixels) vs reference {}x{}",
+            got.width,
+            got.height,
+            got.pixels.len(),
+            want.width,
+            want.height
+        ));
+        return Ok(report);
+    }
+    let worst = got
+        .pixels
+        .iter()
+        .zip(&want.pixels)
+        .enumerate()
+        .map(|(i, (&a, &b))| ((a as i32 - b as i32).unsigned_abs(), i))
+        .max();
+    if let Some((d, i)) = worst {
+        if d > spec.tolerance.max_abs {
+            report.mismatch = Some(format!(
+                "pixel ({}, {}): gpu {} vs reference {} (tolerance {})",
+                i as u32 % want.width,
+                i as u32 / want.width,
+                got.pixels[i],
+                want.pixels[i],
+                spec.tolerance.max_abs
+            ));
+            return Ok(report);
+        }
+    }
+    // The constant images must stay constant: area resampling preserves means.
+    let constant = match case.data.as_str() {
+        "zeros" => Some(0u8),
+        "max" => Some(255u8),
+        _ => None,
+    };
+    if let Some(v) = constant {
+        if let Some(i) = want.pixels.iter().position(|&p| p != v) {
+            report.mismatch = Some(format!(
+                "a constant {v} image resampled to {} at pixel {i}",
+                want.pixels[i]
+            ));
+        }
+    }
+    Ok(report)
+}

@@ -1,0 +1,339 @@
+//! The SfM stage end to end on a synthetic drive: every keyframe registered,
+//! poses close to the truth after a similarity alignment, a COLMAP dataset
+//! that our reader and pycolmap load, a rig that stays rigid in the export,
+//! the same artifacts on a rerun; and the bad inputs (black and overexposed
+//! keyframes, no motion, a non-pinhole model to import).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use omnisplat::artifacts::{StageRecord, StageWriter};
+use omnisplat::geometry::cubemap::Face;
+use omnisplat::gpu::Compute;
+use omnisplat::io::colmap;
+use omnisplat::kernels::erp_cubemap::Filter;
+use omnisplat::pipeline::{self, RunOptions};
+use omnisplat::stages::sfm::{self, SfmParams};
+use omnisplat::synth::{self, SynthParams};
+
+/// A 36-frame drive (moving, a stop, the turn) at 1024x512: 256 px faces.
+fn drive(dir: &Path) -> (PathBuf, PathBuf) {
+    let log = dir.join("log");
+    let mut p = SynthParams {
+        frames: 36,
+        erp_width: 1024,
+        seed: 3,
+        gt_samples_per_m2: 0.1,
+        ..Default::default()
+    };
+    p.lidar.azimuth_steps = 600;
+    synth::run(&p, &log).unwrap();
+    let out = dir.join("run");
+    let options = RunOptions {
+        log: log.clone(),
+        out: out.clone(),
+        ingest: Default::default(),
+        face_size: None,
+        filter: Filter::Bilinear,
+        odometry: Default::default(),
+        ground_truth: None,
+        colorize: Default::default(),
+        gt_colours: None,
+        prism: Default::default(),
+        keyframes: Default::default(),
+        sfm: Some(SfmParams::default()),
+        ground_truth_frames: Some(log.join("gt/rig_frames.tum")),
+    };
+    pipeline::run(&Compute::Cpu, &options).unwrap();
+    (log, out)
+}
+
+fn record(stage_dir: &Path) -> StageRecord {
+    serde_json::from_slice(&std::fs::read(stage_dir.join("stage.json")).unwrap()).unwrap()
+}
+
+fn count(r: &StageRecord, key: &str) -> f64 {
+    r.counts
+        .get(key)
+        .and_then(|v| v.as_f64())
+        .unwrap_or_else(|| panic!("stage.json has no numeric {key}: {:?}", r.counts))
+}
+
+fn pycolmap_available() -> bool {
+    Command::new("python3")
+        .args(["-c", "import pycolmap"])
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+#[test]
+fn synthetic_drive_reconstructs_and_exports_a_colmap_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, run) = drive(tmp.path());
+    let sfm_dir = run.join("sfm");
+    let r = record(&sfm_dir);
+    eprintln!("sfm counts: {:?}", r.counts);
+    let keyframes = count(&r, "keyframes");
+    assert!(keyframes >= 8.0, "{:?}", r.counts);
+    assert_eq!(count(&r, "registered_keyframes"), keyframes);
+    assert!(
+        count(&r, "textured_registered_ratio") >= 0.95,
+        "{:?}",
+        r.counts
+    );
+    // 256 px faces here (the default log's 512 px faces do better; see README).
+    assert!(
+        count(&r, "median_rotation_error_deg") < 0.3,
+        "{:?}",
+        r.counts
+    );
+    assert!(count(&r, "centre_error_percent") < 1.0, "{:?}", r.counts);
+    assert!(
+        count(&r, "reprojection_error_median_px") < 1.0,
+        "{:?}",
+        r.counts
+    );
+    assert!(count(&r, "points") > 1000.0, "{:?}", r.counts);
+
+    // The dataset: binary and text agree, every image file is there.
+    let sparse = sfm_dir.join("sparse/0");
+    let bin = colmap::read_binary(&sparse).unwrap();
+    let txt = colmap::read_text(&sparse).unwrap();
+    assert_eq!(bin.images.len(), txt.images.len());
+    assert_eq!(bin.points.len(), txt.points.len());
+    for (id, a) in &bin.images {
+        let b = &txt.images[id];
+        assert_eq!(a.name, b.name);
+        assert!(
+            a.cam_from_world
+                .rotation
+                .angle_between(b.cam_from_world.rotation)
+                < 1e-6
+        );
+        assert!((a.cam_from_world.translation - b.cam_from_world.translation).length() < 1e-9);
+        assert!(sfm_dir.join("images").join(&a.name).is_file(), "{}", a.name);
+    }
+    assert_eq!(bin.images.len() as f64, 6.0 * keyframes);
+    let cam = &bin.cameras[&1];
+    assert_eq!(cam.model.name(), "PINHOLE");
+    assert_eq!((cam.width, cam.height), (256, 256));
+
+    // The rig is rigid in the export: six faces, one centre, face rotations exact.
+    let mut by_frame: HashMap<String, Vec<&colmap::Image>> = HashMap::new();
+    for im in bin.images.values() {
+        let frame = im.name.rsplit_once('_').unwrap().0.to_string();
+        by_frame.entry(frame).or_default().push(im);
+    }
+    for (frame, faces) in &by_frame {
+        assert_eq!(faces.len(), 6, "{frame}");
+        let f = faces.iter().find(|i| i.name.ends_with("_F.png")).unwrap();
+        let centre = f.cam_from_world.inverse().translation;
+        for im in faces {
+            assert!((im.cam_from_world.inverse().translation - centre).length() < 1e-9);
+            let letter = &im.name[im.name.len() - 5..im.name.len() - 4];
+            let face = Face::ALL.iter().find(|x| x.letter() == letter).unwrap();
+            // R_face_F = R_face_pano R_pano_F.
+            let rel = im.cam_from_world.rotation * f.cam_from_world.rotation.inverse();
+            let want = glam::DQuat::from_mat3(
+                &(face.rotation_pano_face().transpose() * Face::F.rotation_pano_face()),
+            );
+            assert!(rel.angle_between(want) < 1e-6, "{}", im.name);
+        }
+    }
+
+    // COLMAP's own reader.
+    if pycolmap_available() {
+        let script = r#"
+import sys, pycolmap
+r = pycolmap.Reconstruction(sys.argv[1])
+obs = sum(len(p.track.elements) for p in r.points3D.values())
+print(len(r.cameras), len(r.images), len(r.points3D), obs)
+"#;
+        let out = Command::new("python3")
+            .args(["-c", script])
+            .arg(&sparse)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8_lossy(&out.stdout);
+        let f: Vec<usize> = text
+            .split_whitespace()
+            .map(|x| x.parse().unwrap())
+            .collect();
+        let obs: usize = bin.points.values().map(|p| p.track.len()).sum();
+        assert_eq!(
+            f,
+            vec![1, bin.images.len(), bin.points.len(), obs],
+            "{text}"
+        );
+    } else if std::env::var("OMNISPLAT_REQUIRE_PYCOLMAP").as_deref() == Ok("1") {
+        panic!("pycolmap is required (OMNISPLAT_REQUIRE_PYCOLMAP=1) but cannot be imported");
+    } else {
+        eprintln!("SKIPPED: pycolmap check (pip install pycolmap)");
+    }
+
+    // Same input, same seed: the same artifacts.
+    let again = tmp.path().join("again");
+    let writer = StageWriter::begin(&again, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+    let ingested = omnisplat::stages::ingest::load(&run.join("ingest")).unwrap();
+    sfm::run(
+        &Compute::Cpu,
+        &run.join("cubemap"),
+        &sfm::frame_times(&ingested),
+        None,
+        &SfmParams::default(),
+        writer,
+    )
+    .unwrap();
+    for name in ["sparse/0/images.bin", "sparse/0/points3D.bin", "poses.json"] {
+        assert_eq!(
+            std::fs::read(sfm_dir.join(name)).unwrap(),
+            std::fs::read(again.join(name)).unwrap(),
+            "{name} differs between two runs"
+        );
+    }
+
+    // Importing the exported model brings it back unchanged.
+    let imported = tmp.path().join("imported");
+    let writer =
+        StageWriter::begin(&imported, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+    sfm::import(
+        &Compute::Cpu,
+        &sparse,
+        Some(&sfm_dir.join("images")),
+        writer,
+    )
+    .unwrap();
+    let back = colmap::read_binary(&imported.join("sparse/0")).unwrap();
+    assert_eq!(back.images.len(), bin.images.len());
+    assert_eq!(back.points.len(), bin.points.len());
+    assert!(imported.join("images").join(&bin.images[&1].name).is_file());
+
+    // Bad keyframes: black and overexposed faces are counted failures, not a crash.
+    let cube = tmp.path().join("cube-bad");
+    copy_dir(&run.join("cubemap"), &cube);
+    let names: Vec<String> = serde_json::from_slice::<serde_json::Value>(
+        &std::fs::read(cube.join("cameras.json")).unwrap(),
+    )
+    .unwrap()["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["frame"].as_str().unwrap().to_string())
+        .collect();
+    let n = names.len();
+    for (frame, value) in [(&names[n - 1], 0u8), (&names[n - 2], 255u8)] {
+        for face in Face::ALL {
+            let path = cube.join(format!("{frame}_{}.png", face.letter()));
+            image::RgbaImage::from_pixel(256, 256, image::Rgba([value, value, value, 255]))
+                .save(&path)
+                .unwrap();
+        }
+    }
+    let bad_out = tmp.path().join("sfm-bad");
+    let writer =
+        StageWriter::begin(&bad_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+    sfm::run(
+        &Compute::Cpu,
+        &cube,
+        &HashMap::new(),
+        None,
+        &SfmParams::default(),
+        writer,
+    )
+    .unwrap();
+    let bad = record(&bad_out);
+    assert_eq!(count(&bad, "failed_keyframes"), 2.0, "{:?}", bad.counts);
+    assert_eq!(count(&bad, "registered_keyframes"), keyframes - 2.0);
+    assert!(
+        bad.warnings
+            .iter()
+            .any(|w| w.contains(names[n - 1].as_str())),
+        "{:?}",
+        bad.warnings
+    );
+
+    // No motion: the first keyframe three times. A clear error, and the
+    // failure counted in stage.json.
+    let still = tmp.path().join("cube-still");
+    std::fs::create_dir_all(&still).unwrap();
+    let mut frames = Vec::new();
+    for i in 0..3 {
+        let mut faces = Vec::new();
+        for face in Face::ALL {
+            let file = format!("still{i}_{}.png", face.letter());
+            std::fs::copy(
+                cube.join(format!("{}_{}.png", names[0], face.letter())),
+                still.join(&file),
+            )
+            .unwrap();
+            faces.push(serde_json::json!({"face": face.letter(), "file": file, "width": 256, "height": 256}));
+        }
+        frames.push(serde_json::json!({"frame": format!("still{i}"), "faces": faces}));
+    }
+    std::fs::write(
+        still.join("cameras.json"),
+        serde_json::to_vec(&serde_json::json!({ "frames": frames })).unwrap(),
+    )
+    .unwrap();
+    let still_out = tmp.path().join("sfm-still");
+    let writer =
+        StageWriter::begin(&still_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+    let err = sfm::run(
+        &Compute::Cpu,
+        &still,
+        &HashMap::new(),
+        None,
+        &SfmParams::default(),
+        writer,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("initialise"), "{err}");
+    let failed = record(&still_out);
+    assert_eq!(count(&failed, "initialisation_failed"), 1.0);
+    assert!(!still_out.join("sparse").exists());
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, to.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+}
+
+#[test]
+fn importing_a_non_pinhole_model_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = tmp.path().join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    std::fs::write(
+        model.join("cameras.txt"),
+        "# Camera list\n1 OPENCV 640 480 500 500 320 240 0.1 0.01 0 0\n",
+    )
+    .unwrap();
+    std::fs::write(model.join("images.txt"), "").unwrap();
+    std::fs::write(model.join("points3D.txt"), "").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_omnisplat"))
+        .args(["--device", "cpu", "sfm", "--import"])
+        .arg(&model)
+        .arg("--out")
+        .arg(tmp.path().join("sfm"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("OPENCV") && err.contains("cameras.txt"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("sfm").exists() && !tmp.path().join("sfm.partial").exists());
+}
