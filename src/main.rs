@@ -152,6 +152,15 @@ enum Command {
         ground_truth_frames: Option<PathBuf>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// ORB keypoints per cube face (default: 1000 per 512 px of face side, 500 to 3000).
+        #[arg(long)]
+        max_features: Option<usize>,
+        /// Observations further than this from their point's projection are dropped (px).
+        #[arg(long, default_value_t = 3.0)]
+        max_reprojection_px: f64,
+        /// Each keyframe is matched with the next N keyframes (plus loop candidates).
+        #[arg(long, default_value_t = 3)]
+        window: usize,
     },
     /// Run the pipeline on a log into a run folder, redoing only stages whose inputs changed.
     Run {
@@ -466,8 +475,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             ground_truth_frames,
             seed,
+            max_features,
+            max_reprojection_px,
+            window,
         } => {
-            let mut params = stages::sfm::SfmParams::default();
+            let mut params = stages::sfm::SfmParams {
+                max_features_per_face: max_features,
+                ..Default::default()
+            };
+            params.mapper.max_reprojection_px = max_reprojection_px;
+            params.matching.window = window;
             params.matching.ransac.seed = seed;
             params.mapper.pnp.seed = seed;
             let record = if let Some(model) = import {

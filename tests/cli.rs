@@ -132,6 +132,37 @@ fn synth_then_run_then_run_again() {
     let second = run(&[]);
     let table = String::from_utf8_lossy(&second.stdout);
     assert!(!table.contains(" ran "), "{table}");
+    // The keyframes stage on its own, over the same run folder.
+    let keys = omnisplat()
+        .args([
+            "--device",
+            "cpu",
+            "keyframes",
+            "--method",
+            "motion",
+            "--run",
+        ])
+        .arg(dir.path().join("run"))
+        .output()
+        .unwrap();
+    assert!(
+        keys.status.success(),
+        "{}",
+        String::from_utf8_lossy(&keys.stderr)
+    );
+    assert!(String::from_utf8_lossy(&keys.stdout).contains("keyframes of 2 frames"));
+    // SfM on 16 px faces cannot initialise: a clear error, a non-zero exit.
+    let sfm = omnisplat()
+        .args(["--device", "cpu", "sfm", "--run"])
+        .arg(dir.path().join("run"))
+        .output()
+        .unwrap();
+    assert_eq!(sfm.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&sfm.stderr).contains("initialise"),
+        "{}",
+        String::from_utf8_lossy(&sfm.stderr)
+    );
     let bad = omnisplat()
         .args(["run", "--log", "/nonexistent/log", "--out"])
         .arg(dir.path().join("x"))

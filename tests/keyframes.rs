@@ -48,6 +48,7 @@ fn more_keyframes_while_moving_than_while_standing_still() {
         let keys = keyframes_of(method);
         // The rig stands still from 1.6 s to 2.6 s: frames 17..=25.
         let still = keys.iter().filter(|&&k| (17..=25).contains(&k)).count();
+        // Frames 30..40: accelerating into the left turn (it starts near 3.3 s).
         let moving = keys.iter().filter(|&&k| (30..40).contains(&k)).count();
         eprintln!("{method:?}: keyframes {keys:?}");
         assert_eq!(keys[0], 0);

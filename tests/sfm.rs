@@ -214,7 +214,8 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
     assert_eq!(back.points.len(), bin.points.len());
     assert!(imported.join("images").join(&bin.images[&1].name).is_file());
 
-    // Bad keyframes: black and overexposed faces are counted failures, not a crash.
+    // Bad keyframes: black, overexposed and all-sky (a smooth gradient)
+    // faces are counted failures, not a crash.
     let cube = tmp.path().join("cube-bad");
     copy_dir(&run.join("cubemap"), &cube);
     let names: Vec<String> = serde_json::from_slice::<serde_json::Value>(
@@ -227,10 +228,18 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
         .map(|f| f["frame"].as_str().unwrap().to_string())
         .collect();
     let n = names.len();
-    for (frame, value) in [(&names[n - 1], 0u8), (&names[n - 2], 255u8)] {
+    let black = |_: u32, _: u32| image::Rgba([0, 0, 0, 255]);
+    let white = |_: u32, _: u32| image::Rgba([255, 255, 255, 255]);
+    let sky = |_: u32, y: u32| image::Rgba([90 + (y / 8) as u8, 150 + (y / 8) as u8, 235, 255]);
+    let bad_frames = [&names[n - 1], &names[n - 2], &names[n - 3]];
+    for (frame, paint) in
+        bad_frames
+            .iter()
+            .zip([&black as &dyn Fn(u32, u32) -> image::Rgba<u8>, &white, &sky])
+    {
         for face in Face::ALL {
             let path = cube.join(format!("{frame}_{}.png", face.letter()));
-            image::RgbaImage::from_pixel(256, 256, image::Rgba([value, value, value, 255]))
+            image::RgbaImage::from_fn(256, 256, paint)
                 .save(&path)
                 .unwrap();
         }
@@ -248,15 +257,51 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
     )
     .unwrap();
     let bad = record(&bad_out);
-    assert_eq!(count(&bad, "failed_keyframes"), 2.0, "{:?}", bad.counts);
-    assert_eq!(count(&bad, "registered_keyframes"), keyframes - 2.0);
-    assert!(
-        bad.warnings
-            .iter()
-            .any(|w| w.contains(names[n - 1].as_str())),
-        "{:?}",
-        bad.warnings
-    );
+    assert_eq!(count(&bad, "failed_keyframes"), 3.0, "{:?}", bad.counts);
+    assert_eq!(count(&bad, "registered_keyframes"), keyframes - 3.0);
+    for frame in bad_frames {
+        assert!(
+            bad.warnings.iter().any(|w| w.contains(frame.as_str())),
+            "{:?}",
+            bad.warnings
+        );
+    }
+
+    // Too few matches: only black frames. A clear error naming the cause.
+    let dark = tmp.path().join("cube-dark");
+    std::fs::create_dir_all(&dark).unwrap();
+    let mut frames = Vec::new();
+    for i in 0..3 {
+        let mut faces = Vec::new();
+        for face in Face::ALL {
+            let file = format!("dark{i}_{}.png", face.letter());
+            image::RgbaImage::from_fn(256, 256, black)
+                .save(dark.join(&file))
+                .unwrap();
+            faces.push(serde_json::json!({"face": face.letter(), "file": file, "width": 256, "height": 256}));
+        }
+        frames.push(serde_json::json!({"frame": format!("dark{i}"), "faces": faces}));
+    }
+    std::fs::write(
+        dark.join("cameras.json"),
+        serde_json::to_vec(&serde_json::json!({ "frames": frames })).unwrap(),
+    )
+    .unwrap();
+    let dark_out = tmp.path().join("sfm-dark");
+    let writer =
+        StageWriter::begin(&dark_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+    let err = sfm::run(
+        &Compute::Cpu,
+        &dark,
+        &HashMap::new(),
+        None,
+        &SfmParams::default(),
+        writer,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("enough verified matches"), "{err}");
+    assert_eq!(count(&record(&dark_out), "initialisation_failed"), 1.0);
 
     // No motion: the first keyframe three times. A clear error, and the
     // failure counted in stage.json.
@@ -336,4 +381,53 @@ fn importing_a_non_pinhole_model_is_a_clear_error() {
         "{err}"
     );
     assert!(!tmp.path().join("sfm").exists() && !tmp.path().join("sfm.partial").exists());
+}
+
+/// The four real 360° photos in ../shared (a few metres apart around one
+/// building), when that folder is there: every keyframe registers.
+#[test]
+fn real_panoramas_register() {
+    let shared = std::env::var_os("OMNISPLAT_SHARED_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let photos = shared.join("data/real-erp");
+    if !photos.join("R0010939.jpg").is_file() {
+        eprintln!(
+            "SKIPPED: real panoramas: ../shared not present (no {})",
+            photos.display()
+        );
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let cube = tmp.path().join("cube");
+    omnisplat::stages::cubemap::run(
+        &Compute::Cpu,
+        &omnisplat::stages::cubemap::CubemapParams {
+            input: photos,
+            face_size: Some(768),
+            filter: Filter::Bilinear,
+        },
+        &cube,
+    )
+    .unwrap();
+    let out = tmp.path().join("sfm");
+    let writer = StageWriter::begin(&out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+    sfm::run(
+        &Compute::Cpu,
+        &cube,
+        &HashMap::new(),
+        None,
+        &SfmParams::default(),
+        writer,
+    )
+    .unwrap();
+    let r = record(&out);
+    eprintln!("real sfm counts: {:?}", r.counts);
+    assert_eq!(count(&r, "registered_keyframes"), 4.0, "{:?}", r.counts);
+    assert!(
+        count(&r, "reprojection_error_median_px") < 1.0,
+        "{:?}",
+        r.counts
+    );
+    assert!(count(&r, "points") > 300.0, "{:?}", r.counts);
 }

@@ -48,24 +48,35 @@ use crate::sfm::tracks;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SfmParams {
+    /// ORB settings; `orb.max_features` is replaced by [`SfmParams::features_per_face`].
     pub orb: OrbParams,
+    /// Keypoints per face; None scales with the face: 1000 per 512 px of
+    /// side, between 500 and 3000. Wide-baseline real captures need the
+    /// density (the four 1344 px real panoramas register 2 of 4 keyframes
+    /// with 1000 per face, all 4 with 2000), while brute-force matching
+    /// cost grows with its square.
+    pub max_features_per_face: Option<usize>,
     pub matching: MatchParams,
     pub mapper: MapperParams,
     /// A face with at least this many keypoints counts as textured.
     pub min_textured_keypoints: usize,
 }
 
+impl SfmParams {
+    pub fn features_per_face(&self, face_size: u32) -> usize {
+        self.max_features_per_face.unwrap_or_else(|| {
+            (1000.0 * face_size as f64 / 512.0)
+                .round()
+                .clamp(500.0, 3000.0) as usize
+        })
+    }
+}
+
 impl Default for SfmParams {
     fn default() -> Self {
         SfmParams {
-            // 1000 per face: ~5k bearings per keyframe once sky and road are
-            // counted, which keeps brute-force matching of a pair under a
-            // second on the CPU path while leaving far more than the
-            // registration threshold on every textured face.
-            orb: OrbParams {
-                max_features: 1000,
-                ..OrbParams::default()
-            },
+            orb: OrbParams::default(),
+            max_features_per_face: None,
             matching: MatchParams::default(),
             mapper: MapperParams::default(),
             min_textured_keypoints: 50,
@@ -201,7 +212,12 @@ pub fn run(
 ) -> Result<(Option<Reconstruction>, StageRecord)> {
     let keyframes = read_cubemap(cubemap_dir)?;
     let face_size = keyframes[0].size;
+    let orb = OrbParams {
+        max_features: params.features_per_face(face_size),
+        ..params.orb.clone()
+    };
     writer.count("keyframes", keyframes.len());
+    writer.count("features_per_face_budget", orb.max_features);
     writer.count("faces_total", 6 * keyframes.len());
 
     // Features on every face, lifted to bearings.
@@ -209,7 +225,7 @@ pub fn run(
     let mut features: Vec<RigFeatures> = Vec::with_capacity(keyframes.len());
     for k in &keyframes {
         let faces = load_faces(k)?;
-        features.push(extract_rig(compute, &faces, &params.orb)?);
+        features.push(extract_rig(compute, &faces, &orb)?);
         bar.inc(1);
     }
     bar.finish_and_clear();
