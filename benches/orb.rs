@@ -21,12 +21,7 @@ use omnisplat::kernels::orb_pyramid::{level_size, pyramid};
 use omnisplat::sfm::features::{extract, gray, OrbParams};
 use omnisplat::synth::{render, scene::Scene, trajectory};
 
-fn env_or(name: &str, default: u32) -> u32 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
+use common::env_or;
 
 fn bench(c: &mut Criterion) {
     let face = env_or("OMNISPLAT_BENCH_ORB_FACE", 1920);

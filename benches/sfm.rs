@@ -20,12 +20,7 @@ use omnisplat::pipeline::{self, RunOptions};
 use omnisplat::stages::sfm::{self, SfmParams};
 use omnisplat::synth::{self, SynthParams};
 
-fn env_or(name: &str, default: u32) -> u32 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
+use common::env_or;
 
 fn bench(c: &mut Criterion) {
     let params = SynthParams {

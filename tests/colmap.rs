@@ -4,7 +4,7 @@
 //! OMNISPLAT_REQUIRE_PYCOLMAP=1, which turns its absence into a failure).
 
 use std::collections::BTreeMap;
-use std::process::Command;
+mod common;
 
 use glam::{DQuat, DVec3};
 use omnisplat::geometry::pose::Se3;
@@ -148,22 +148,8 @@ fn inconsistent_models_and_bad_files_are_errors() {
     assert!(colmap::read(dir.path()).is_err());
 }
 
-fn pycolmap_available() -> bool {
-    Command::new("python3")
-        .args(["-c", "import pycolmap"])
-        .output()
-        .is_ok_and(|o| o.status.success())
-}
-
 #[test]
 fn pycolmap_reads_what_we_write() {
-    if !pycolmap_available() {
-        if std::env::var("OMNISPLAT_REQUIRE_PYCOLMAP").as_deref() == Ok("1") {
-            panic!("pycolmap is required (OMNISPLAT_REQUIRE_PYCOLMAP=1) but cannot be imported");
-        }
-        eprintln!("SKIPPED: pycolmap is not installed (pip install pycolmap)");
-        return;
-    }
     let dir = tempfile::tempdir().unwrap();
     let m = sample_model();
     for (sub, write) in [
@@ -184,17 +170,9 @@ t = im.cam_from_world().translation
 print(len(r.cameras), len(r.images), len(r.points3D), im.name, r.cameras[1].model.name,
       " ".join("%.12f" % v for v in list(q) + list(t)), len(r.points3D[7].track.elements))
 "#;
-        let out = Command::new("python3")
-            .args(["-c", script])
-            .arg(&d)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "pycolmap failed on {sub}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let text = String::from_utf8_lossy(&out.stdout);
+        let Some(text) = common::pycolmap("pycolmap_reads_what_we_write", script, &d) else {
+            return;
+        };
         let f: Vec<&str> = text.split_whitespace().collect();
         assert_eq!(
             &f[..5],

@@ -8,6 +8,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 use omnisplat::artifacts::{StageRecord, StageWriter};
 use omnisplat::geometry::cubemap::Face;
 use omnisplat::gpu::Compute;
@@ -58,13 +60,6 @@ fn count(r: &StageRecord, key: &str) -> f64 {
         .get(key)
         .and_then(|v| v.as_f64())
         .unwrap_or_else(|| panic!("stage.json has no numeric {key}: {:?}", r.counts))
-}
-
-fn pycolmap_available() -> bool {
-    Command::new("python3")
-        .args(["-c", "import pycolmap"])
-        .output()
-        .is_ok_and(|o| o.status.success())
 }
 
 #[test]
@@ -143,24 +138,13 @@ fn synthetic_drive_reconstructs_and_exports_a_colmap_dataset() {
     }
 
     // COLMAP's own reader.
-    if pycolmap_available() {
-        let script = r#"
+    let script = r#"
 import sys, pycolmap
 r = pycolmap.Reconstruction(sys.argv[1])
 obs = sum(len(p.track.elements) for p in r.points3D.values())
 print(len(r.cameras), len(r.images), len(r.points3D), obs)
 "#;
-        let out = Command::new("python3")
-            .args(["-c", script])
-            .arg(&sparse)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let text = String::from_utf8_lossy(&out.stdout);
+    if let Some(text) = common::pycolmap("sfm export", script, &sparse) {
         let f: Vec<usize> = text
             .split_whitespace()
             .map(|x| x.parse().unwrap())
@@ -171,10 +155,6 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
             vec![1, bin.images.len(), bin.points.len(), obs],
             "{text}"
         );
-    } else if std::env::var("OMNISPLAT_REQUIRE_PYCOLMAP").as_deref() == Ok("1") {
-        panic!("pycolmap is required (OMNISPLAT_REQUIRE_PYCOLMAP=1) but cannot be imported");
-    } else {
-        eprintln!("SKIPPED: pycolmap check (pip install pycolmap)");
     }
 
     // Same input, same seed: the same artifacts.
@@ -269,24 +249,11 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
 
     // Too few matches: only black frames. A clear error naming the cause.
     let dark = tmp.path().join("cube-dark");
-    std::fs::create_dir_all(&dark).unwrap();
-    let mut frames = Vec::new();
-    for i in 0..3 {
-        let mut faces = Vec::new();
-        for face in Face::ALL {
-            let file = format!("dark{i}_{}.png", face.letter());
-            image::RgbaImage::from_fn(256, 256, black)
-                .save(dark.join(&file))
-                .unwrap();
-            faces.push(serde_json::json!({"face": face.letter(), "file": file, "width": 256, "height": 256}));
-        }
-        frames.push(serde_json::json!({"frame": format!("dark{i}"), "faces": faces}));
-    }
-    std::fs::write(
-        dark.join("cameras.json"),
-        serde_json::to_vec(&serde_json::json!({ "frames": frames })).unwrap(),
-    )
-    .unwrap();
+    fake_cubemap(&dark, "dark", 3, |_, path| {
+        image::RgbaImage::from_fn(256, 256, black)
+            .save(path)
+            .unwrap();
+    });
     let dark_out = tmp.path().join("sfm-dark");
     let writer =
         StageWriter::begin(&dark_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
@@ -306,26 +273,13 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
     // No motion: the first keyframe three times. A clear error, and the
     // failure counted in stage.json.
     let still = tmp.path().join("cube-still");
-    std::fs::create_dir_all(&still).unwrap();
-    let mut frames = Vec::new();
-    for i in 0..3 {
-        let mut faces = Vec::new();
-        for face in Face::ALL {
-            let file = format!("still{i}_{}.png", face.letter());
-            std::fs::copy(
-                cube.join(format!("{}_{}.png", names[0], face.letter())),
-                still.join(&file),
-            )
-            .unwrap();
-            faces.push(serde_json::json!({"face": face.letter(), "file": file, "width": 256, "height": 256}));
-        }
-        frames.push(serde_json::json!({"frame": format!("still{i}"), "faces": faces}));
-    }
-    std::fs::write(
-        still.join("cameras.json"),
-        serde_json::to_vec(&serde_json::json!({ "frames": frames })).unwrap(),
-    )
-    .unwrap();
+    fake_cubemap(&still, "still", 3, |face, path| {
+        std::fs::copy(
+            cube.join(format!("{}_{}.png", names[0], face.letter())),
+            path,
+        )
+        .unwrap();
+    });
     let still_out = tmp.path().join("sfm-still");
     let writer =
         StageWriter::begin(&still_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
@@ -343,6 +297,27 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
     let failed = record(&still_out);
     assert_eq!(count(&failed, "initialisation_failed"), 1.0);
     assert!(!still_out.join("sparse").exists());
+}
+
+/// A cubemap stage folder of `frames` keyframes named `<prefix><i>` with
+/// 256 px faces that `paint(face, path)` writes.
+fn fake_cubemap(dir: &Path, prefix: &str, frames: usize, paint: impl Fn(Face, &Path)) {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut listed = Vec::new();
+    for i in 0..frames {
+        let mut faces = Vec::new();
+        for face in Face::ALL {
+            let file = format!("{prefix}{i}_{}.png", face.letter());
+            paint(face, &dir.join(&file));
+            faces.push(serde_json::json!({"face": face.letter(), "file": file, "width": 256, "height": 256}));
+        }
+        listed.push(serde_json::json!({"frame": format!("{prefix}{i}"), "faces": faces}));
+    }
+    std::fs::write(
+        dir.join("cameras.json"),
+        serde_json::to_vec(&serde_json::json!({ "frames": listed })).unwrap(),
+    )
+    .unwrap();
 }
 
 fn copy_dir(from: &Path, to: &Path) {

@@ -1,3 +1,4 @@
+#![allow(dead_code)] // each bench uses a different part
 //! Shared by the benchmarks: the devices to compare (the CPU reference, and
 //! the GPU when an adapter opens — a visible SKIPPED line otherwise).
 
@@ -10,4 +11,12 @@ pub fn devices(cpu_name: &str) -> Vec<(String, Compute)> {
         Err(e) => eprintln!("SKIPPED: GPU benchmarks ({e})"),
     }
     devices
+}
+
+/// A size from the environment (e.g. `OMNISPLAT_BENCH_ORB_FACE=960`), or the default.
+pub fn env_or(name: &str, default: u32) -> u32 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }

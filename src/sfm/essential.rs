@@ -419,33 +419,8 @@ fn refine(pose: &Se3, a: &[DVec3], b: &[DVec3], inliers: &[bool]) -> Se3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::{hash3, normal, unit};
-
-    /// Angle (rad) of `a b^-1`, accurate near zero (glam's `angle_between`
-    /// goes through `acos` and bottoms out at ~3e-8).
-    fn rot_angle(a: DQuat, b: DQuat) -> f64 {
-        let d = a * b.inverse();
-        2.0 * d.xyz().length().atan2(d.w.abs())
-    }
-
-    fn unit_vec(seed: u64, i: u64) -> DVec3 {
-        let v = DVec3::new(
-            normal(hash3(seed, i, 1)),
-            normal(hash3(seed, i, 2)),
-            normal(hash3(seed, i, 3)),
-        );
-        v.normalize()
-    }
-
-    /// A bearing perturbed by an isotropic angular noise of `sigma` rad
-    /// per tangent axis.
-    fn noisy(v: DVec3, sigma: f64, seed: u64, i: u64) -> DVec3 {
-        let (e1, e2) = v.normalize().any_orthonormal_pair();
-        (v.normalize()
-            + e1 * sigma * normal(hash3(seed, i, 11))
-            + e2 * sigma * normal(hash3(seed, i, 12)))
-        .normalize()
-    }
+    use crate::sfm::test_support::{noisy, rot_angle, unit_vec};
+    use crate::synth::rng::{hash3, unit};
 
     fn random_pose(seed: u64, max_angle: f64, baseline: f64) -> Se3 {
         let axis = unit_vec(seed, 1000);

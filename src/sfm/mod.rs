@@ -11,5 +11,7 @@ pub mod matching;
 pub mod p3p;
 pub mod ransac;
 pub mod rig;
+#[cfg(test)]
+mod test_support;
 pub mod tracks;
 pub mod triangulate;

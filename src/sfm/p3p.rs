@@ -452,30 +452,8 @@ pub fn refine_pose(cam_from_world: &Se3, bearings: &[DVec3], points: &[DVec3]) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::{hash3, normal, unit};
-
-    /// Angle (rad) of `a b^-1`, accurate near zero (glam's `angle_between`
-    /// goes through `acos` and bottoms out at ~3e-8).
-    fn rot_angle(a: DQuat, b: DQuat) -> f64 {
-        let d = a * b.inverse();
-        2.0 * d.xyz().length().atan2(d.w.abs())
-    }
-
-    fn unit_vec(seed: u64, i: u64) -> DVec3 {
-        DVec3::new(
-            normal(hash3(seed, i, 1)),
-            normal(hash3(seed, i, 2)),
-            normal(hash3(seed, i, 3)),
-        )
-        .normalize()
-    }
-
-    fn noisy(v: DVec3, sigma: f64, seed: u64, i: u64) -> DVec3 {
-        let u = v.normalize();
-        let (e1, e2) = u.any_orthonormal_pair();
-        (u + e1 * sigma * normal(hash3(seed, i, 11)) + e2 * sigma * normal(hash3(seed, i, 12)))
-            .normalize()
-    }
+    use crate::sfm::test_support::{noisy, rot_angle, unit_vec};
+    use crate::synth::rng::{hash3, unit};
 
     /// cam_from_world with any rotation and the camera centre within 3 m of
     /// the origin; world points in a 1..10 m shell around the camera centre,

@@ -169,24 +169,9 @@ pub fn triangulate_checked(views: &[(Se3, DVec3)], check: &TriangulationCheck) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::{hash3, normal, unit};
+    use crate::sfm::test_support::{noisy, unit_vec};
+    use crate::synth::rng::{hash3, unit};
     use glam::DQuat;
-
-    fn unit_vec(seed: u64, i: u64) -> DVec3 {
-        DVec3::new(
-            normal(hash3(seed, i, 1)),
-            normal(hash3(seed, i, 2)),
-            normal(hash3(seed, i, 3)),
-        )
-        .normalize()
-    }
-
-    fn noisy(v: DVec3, sigma: f64, seed: u64, i: u64) -> DVec3 {
-        let u = v.normalize();
-        let (e1, e2) = u.any_orthonormal_pair();
-        (u + e1 * sigma * normal(hash3(seed, i, 11)) + e2 * sigma * normal(hash3(seed, i, 12)))
-            .normalize()
-    }
 
     /// Three cam_from_world poses, any orientation, centres within ~1 m of
     /// the origin.

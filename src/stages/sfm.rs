@@ -355,14 +355,7 @@ pub fn run(
     model
         .validate()
         .map_err(|e| Error::Stage(format!("sfm: exported model is inconsistent: {e}")))?;
-    let sparse = writer.dir().join("sparse").join("0");
-    crate::io::colmap::write_binary(&sparse, &model)?;
-    crate::io::colmap::write_text(&sparse, &model)?;
-    for name in ["cameras", "images", "points3D"] {
-        for ext in ["bin", "txt"] {
-            writer.record_output(&format!("sparse/0/{name}.{ext}"));
-        }
-    }
+    write_model(&mut writer, &model)?;
     let images = writer.dir().join("images");
     std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
     for &k in &registered {
@@ -603,6 +596,19 @@ pub fn reprojection_errors(
         .collect()
 }
 
+/// `sparse/0/{cameras,images,points3D}.{bin,txt}` into the stage folder.
+fn write_model(writer: &mut StageWriter, model: &crate::io::colmap::Model) -> Result<()> {
+    let sparse = writer.dir().join("sparse").join("0");
+    crate::io::colmap::write_binary(&sparse, model)?;
+    crate::io::colmap::write_text(&sparse, model)?;
+    for name in ["cameras", "images", "points3D"] {
+        for ext in ["bin", "txt"] {
+            writer.record_output(&format!("sparse/0/{name}.{ext}"));
+        }
+    }
+    Ok(())
+}
+
 /// Frame name (the ERP file's stem, which names its faces) to timestamp.
 pub fn frame_times(ingested: &crate::stages::ingest::IngestedLog) -> HashMap<String, i64> {
     ingested
@@ -647,14 +653,7 @@ pub fn import(
             copies.push((src, image.name.clone()));
         }
     }
-    let sparse = writer.dir().join("sparse").join("0");
-    crate::io::colmap::write_binary(&sparse, &model)?;
-    crate::io::colmap::write_text(&sparse, &model)?;
-    for name in ["cameras", "images", "points3D"] {
-        for ext in ["bin", "txt"] {
-            writer.record_output(&format!("sparse/0/{name}.{ext}"));
-        }
-    }
+    write_model(&mut writer, &model)?;
     if !copies.is_empty() {
         let dir = writer.dir().join("images");
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
