@@ -143,9 +143,15 @@ import sys, pycolmap
 r = pycolmap.Reconstruction(sys.argv[1])
 obs = sum(len(p.track.elements) for p in r.points3D.values())
 print(len(r.cameras), len(r.images), len(r.points3D), obs)
+for i in sorted(r.images):
+    p = r.images[i].cam_from_world()
+    print(i, *p.rotation.quat, *p.translation)  # x y z w, then t
 "#;
     if let Some(text) = common::pycolmap("sfm export", script, &sparse) {
-        let f: Vec<usize> = text
+        let mut lines = text.lines();
+        let f: Vec<usize> = lines
+            .next()
+            .unwrap()
             .split_whitespace()
             .map(|x| x.parse().unwrap())
             .collect();
@@ -155,6 +161,23 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
             vec![1, bin.images.len(), bin.points.len(), obs],
             "{text}"
         );
+        let mut poses = 0;
+        for line in lines {
+            let v: Vec<f64> = line
+                .split_whitespace()
+                .map(|x| x.parse().unwrap())
+                .collect();
+            let ours = bin.images[&(v[0] as u32)].cam_from_world;
+            let q = glam::DQuat::from_xyzw(v[1], v[2], v[3], v[4]);
+            assert!(
+                q.dot(ours.rotation).abs() > 1.0 - 1e-12,
+                "image {}: {line}",
+                v[0]
+            );
+            assert!((glam::DVec3::new(v[5], v[6], v[7]) - ours.translation).length() < 1e-9);
+            poses += 1;
+        }
+        assert_eq!(poses, bin.images.len());
     }
 
     // Same input, same seed: the same artifacts.
@@ -225,17 +248,7 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
         }
     }
     let bad_out = tmp.path().join("sfm-bad");
-    let writer =
-        StageWriter::begin(&bad_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
-    sfm::run(
-        &Compute::Cpu,
-        &cube,
-        &HashMap::new(),
-        None,
-        &SfmParams::default(),
-        writer,
-    )
-    .unwrap();
+    sfm_on(&cube, &bad_out).unwrap();
     let bad = record(&bad_out);
     assert_eq!(count(&bad, "failed_keyframes"), 3.0, "{:?}", bad.counts);
     assert_eq!(count(&bad, "registered_keyframes"), keyframes - 3.0);
@@ -255,18 +268,7 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
             .unwrap();
     });
     let dark_out = tmp.path().join("sfm-dark");
-    let writer =
-        StageWriter::begin(&dark_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
-    let err = sfm::run(
-        &Compute::Cpu,
-        &dark,
-        &HashMap::new(),
-        None,
-        &SfmParams::default(),
-        writer,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = sfm_on(&dark, &dark_out).unwrap_err().to_string();
     assert!(err.contains("enough verified matches"), "{err}");
     assert_eq!(count(&record(&dark_out), "initialisation_failed"), 1.0);
 
@@ -281,22 +283,25 @@ print(len(r.cameras), len(r.images), len(r.points3D), obs)
         .unwrap();
     });
     let still_out = tmp.path().join("sfm-still");
-    let writer =
-        StageWriter::begin(&still_out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
-    let err = sfm::run(
-        &Compute::Cpu,
-        &still,
-        &HashMap::new(),
-        None,
-        &SfmParams::default(),
-        writer,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = sfm_on(&still, &still_out).unwrap_err().to_string();
     assert!(err.contains("initialise"), "{err}");
     let failed = record(&still_out);
     assert_eq!(count(&failed, "initialisation_failed"), 1.0);
     assert!(!still_out.join("sparse").exists());
+}
+
+/// The sfm stage with default parameters from a cubemap folder into `out`.
+fn sfm_on(cube: &Path, out: &Path) -> omnisplat::Result<StageRecord> {
+    let writer = StageWriter::begin(out, "sfm", serde_json::json!({}), vec![], vec![])?;
+    let (_, record) = sfm::run(
+        &Compute::Cpu,
+        cube,
+        &HashMap::new(),
+        None,
+        &SfmParams::default(),
+        writer,
+    )?;
+    Ok(record)
 }
 
 /// A cubemap stage folder of `frames` keyframes named `<prefix><i>` with
@@ -386,16 +391,7 @@ fn real_panoramas_register() {
     )
     .unwrap();
     let out = tmp.path().join("sfm");
-    let writer = StageWriter::begin(&out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
-    sfm::run(
-        &Compute::Cpu,
-        &cube,
-        &HashMap::new(),
-        None,
-        &SfmParams::default(),
-        writer,
-    )
-    .unwrap();
+    sfm_on(&cube, &out).unwrap();
     let r = record(&out);
     eprintln!("real sfm counts: {:?}", r.counts);
     assert_eq!(count(&r, "registered_keyframes"), 4.0, "{:?}", r.counts);
