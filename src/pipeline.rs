@@ -206,7 +206,7 @@ pub fn run(compute: &Compute, options: &RunOptions) -> Result<RunSummary> {
             .map(|p| digest_file(p))
             .collect::<Result<Vec<_>>>()?;
         let after_cube = ("cubemap".to_string(), cube_record.fingerprint.clone());
-        stages.run(
+        let record = stages.run(
             "sfm",
             json(sfm),
             inputs,
@@ -227,6 +227,13 @@ pub fn run(compute: &Compute, options: &RunOptions) -> Result<RunSummary> {
                 .1)
             },
         )?;
+        // A reused record of a failed initialisation fails the run again.
+        if record.counts.get("initialisation_failed") == Some(&1.into()) {
+            return Err(crate::Error::Stage(format!(
+                "sfm (up to date, unchanged input): {}",
+                record.warnings.join("; ")
+            )));
+        }
     }
 
     let mut gt_inputs = Vec::new();

@@ -163,6 +163,19 @@ fn synth_then_run_then_run_again() {
         "{}",
         String::from_utf8_lossy(&sfm.stderr)
     );
+    // Inside `run` too, and again when the failed stage is reused.
+    for want in ["initialise", "up to date"] {
+        let with_sfm = omnisplat()
+            .args(["--device", "cpu", "run", "--log"])
+            .arg(&log)
+            .arg("--out")
+            .arg(dir.path().join("run"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&with_sfm.stderr);
+        assert_eq!(with_sfm.status.code(), Some(1), "{err}");
+        assert!(err.contains(want) && err.contains("initialise"), "{err}");
+    }
     let bad = omnisplat()
         .args(["run", "--log", "/nonexistent/log", "--out"])
         .arg(dir.path().join("x"))

@@ -282,9 +282,9 @@ pub fn run(
             writer.warn(format!("SfM could not initialise: {}", failure.0));
             writer.commit(compute)?;
             return Err(Error::Stage(format!(
-                "sfm: {} (see {})",
-                failure.0,
-                cubemap_dir.display()
+                "sfm on {}: {} (recorded in the stage's stage.json)",
+                cubemap_dir.display(),
+                failure.0
             )));
         }
     };
