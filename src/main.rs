@@ -150,7 +150,8 @@ enum Command {
         /// With --run: TUM trajectory of T_world_lidar at the frame times, for the pose accuracy.
         #[arg(long, requires = "run")]
         ground_truth_frames: Option<PathBuf>,
-        #[arg(long, default_value_t = 1)]
+        /// RANSAC seed (the default is the one `run` uses).
+        #[arg(long, default_value_t = 0)]
         seed: u64,
         /// ORB keypoints per cube face (default: 1000 per 512 px of face side, 500 to 3000).
         #[arg(long)]
@@ -512,10 +513,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "sfm",
                     serde_json::to_value(&params)?,
                     inputs,
-                    vec![(
-                        "cubemap".to_string(),
-                        upstream_fingerprint(&run, "cubemap")?,
-                    )],
+                    // As in `run`, so either command reuses what the other wrote.
+                    vec![
+                        ("ingest".to_string(), upstream_fingerprint(&run, "ingest")?),
+                        (
+                            "cubemap".to_string(),
+                            upstream_fingerprint(&run, "cubemap")?,
+                        ),
+                    ],
                 )?;
                 stages::sfm::run(
                     &compute,

@@ -402,3 +402,45 @@ fn real_panoramas_register() {
     );
     assert!(count(&r, "points") > 300.0, "{:?}", r.counts);
 }
+
+/// Cubemap folders SfM cannot use fail before any work, naming the problem.
+#[test]
+fn bad_cubemap_folders_are_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let grey = |_: Face, path: &Path| {
+        image::RgbaImage::from_pixel(256, 256, image::Rgba([128, 128, 128, 255]))
+            .save(path)
+            .unwrap();
+    };
+    let edit = |name: &str, change: &dyn Fn(&mut serde_json::Value)| -> String {
+        let dir = tmp.path().join(name);
+        fake_cubemap(&dir, "k", 2, grey);
+        let path = dir.join("cameras.json");
+        let mut v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        change(&mut v);
+        std::fs::write(&path, serde_json::to_vec(&v).unwrap()).unwrap();
+        let out = tmp.path().join(format!("{name}-out"));
+        let err = sfm_on(&dir, &out).unwrap_err().to_string();
+        assert!(!out.exists(), "{name}: a stage folder was written");
+        err
+    };
+    let e = edit("escape", &|v| v["frames"][0]["frame"] = "../../x".into());
+    assert!(e.contains("../../x") && e.contains("cameras.json"), "{e}");
+    let e = edit("twice", &|v| v["frames"][1]["frame"] = "k0".into());
+    assert!(e.contains("listed twice"), "{e}");
+    let e = edit("order", &|v| {
+        v["frames"][0]["faces"][0]["face"] = "U".into()
+    });
+    assert!(e.contains("expected"), "{e}");
+    let e = edit("size", &|v| {
+        v["frames"][1]["faces"][2]["width"] = 128.into()
+    });
+    assert!(e.contains("square"), "{e}");
+    let e = edit("missing", &|v| {
+        v["frames"][1]["faces"][3]["file"] = "nope.png".into()
+    });
+    assert!(e.contains("nope.png") && e.contains("missing"), "{e}");
+    let e = edit("garbage", &|v| *v = serde_json::json!({"frames": 3}));
+    assert!(e.contains("not a cubemap cameras.json"), "{e}");
+}

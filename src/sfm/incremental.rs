@@ -98,8 +98,19 @@ struct Mapper<'a> {
     poses: Vec<Option<Se3>>,
     points: Vec<Option<Point>>,
     point_of_track: Vec<Option<u32>>,
-    failed: Vec<bool>,
+    /// Failed registration tries per keyframe, and the candidate count at the last one.
+    tries: Vec<(usize, usize)>,
+    /// Registered views each track had when it was last triangulated (or tried).
+    tried_views: Vec<usize>,
 }
+
+/// Registration tries per keyframe (COLMAP allows a few, too): a keyframe
+/// that failed is tried again once it sees 1.5 times the points it saw then.
+const MAX_TRIES: usize = 3;
+/// Up to this many registered keyframes, a global adjustment follows every
+/// registration; beyond it, every 10 % of growth (the dense reduced camera
+/// system makes each one cost O(keyframes³)).
+const ADJUST_EVERY_REGISTRATION: usize = 100;
 
 /// Reconstruct from features (with `face_size` faces), tracks and verified pairs.
 pub fn reconstruct(
@@ -118,12 +129,14 @@ pub fn reconstruct(
         poses: vec![None; n],
         points: Vec::new(),
         point_of_track: vec![None; tracks.tracks.len()],
-        failed: vec![false; n],
+        tries: vec![(0, 0); n],
+        tried_views: vec![0; tracks.tracks.len()],
     };
     let (a, b) = m.initialise(pairs)?;
-    let mut failures = Vec::new();
+    let mut last_why = vec![String::new(); n];
     let mut order = vec![a, b];
     let mut ba_runs = 1;
+    let mut adjusted_at = 2usize;
     while let Some((k, candidates)) = m.next_keyframe() {
         if candidates < params.min_pnp_inliers {
             break;
@@ -132,42 +145,67 @@ pub fn reconstruct(
             Ok(()) => {
                 order.push(k);
                 m.triangulate_new();
-                m.adjust(params.ba_iterations, a, b);
-                ba_runs += 1;
+                if order.len() <= ADJUST_EVERY_REGISTRATION
+                    || order.len() as f64 >= 1.1 * adjusted_at as f64
+                {
+                    m.adjust(params.ba_iterations, a, b);
+                    adjusted_at = order.len();
+                    ba_runs += 1;
+                }
                 tracing::debug!(keyframe = k, points = m.live_points(), "registered");
             }
             Err(why) => {
                 tracing::debug!(keyframe = k, %why, "registration failed");
-                m.failed[k] = true;
-                failures.push((k, why));
+                m.tries[k] = (m.tries[k].0 + 1, candidates);
+                last_why[k] = why;
             }
         }
     }
-    for k in 0..n {
-        if m.poses[k].is_none() && !m.failed[k] {
-            let seen = m.candidates(k);
-            failures.push((
-                k,
-                format!(
-                    "only {seen} features see triangulated points (registration needs {})",
-                    params.min_pnp_inliers
-                ),
-            ));
-        }
-    }
-    failures.sort_by_key(|f| f.0);
     // Final refinement: adjust, drop what no longer fits, adjust again.
     m.triangulate_new();
-    m.adjust(params.final_ba_iterations, a, b);
-    let report = m.adjust(params.final_ba_iterations, a, b);
+    let mut final_ba = m.adjust(params.final_ba_iterations, a, b);
+    if final_ba.is_some() {
+        final_ba = m.adjust(params.final_ba_iterations, a, b);
+    }
     ba_runs += 2;
+    // A keyframe the filtering left with too little support has a pose
+    // nothing constrains any more: unregister it rather than export it.
+    for (k, why) in last_why.iter_mut().enumerate() {
+        let support = m.support(k);
+        if m.poses[k].is_some() && k != a && k != b && support < params.min_pnp_inliers {
+            m.unregister(k);
+            *why = format!(
+                "registered, but only {support} observations survived the final adjustment ({} needed)",
+                params.min_pnp_inliers
+            );
+        }
+    }
+    let mut failures = Vec::new();
+    for (k, why) in last_why.into_iter().enumerate() {
+        if m.poses[k].is_some() {
+            continue;
+        }
+        let why = if why.is_empty() {
+            format!(
+                "only {} features see triangulated points (registration needs {})",
+                m.candidates(k),
+                params.min_pnp_inliers
+            )
+        } else {
+            why
+        };
+        failures.push((k, why));
+    }
     Ok(Reconstruction {
         poses: m.poses,
         points: m.points.into_iter().flatten().collect(),
-        order,
+        order: order
+            .into_iter()
+            .filter(|&k| failures.iter().all(|f| f.0 != k))
+            .collect(),
         failures,
         init_pair: (a, b),
-        final_ba: report,
+        final_ba,
         ba_runs,
     })
 }
@@ -253,12 +291,42 @@ impl Mapper<'_> {
             .count()
     }
 
-    /// The unregistered keyframe that sees the most points (lowest index on ties).
+    /// The unregistered keyframe that sees the most points (lowest index on
+    /// ties), among those not out of tries and, after a failed try, seeing
+    /// half as many points again as they did then.
     fn next_keyframe(&self) -> Option<(usize, usize)> {
         (0..self.poses.len())
-            .filter(|&k| self.poses[k].is_none() && !self.failed[k])
+            .filter(|&k| self.poses[k].is_none() && self.tries[k].0 < MAX_TRIES)
             .map(|k| (k, self.candidates(k)))
+            .filter(|&(k, c)| {
+                let (tries, then) = self.tries[k];
+                tries == 0 || c as f64 >= 1.5 * then as f64
+            })
             .max_by(|x, y| x.1.cmp(&y.1).then(y.0.cmp(&x.0)))
+    }
+
+    /// Observations of live points in keyframe `k`.
+    fn support(&self, k: usize) -> usize {
+        self.points
+            .iter()
+            .flatten()
+            .map(|p| p.observations.iter().filter(|o| o.0 as usize == k).count())
+            .sum()
+    }
+
+    /// Drop keyframe `k`'s pose and observations; points left with fewer
+    /// than two views go too.
+    fn unregister(&mut self, k: usize) {
+        self.poses[k] = None;
+        for slot in self.points.iter_mut() {
+            if let Some(p) = slot {
+                p.observations.retain(|o| o.0 as usize != k);
+                if p.observations.len() < 2 {
+                    self.point_of_track[p.track as usize] = None;
+                    *slot = None;
+                }
+            }
+        }
     }
 
     fn register(&mut self, k: usize) -> Result<(), String> {
@@ -311,8 +379,9 @@ impl Mapper<'_> {
     }
 
     /// Triangulate every track that has two or more registered views and
-    /// no point yet. All views first; when one of them is an outlier, the
-    /// best-separated pair of views, then the rest that agree with it.
+    /// no point yet, unless it already failed with as many views. All views
+    /// first; when one of them is an outlier, the pair of views whose rays
+    /// meet at the widest angle, then the rest that agree with it.
     fn triangulate_new(&mut self) {
         let check = self.check();
         for t in 0..self.tracks.tracks.len() {
@@ -320,13 +389,24 @@ impl Mapper<'_> {
                 continue;
             }
             let views = self.registered_views(t);
-            if views.len() < 2 {
+            if views.len() < 2 || views.len() == self.tried_views[t] {
                 continue;
             }
+            self.tried_views[t] = views.len();
             let plain: Vec<(Se3, DVec3)> = views.iter().map(|v| (v.0, v.1)).collect();
             let mut found = triangulate_checked(&plain, &check);
             if found.is_none() && views.len() > 2 {
-                found = triangulate_checked(&[plain[0], plain[plain.len() - 1]], &check);
+                let world_ray = |v: &(Se3, DVec3)| v.0.rotation.inverse() * v.1;
+                let mut best = (0, 1, f64::NEG_INFINITY);
+                for i in 0..plain.len() {
+                    for j in i + 1..plain.len() {
+                        let angle = world_ray(&plain[i]).angle_between(world_ray(&plain[j]));
+                        if angle > best.2 {
+                            best = (i, j, angle);
+                        }
+                    }
+                }
+                found = triangulate_checked(&[plain[best.0], plain[best.1]], &check);
             }
             let Some(xyz) = found else { continue };
             let observations: Vec<FeatureRef> = views

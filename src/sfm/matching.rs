@@ -88,12 +88,16 @@ pub fn select_pairs(
             }
             let mut scored = Vec::new();
             for (b, fb) in features.iter().enumerate() {
-                if b.abs_diff(a) <= params.window || fb.descriptors.is_empty() {
+                // Under two descriptors there is no second-nearest, so every
+                // sample would pass the ratio test against 257.
+                if b.abs_diff(a) <= params.window || fb.descriptors.len() < 2 {
                     continue;
                 }
                 let hits = nearest(compute, &sample, &fb.descriptors)?
                     .iter()
-                    .filter(|&&(j, d, s)| j != NONE && (d as f32) < params.ratio * s as f32)
+                    .filter(|&&(j, d, s)| {
+                        j != NONE && s <= 256 && (d as f32) < params.ratio * s as f32
+                    })
                     .count();
                 if hits >= params.loop_min_matches {
                     scored.push((hits, b));

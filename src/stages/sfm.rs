@@ -127,7 +127,29 @@ pub fn read_cubemap(dir: &Path) -> Result<Vec<KeyframeFaces>> {
         .map_err(|e| Error::bad_file(&path, format!("not a cubemap cameras.json: {e}")))?;
     let mut out = Vec::with_capacity(file.frames.len());
     let mut size = None;
+    let mut seen = std::collections::BTreeSet::new();
     for f in file.frames {
+        // Frame names become file names in images/ and COLMAP image names
+        // (whose text format splits on whitespace).
+        if f.frame.is_empty()
+            || f.frame.contains(['/', '\\'])
+            || f.frame.contains("..")
+            || f.frame.chars().any(char::is_whitespace)
+        {
+            return Err(Error::bad_file(
+                &path,
+                format!(
+                    "frame name {:?} cannot name image files (no slashes, '..' or spaces)",
+                    f.frame
+                ),
+            ));
+        }
+        if !seen.insert(f.frame.clone()) {
+            return Err(Error::bad_file(
+                &path,
+                format!("frame {} is listed twice", f.frame),
+            ));
+        }
         let letters: Vec<&str> = f.faces.iter().map(|c| c.face.as_str()).collect();
         let want: Vec<&str> = Face::ALL.iter().map(|f| f.letter()).collect();
         if letters != want {
@@ -345,7 +367,8 @@ pub fn run(
             }
             None => writer.warn(
                 "ground truth given but the accuracy could not be computed \
-                 (fewer than three timed keyframes, or a straight-line trajectory)",
+                 (fewer than two registered keyframes with timestamps and ground truth, \
+                 or a rig that did not move)",
             ),
         }
     }
@@ -402,7 +425,7 @@ fn accuracy(rows: &[PoseRow], truth: &Truth) -> Option<PoseAccuracy> {
     let mut pairs = Vec::new();
     let mut times = Vec::new();
     for r in rows {
-        let t = r.timestamp_ns?;
+        let Some(t) = r.timestamp_ns else { continue };
         let world_lidar = crate::stages::colorize::pose_at(truth.world_from_lidar, t)?;
         pairs.push((r.pose, world_lidar * truth.lidar_from_cam));
         times.push(t);
@@ -500,8 +523,17 @@ fn report(
         format!("{}-{}", rec.init_pair.0, rec.init_pair.1),
     );
     writer.count("bundle_adjustments", rec.ba_runs);
-    if let Some(ba) = &rec.final_ba {
-        writer.count("final_ba_iterations", ba.iterations);
+    match &rec.final_ba {
+        Some(ba) => {
+            writer.count("final_ba_iterations", ba.iterations);
+            writer.count("final_ba_failed", 0);
+        }
+        None => {
+            writer.count("final_ba_failed", 1);
+            writer.warn(
+                "the final bundle adjustment failed: poses and points are unrefined (see the log)",
+            );
+        }
     }
     let mut errors = reprojection_errors(rec, features, face_size);
     errors.sort_by(f64::total_cmp);
