@@ -18,7 +18,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> gray: array<u32>;
+@group(0) @binding(1) var<storage, read> gray: array<u32>; // 4 pixels per word, little-endian bytes
 @group(0) @binding(2) var<storage, read> keypoints: array<vec2<u32>>;
 @group(0) @binding(3) var<storage, read> pattern: array<vec4<i32>>; // 256 pairs (ax, ay, bx, by)
 @group(0) @binding(4) var<storage, read_write> descriptors: array<u32>; // 8 per keypoint
@@ -27,7 +27,8 @@ struct Params {
 fn px(x: i32, y: i32) -> f32 {
     let xc = clamp(x, 0, i32(params.width) - 1);
     let yc = clamp(y, 0, i32(params.height) - 1);
-    return f32(gray[u32(yc) * params.width + u32(xc)]);
+    let i = u32(yc) * params.width + u32(xc);
+    return f32((gray[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu);
 }
 
 fn rotated(p: vec2<i32>, c: f32, s: f32) -> vec2<i32> {

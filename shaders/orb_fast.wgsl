@@ -22,7 +22,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> gray: array<u32>;
+@group(0) @binding(1) var<storage, read> gray: array<u32>; // 4 pixels per word, little-endian bytes
 @group(0) @binding(2) var<storage, read_write> score: array<f32>;
 @group(0) @binding(3) var<storage, read> score_in: array<f32>;
 @group(0) @binding(4) var<storage, read_write> kept: array<f32>;
@@ -32,7 +32,8 @@ const CX = array<i32, 16>(0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1)
 const CY = array<i32, 16>(-3, -3, -2, -1, 0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3);
 
 fn px(x: i32, y: i32) -> i32 {
-    return i32(gray[u32(y) * params.width + u32(x)]);
+    let i = u32(y) * params.width + u32(x);
+    return i32((gray[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu);
 }
 
 fn pixel_index(lid: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 {

@@ -22,7 +22,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> src: array<u32>;
+@group(0) @binding(1) var<storage, read> src: array<u32>; // 4 pixels per word, little-endian bytes
 @group(0) @binding(2) var<storage, read_write> dst: array<u32>;
 
 @compute @workgroup_size(256)
@@ -56,7 +56,8 @@ fn downsample(
         var row = 0u;
         for (var i = i0; i <= i1; i = i + 1u) {
             let wx = min(xb, (i + 1u) * ow) - max(xa, i * ow);
-            row = row + wx * src[j * iw + i];
+            let k = j * iw + i;
+            row = row + wx * ((src[k >> 2u] >> ((k & 3u) * 8u)) & 0xffu);
         }
         // Row mean in 1/256 grey levels (weights sum to iw), rounded.
         acc = acc + wy * ((row * 256u + iw / 2u) / iw);

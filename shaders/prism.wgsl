@@ -1,23 +1,29 @@
 // PRISM: colour-stratified downsampling. Keeps at most `keep` points per
 // colour bin; inside a bin the survivors are the points with the smallest
 // seeded key (key(i) = lowbias32(lowbias32(i) ^ seed), a bijection of u32,
-// so keys never tie). Three entry points; the host strings them together
-// with the shared primitives:
-//   zero_words     : words[i] = 0 (histogram and survivor flags start at 0)
-//   bin_keys       : per point: its bin id, its key, and hist[bin] += 1
+// so keys never tie). Four entry points; the host strings them together
+// with the shared primitives, all in one batch:
+//   bin_keys       : per point: its bin id and its key
 //   (host)         : radix_sort by key (value: bin), then a stable radix sort
-//                    by bin (value: key), so each bin is a run sorted by key;
-//                    prefix_sum of hist gives each run's first position
-//   mark_survivors : per sorted position p: rank = p - bin_offsets[bin];
-//                    rank < keep flags the point, recovered from its key by
+//                    by bin (value: key), so each bin is a run sorted by key
+//   run_heads      : per sorted position: 1 where a run (an occupied bin)
+//                    starts, i.e. its bin differs from the previous position's
+//   (host)         : prefix_sum of the heads (run id of each position) and
+//                    compact of the heads: each run's first position and bin
+//   run_rank       : per sorted position: rank = position - its run's start
+//   mark_survivors : rank < keep flags the point, recovered from its key by
 //                    the inverse hash, at its original index
 //   (host)         : compact (indices mode) of the flags: survivors in order.
-// The histogram is an atomic count, so it does not depend on scheduling;
-// everything else is a pure function of the inputs.
+// No dense histogram: the occupied bins come from the sorted runs, so q = 1
+// (2^24 bins) costs nothing per empty bin. Everything is a pure function of
+// the inputs, independent of scheduling.
 //
 // Colours are packed r | g << 8 | b << 16. Per-point arrays are segments of
-// SegmentedBuffers: bin_keys runs once per segment, mark_survivors once per
-// (source segment, flag segment) pair and writes only inside the bound window.
+// SegmentedBuffers: bin_keys, run_heads and run_rank run once per segment,
+// mark_survivors once per (source segment, flag segment) pair and writes
+// only inside the bound window. run_heads compares a segment's first element
+// with `boundary[segment]`, the previous segment's last bin (copied there by
+// the host's command stream).
 
 const WG: u32 = 64u;
 
@@ -33,18 +39,26 @@ struct Params {
     space: u32,     // SPACE_RGB or SPACE_CHROMATICITY
     seed: u32,      // the 32-bit mixed seed
     keep: u32,      // points kept per bin
+    segment: u32,   // run_heads: index of this segment (its boundary word)
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> colours: array<u32>;
 @group(0) @binding(2) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(3) var<storage, read_write> bins_out: array<u32>;
-@group(0) @binding(4) var<storage, read_write> hist: array<atomic<u32>>;
 @group(0) @binding(5) var<storage, read> sorted_bins: array<u32>;
 @group(0) @binding(6) var<storage, read> sorted_keys: array<u32>;
-@group(0) @binding(7) var<storage, read> bin_offsets: array<u32>;
 @group(0) @binding(8) var<storage, read_write> flags: array<u32>;
-@group(0) @binding(9) var<storage, read_write> words: array<u32>;
+@group(0) @binding(10) var<storage, read> boundary: array<u32>;
+@group(0) @binding(11) var<storage, read_write> heads: array<u32>;
+@group(0) @binding(12) var<storage, read> heads_in: array<u32>;
+@group(0) @binding(13) var<storage, read> head_offsets: array<u32>;
+@group(0) @binding(14) var<storage, read> run_starts: array<u32>;
+@group(0) @binding(15) var<storage, read_write> ranks: array<u32>;
+@group(0) @binding(16) var<storage, read> ranks_in: array<u32>;
 
 fn linear_index(lid: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return (wid.x + wid.y * nwg.x) * WG + lid;
@@ -98,19 +112,6 @@ fn bin_of(c: u32) -> u32 {
 }
 
 @compute @workgroup_size(64)
-fn zero_words(
-    @builtin(local_invocation_index) lid: u32,
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-) {
-    let i = linear_index(lid, wid, nwg);
-    if i >= params.n {
-        return;
-    }
-    words[i] = 0u;
-}
-
-@compute @workgroup_size(64)
 fn bin_keys(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -120,10 +121,46 @@ fn bin_keys(
     if i >= params.n {
         return;
     }
-    let bin = bin_of(colours[i]);
-    bins_out[i] = bin;
+    bins_out[i] = bin_of(colours[i]);
     keys_out[i] = point_key(params.start + i);
-    atomicAdd(&hist[bin], 1u);
+}
+
+@compute @workgroup_size(64)
+fn run_heads(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let p = linear_index(lid, wid, nwg);
+    if p >= params.n {
+        return;
+    }
+    var head = 1u;
+    if params.start + p > 0u {
+        var previous: u32;
+        if p == 0u {
+            previous = boundary[params.segment];
+        } else {
+            previous = sorted_bins[p - 1u];
+        }
+        head = select(0u, 1u, sorted_bins[p] != previous);
+    }
+    heads[p] = head;
+}
+
+@compute @workgroup_size(64)
+fn run_rank(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let p = linear_index(lid, wid, nwg);
+    if p >= params.n {
+        return;
+    }
+    // Heads before p plus p's own head, less one: p's run, counted from 0.
+    let run = head_offsets[p] + heads_in[p] - 1u;
+    ranks[p] = params.start + p - run_starts[run];
 }
 
 @compute @workgroup_size(64)
@@ -136,8 +173,7 @@ fn mark_survivors(
     if p >= params.n {
         return;
     }
-    let rank = params.start + p - bin_offsets[sorted_bins[p]];
-    if rank >= params.keep {
+    if ranks_in[p] >= params.keep {
         return;
     }
     let i = point_of_key(sorted_keys[p]);

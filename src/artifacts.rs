@@ -20,11 +20,11 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
-use crate::gpu::Compute;
+use crate::gpu::{Compute, CostModel, Traffic};
 use crate::io::atomic::{ensure_writable_dir, write_atomic};
 
 /// Bump when a stage's outputs change meaning, so old runs are recomputed.
-pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts1");
+pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts2");
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
 pub struct FileDigest {
@@ -47,6 +47,14 @@ pub struct StageRecord {
     pub counts: serde_json::Map<String, serde_json::Value>,
     pub seconds: f64,
     pub peak_device_bytes: u64,
+    /// What the stage asked of the device: submissions, host waits, bytes
+    /// each way, dispatches (all zero on the CPU path).
+    #[serde(default)]
+    pub gpu_traffic: Traffic,
+    /// `gpu_traffic` priced by the RTX 4080 cost model: an estimate, not a
+    /// measurement (see `omnisplat info --cost-model`).
+    #[serde(default)]
+    pub modelled_gpu_seconds: Option<f64>,
     pub device: String,
     pub warnings: Vec<String>,
 }
@@ -182,6 +190,8 @@ impl StageWriter {
                 counts: serde_json::Map::new(),
                 seconds: 0.0,
                 peak_device_bytes: 0,
+                gpu_traffic: Traffic::default(),
+                modelled_gpu_seconds: None,
                 device: String::new(),
                 warnings: Vec::new(),
             },
@@ -261,6 +271,14 @@ impl StageWriter {
         self.record.outputs = outputs;
         self.record.seconds = self.started.elapsed().as_secs_f64();
         self.record.peak_device_bytes = compute.peak_device_bytes();
+        if let Some(g) = compute.gpu() {
+            let traffic = g.traffic_since_mark();
+            self.record.gpu_traffic = traffic;
+            self.record.modelled_gpu_seconds =
+                Some(CostModel::RTX_4080.estimate(&traffic).total_seconds);
+            // The stage is over: its idle buffers go back to the device.
+            g.trim_pool();
+        }
         self.record.device = compute.device_name();
         let json = serde_json::to_vec_pretty(&self.record).expect("record serialises");
         write_atomic(&self.work_dir.join("stage.json"), &json)?;

@@ -44,6 +44,7 @@ pub struct StageSummary {
     pub status: &'static str,
     pub seconds: f64,
     pub peak_device_bytes: u64,
+    pub gpu_traffic: crate::gpu::Traffic,
     pub warnings: usize,
     pub counts: serde_json::Map<String, serde_json::Value>,
 }
@@ -65,6 +66,7 @@ fn summary(record: &StageRecord, status: &'static str, seconds: f64) -> StageSum
         status,
         seconds,
         peak_device_bytes: record.peak_device_bytes,
+        gpu_traffic: record.gpu_traffic,
         warnings: record.warnings.len(),
         counts: record.counts.clone(),
     }
@@ -320,18 +322,20 @@ pub fn table(run: &RunSummary) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<10} {:<11} {:>8} {:>12} {:>8}  counts",
-        "stage", "status", "seconds", "peak dev MiB", "warnings"
+        "{:<10} {:<11} {:>8} {:>12} {:>6} {:>6} {:>8}  counts",
+        "stage", "status", "seconds", "peak dev MiB", "waits", "MB back", "warnings"
     );
     for st in &run.stages {
         let counts: Vec<String> = st.counts.iter().map(|(k, v)| format!("{k}={v}")).collect();
         let _ = writeln!(
             s,
-            "{:<10} {:<11} {:>8.2} {:>12.1} {:>8}  {}",
+            "{:<10} {:<11} {:>8.2} {:>12.1} {:>6} {:>6.1} {:>8}  {}",
             st.stage,
             st.status,
             st.seconds,
             st.peak_device_bytes as f64 / (1 << 20) as f64,
+            st.gpu_traffic.host_waits,
+            st.gpu_traffic.bytes_read_back as f64 / 1e6,
             st.warnings,
             counts.join(" ")
         );

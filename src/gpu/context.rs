@@ -3,7 +3,10 @@
 //! `--device auto|gpu|cpu` maps to [`DeviceChoice`]. `auto` opens the best
 //! adapter it finds (a real GPU before a software one such as lavapipe) and
 //! falls back to the CPU reference paths, saying so once; `gpu` fails with
-//! [`Error::NoAdapter`] instead; `cpu` never touches wgpu. Stages receive a
+//! [`Error::NoAdapter`] instead; `cpu` never touches wgpu. When the best
+//! adapter is a software one (lavapipe, WARP), `auto` also runs the CPU paths,
+//! saying so once: a software rasterizer is slower than the CPU reference in
+//! nearly every benchmark (`--device gpu` still selects it). Stages receive a
 //! [`Compute`] and call kernel wrappers that offer the same function on both
 //! paths, so no stage branches on GPU vs CPU itself.
 
@@ -13,8 +16,10 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use super::memory::{MemoryStats, MemoryTracker, TrackedBuffer};
-use super::pipeline::{DispatchStats, Kernel};
+use super::batch::{Batch, UNIFORM_CHUNK, STAGING_MAX};
+use super::counters::{Traffic, TrafficCounters};
+use super::memory::{size_class, BufferPool, MemoryStats, MemoryTracker, TrackedBuffer};
+use super::pipeline::Kernel;
 use crate::error::{Error, Result};
 
 /// What the user asked for on the command line.
@@ -82,6 +87,13 @@ impl Compute {
             DeviceChoice::Cpu => Ok(Compute::Cpu),
             DeviceChoice::Gpu => Ok(Compute::Gpu(Arc::new(GpuContext::new(options)?))),
             DeviceChoice::Auto => match GpuContext::new(options) {
+                Ok(ctx) if ctx.report().software => {
+                    tracing::warn!(
+                        "the only GPU adapter is a software one ({}); running the CPU paths, which are faster (pass --device gpu to use it)",
+                        ctx.report().name
+                    );
+                    Ok(Compute::Cpu)
+                }
                 Ok(ctx) => Ok(Compute::Gpu(Arc::new(ctx))),
                 Err(Error::NoAdapter(why)) => {
                     tracing::warn!(
@@ -113,6 +125,16 @@ impl Compute {
     pub fn peak_device_bytes(&self) -> u64 {
         self.gpu().map_or(0, |g| g.memory().peak_bytes)
     }
+
+    /// Host <-> device traffic so far (all zero on the CPU path).
+    pub fn traffic(&self) -> Traffic {
+        self.gpu().map_or(Traffic::default(), |g| g.traffic())
+    }
+
+    /// Traffic of the current stage (since its accounting started).
+    pub fn stage_traffic(&self) -> Traffic {
+        self.gpu().map_or(Traffic::default(), |g| g.traffic_since_mark())
+    }
 }
 
 /// An open device and queue plus the bookkeeping every kernel wrapper uses.
@@ -128,7 +150,15 @@ pub struct GpuContext {
     lost: Arc<AtomicBool>,
     lost_reason: Arc<Mutex<String>>,
     kernels: Mutex<HashMap<(&'static str, &'static str), Arc<Kernel>>>,
-    dispatch_stats: Arc<DispatchStats>,
+    counters: Arc<TrafficCounters>,
+    pool: Arc<BufferPool>,
+    /// Uniform chunks not in a recording batch.
+    uniform_chunks: Mutex<Vec<TrackedBuffer>>,
+    /// The readback staging buffer, grown on demand and kept.
+    staging: Mutex<Option<TrackedBuffer>>,
+    /// Sentinel words for scratch buffers (test option only).
+    sentinel_src: Mutex<Option<TrackedBuffer>>,
+    traffic_mark: Mutex<Traffic>,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -238,7 +268,12 @@ impl GpuContext {
             lost,
             lost_reason,
             kernels: Mutex::new(HashMap::new()),
-            dispatch_stats: Arc::new(DispatchStats::default()),
+            counters: Arc::new(TrafficCounters::default()),
+            pool: Arc::new(BufferPool::default()),
+            uniform_chunks: Mutex::new(Vec::new()),
+            staging: Mutex::new(None),
+            sentinel_src: Mutex::new(None),
+            traffic_mark: Mutex::new(Traffic::default()),
         })
     }
 
@@ -258,12 +293,58 @@ impl GpuContext {
         self.tracker.stats()
     }
 
-    pub fn dispatch_stats(&self) -> &Arc<DispatchStats> {
-        &self.dispatch_stats
+    /// The traffic counters (for the conformance runner's largest-dispatch check).
+    pub fn traffic_counters(&self) -> &Arc<TrafficCounters> {
+        &self.counters
     }
 
+    /// Host <-> device traffic since the context opened.
+    pub fn traffic(&self) -> Traffic {
+        self.counters.snapshot()
+    }
+
+    pub(crate) fn pool(&self) -> &BufferPool {
+        &self.pool
+    }
+
+    /// Storage buffers the pool handed out again instead of allocating.
+    pub fn pool_reuses(&self) -> u64 {
+        self.pool.reused()
+    }
+
+    /// Bytes of idle buffers the pool holds (counted as live).
+    pub fn pool_idle_bytes(&self) -> u64 {
+        self.pool.idle_bytes()
+    }
+
+    /// Give the pool's idle buffers (and the readback staging buffer) back to
+    /// the device; stages call this when they end.
+    pub fn trim_pool(&self) -> u64 {
+        let staging = self
+            .staging
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+            .map_or(0, |b| b.capacity());
+        self.pool.trim(&self.tracker) + staging
+    }
+
+    /// Start recording a chain of kernels (see [`Batch`]).
+    pub fn batch(&self, label: &str) -> Batch<'_> {
+        Batch::new(self, label)
+    }
+
+    /// Start a stage's accounting: the peak restarts from what is live now,
+    /// and [`GpuContext::traffic_since_mark`] counts from here.
     pub fn reset_peak_memory(&self) {
-        self.tracker.reset_peak()
+        self.tracker.reset_peak();
+        *self.traffic_mark.lock().unwrap_or_else(|p| p.into_inner()) = self.counters.snapshot();
+    }
+
+    /// Traffic since the last [`GpuContext::reset_peak_memory`].
+    pub fn traffic_since_mark(&self) -> Traffic {
+        let mark = *self.traffic_mark.lock().unwrap_or_else(|p| p.into_inner());
+        self.counters.snapshot().since(&mark)
     }
 
     /// Bytes one storage binding may span here: the device limit, or the
@@ -311,6 +392,20 @@ impl GpuContext {
         }
         // wgpu rejects zero-sized bindings; keep at least one word.
         let size = size.max(4).next_multiple_of(4);
+        let buffer = self.raw_buffer(label, size, usage)?;
+        let tracked = TrackedBuffer::new(buffer, self.tracker.clone());
+        if let Some(word) = self.options.sentinel {
+            if usage.contains(wgpu::BufferUsages::STORAGE)
+                && usage.contains(wgpu::BufferUsages::COPY_DST)
+            {
+                self.fill_words(&tracked, word);
+            }
+        }
+        Ok(tracked)
+    }
+
+    /// An untracked wgpu buffer; allocation failures become typed errors.
+    fn raw_buffer(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -330,29 +425,198 @@ impl GpuContext {
                 "buffer '{label}' of {size} bytes: {e}"
             )));
         }
-        let tracked = TrackedBuffer::new(buffer, self.tracker.clone());
-        if let Some(word) = self.options.sentinel {
-            if usage.contains(wgpu::BufferUsages::STORAGE)
-                && usage.contains(wgpu::BufferUsages::COPY_DST)
-            {
-                self.fill_words(&tracked, word);
+        Ok(buffer)
+    }
+
+    /// A storage buffer kernels read and write, that transfers can reach;
+    /// from the pool when one of its size class is idle (see [`super::memory`]).
+    pub fn storage_buffer(&self, label: &str, size: u64) -> Result<TrackedBuffer> {
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST;
+        if size > self.limits.max_buffer_size {
+            return Err(Error::OverLimit {
+                what: format!("buffer '{label}'"),
+                requested: size,
+                limit: self.limits.max_buffer_size,
+                limit_name: "max_buffer_size",
+            });
+        }
+        let size = size.max(4).next_multiple_of(4);
+        let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
+        let (buffer, fresh) = match self.pool.take(capacity, usage) {
+            Some(b) => (b, false),
+            None => {
+                self.pool.make_room(capacity, &self.tracker);
+                (self.raw_buffer(label, capacity, usage)?, true)
             }
+        };
+        let tracked =
+            TrackedBuffer::pooled(buffer, size, self.tracker.clone(), self.pool.clone(), fresh);
+        if let Some(word) = self.options.sentinel {
+            self.fill_words(&tracked, word);
         }
         Ok(tracked)
     }
 
-    /// A storage buffer kernels read and write, that transfers can reach.
-    pub fn storage_buffer(&self, label: &str, size: u64) -> Result<TrackedBuffer> {
+    /// A storage buffer for a recording batch whose contents only that
+    /// batch's commands produce (see [`super::Batch::scratch`]).
+    pub(crate) fn scratch_buffer(
+        &self,
+        label: &str,
+        size: u64,
+        exclude: &[wgpu::Buffer],
+    ) -> Result<(TrackedBuffer, bool)> {
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST;
+        if size > self.limits.max_buffer_size {
+            return Err(Error::OverLimit {
+                what: format!("buffer '{label}'"),
+                requested: size,
+                limit: self.limits.max_buffer_size,
+                limit_name: "max_buffer_size",
+            });
+        }
+        let size = size.max(4).next_multiple_of(4);
+        let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
+        let (buffer, fresh) = match self.pool.take_scratch(capacity, usage, exclude) {
+            Some(b) => (b, false),
+            None => {
+                self.pool.make_room(capacity, &self.tracker);
+                (self.raw_buffer(label, capacity, usage)?, true)
+            }
+        };
+        Ok((
+            TrackedBuffer::pooled(buffer, size, self.tracker.clone(), self.pool.clone(), fresh),
+            fresh,
+        ))
+    }
+
+    /// A buffer of at least `bytes` holding the test sentinel, to copy from
+    /// in command order (see [`super::Batch::scratch`]).
+    pub(crate) fn sentinel_source(&self, bytes: u64) -> Result<Option<wgpu::Buffer>> {
+        let Some(word) = self.options.sentinel else {
+            return Ok(None);
+        };
+        let mut slot = self.sentinel_src.lock().unwrap_or_else(|p| p.into_inner());
+        if slot.as_ref().is_none_or(|b| b.size() < bytes) {
+            let b = self.create_buffer(
+                "sentinel source",
+                size_class(bytes),
+                wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            )?;
+            self.fill_words(&b, word);
+            *slot = Some(b);
+        }
+        Ok(slot.as_ref().map(|b| b.buffer().clone()))
+    }
+
+    /// A uniform chunk for a recording batch.
+    pub(crate) fn take_uniform_chunk(&self) -> Result<TrackedBuffer> {
+        if let Some(b) = self
+            .uniform_chunks
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop()
+        {
+            return Ok(b);
+        }
         self.create_buffer(
-            label,
-            size,
-            wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
+            "uniform chunk",
+            UNIFORM_CHUNK,
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
         )
     }
 
-    /// Fill a whole buffer with one 32-bit word, in bounded chunks.
+    pub(crate) fn return_uniform_chunk(&self, chunk: TrackedBuffer) {
+        let mut chunks = self.uniform_chunks.lock().unwrap_or_else(|p| p.into_inner());
+        // A few stay for the next batch; more than that were a burst.
+        if chunks.len() < 16 {
+            chunks.push(chunk);
+        }
+    }
+
+    /// The staging buffer, at least `bytes` large (locked while in use).
+    pub(crate) fn staging(
+        &self,
+        bytes: u64,
+    ) -> Result<std::sync::MutexGuard<'_, Option<TrackedBuffer>>> {
+        let mut slot = self.staging.lock().unwrap_or_else(|p| p.into_inner());
+        let need = bytes.max(4);
+        if slot.as_ref().is_none_or(|b| b.capacity() < need) {
+            *slot = None;
+            let capacity = size_class(need).min(STAGING_MAX.max(need));
+            *slot = Some(self.create_buffer(
+                "readback staging",
+                capacity,
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            )?);
+        }
+        Ok(slot)
+    }
+
+    /// Map the first `bytes` of the staging buffer once the queue is idle
+    /// (one host wait), copy them out, unmap.
+    pub(crate) fn map_staging(
+        &self,
+        slot: &mut std::sync::MutexGuard<'_, Option<TrackedBuffer>>,
+        bytes: u64,
+        context: &str,
+    ) -> Result<Vec<u8>> {
+        let staging = slot.as_ref().expect("staging allocated");
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, 0..bytes, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait(None, context)?;
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                return Err(Error::Gpu {
+                    context: format!("{context}: mapping the readback buffer"),
+                    message: e.to_string(),
+                })
+            }
+            Err(_) => {
+                return Err(Error::DeviceLost(format!(
+                    "{context}: readback map callback dropped"
+                )))
+            }
+        }
+        let out = {
+            let view = staging.get_mapped_range(0..bytes).map_err(|e| Error::Gpu {
+                context: format!("{context}: reading the mapped range"),
+                message: e.to_string(),
+            })?;
+            view.to_vec()
+        };
+        staging.unmap();
+        Ok(out)
+    }
+
+    /// Queue a host -> device write (it lands before the commands of the
+    /// next submission, so before anything a recording batch holds).
+    pub fn write_bytes(&self, buffer: &wgpu::Buffer, offset: u64, bytes: &[u8]) {
+        if bytes.is_empty() {
+            return;
+        }
+        self.counters.uploaded(bytes.len() as u64);
+        self.queue.write_buffer(buffer, offset, bytes);
+    }
+
+    /// [`GpuContext::write_bytes`] of u32 words at word `first`.
+    pub fn write_words(&self, buffer: &wgpu::Buffer, first: u64, words: &[u32]) {
+        self.write_bytes(buffer, first * 4, bytemuck::cast_slice(words));
+    }
+
+    pub(crate) fn submit(&self, encoder: wgpu::CommandEncoder) -> wgpu::SubmissionIndex {
+        self.counters.submitted();
+        self.queue.submit(Some(encoder.finish()))
+    }
+
+    /// Fill a whole buffer with one 32-bit word, in bounded chunks. A test
+    /// aid (the sentinel), so it is not counted as upload traffic.
     pub(crate) fn fill_words(&self, buffer: &wgpu::Buffer, word: u32) {
         const CHUNK: u64 = 16 << 20;
         let chunk: Vec<u32> = vec![word; (CHUNK / 4) as usize];
@@ -388,11 +652,13 @@ impl GpuContext {
 
     /// Submit, wait, and turn any error the device reported into an [`Error`].
     pub fn submit_and_wait(&self, encoder: wgpu::CommandEncoder, context: &str) -> Result<()> {
-        let index = self.queue.submit(Some(encoder.finish()));
+        let index = self.submit(encoder);
         self.wait(Some(index), context)
     }
 
+    /// Block until the queue (or one submission) is done: one host wait.
     pub(crate) fn wait(&self, index: Option<wgpu::SubmissionIndex>, context: &str) -> Result<()> {
+        self.counters.waited();
         let poll = self.device.poll(wgpu::PollType::Wait {
             submission_index: index,
             timeout: None,

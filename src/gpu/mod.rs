@@ -1,19 +1,27 @@
 //! The GPU runtime every kernel stands on: adapter choice, byte-accounted
-//! buffers, segmented (chunked) arrays, dispatch folding, transfers and
-//! pipeline creation. Kernels live in `crate::kernels`, one module each.
+//! and pooled buffers, batches (many dispatches, one submission, one wait,
+//! readbacks of only what the host needs), traffic counters and a cost
+//! model, segmented (chunked) arrays, dispatch folding and pipeline
+//! creation. Kernels live in `crate::kernels`, one module each.
 
+mod batch;
 mod context;
+mod cost_model;
+mod counters;
 mod dispatch;
 mod memory;
 mod pipeline;
 mod segmented;
 mod transfer;
 
+pub use batch::{Batch, ReadSlot, Readback};
 pub use context::{AdapterReport, Compute, DeviceChoice, GpuContext, GpuOptions};
+pub use cost_model::{CostEstimate, CostModel};
+pub use counters::{Traffic, TrafficCounters};
 pub use dispatch::{fold_workgroups, WorkgroupGrid};
-pub use memory::{MemoryStats, MemoryTracker, TrackedBuffer};
-pub use pipeline::{Binding, DispatchStats, Kernel};
-pub use segmented::{SegmentedBuffer, SEGMENT_GRANULE};
+pub use memory::{size_class, MemoryStats, MemoryTracker, TrackedBuffer, IDLE_CAP_BYTES};
+pub use pipeline::{Binding, Kernel};
+pub use segmented::{SegmentedBuffer, SegmentedRead, SEGMENT_GRANULE};
 
 /// A `vec4<f32>` for uniform blocks laid out by encase.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -6,11 +6,7 @@
 //! declared layout against naga's reflection of the shader, so the two cannot
 //! drift apart silently.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
-
 use super::context::GpuContext;
-use super::dispatch::WorkgroupGrid;
 use crate::error::{Error, Result};
 
 /// The kind of one binding of group 0.
@@ -27,31 +23,6 @@ pub struct Kernel {
     pipeline: wgpu::ComputePipeline,
     layout: wgpu::BindGroupLayout,
     bindings: Vec<(u32, Binding)>,
-    stats: Arc<DispatchStats>,
-}
-
-/// Counts of what kernels launched; the conformance suite reads them to
-/// check that a case really needed more than 65,535 workgroups.
-#[derive(Debug, Default)]
-pub struct DispatchStats {
-    dispatches: AtomicU64,
-    max_groups: AtomicU64,
-}
-
-impl DispatchStats {
-    pub fn dispatches(&self) -> u64 {
-        self.dispatches.load(Ordering::SeqCst)
-    }
-
-    /// The most workgroups any single dispatch launched.
-    pub fn max_groups(&self) -> u64 {
-        self.max_groups.load(Ordering::SeqCst)
-    }
-
-    pub fn reset(&self) {
-        self.dispatches.store(0, Ordering::SeqCst);
-        self.max_groups.store(0, Ordering::SeqCst);
-    }
 }
 
 impl Kernel {
@@ -118,65 +89,27 @@ impl Kernel {
             pipeline,
             layout,
             bindings: bindings.to_vec(),
-            stats: ctx.dispatch_stats().clone(),
         })
     }
 
-    /// Bind resources to the declared bindings, in declaration order.
-    pub fn bind(
-        &self,
-        ctx: &GpuContext,
-        buffers: &[wgpu::BindingResource<'_>],
-    ) -> Result<wgpu::BindGroup> {
-        if buffers.len() != self.bindings.len() {
-            return Err(Error::Gpu {
-                context: format!("binding {}::{}", self.shader, self.entry),
-                message: format!(
-                    "{} resources for {} bindings",
-                    buffers.len(),
-                    self.bindings.len()
-                ),
-            });
-        }
-        let entries: Vec<wgpu::BindGroupEntry> = buffers
-            .iter()
-            .zip(&self.bindings)
-            .map(|(r, &(i, _))| wgpu::BindGroupEntry {
-                binding: i,
-                resource: r.clone(),
-            })
-            .collect();
-        Ok(ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(self.entry),
-            layout: &self.layout,
-            entries: &entries,
-        }))
-    }
-
-    /// Record one dispatch of this kernel over a (folded) grid.
+    /// The declared bindings, in order: (binding index, kind).
     pub fn bindings(&self) -> &[(u32, Binding)] {
         &self.bindings
     }
 
-    pub fn dispatch(
-        &self,
-        encoder: &mut wgpu::CommandEncoder,
-        group: &wgpu::BindGroup,
-        grid: WorkgroupGrid,
-    ) {
-        if grid.launched() == 0 {
-            return;
-        }
-        self.stats.dispatches.fetch_add(1, Ordering::SeqCst);
-        self.stats
-            .max_groups
-            .fetch_max(grid.launched(), Ordering::SeqCst);
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some(self.entry),
-            timestamp_writes: None,
-        });
-        pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, group, &[]);
-        pass.dispatch_workgroups(grid.x, grid.y, 1);
+    /// How many storage resources a dispatch of this kernel takes.
+    pub fn storage_bindings(&self) -> usize {
+        self.bindings
+            .iter()
+            .filter(|(_, b)| *b != Binding::Uniform)
+            .count()
+    }
+
+    pub(crate) fn layout(&self) -> &wgpu::BindGroupLayout {
+        &self.layout
+    }
+
+    pub(crate) fn pipeline(&self) -> &wgpu::ComputePipeline {
+        &self.pipeline
     }
 }

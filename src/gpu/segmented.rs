@@ -10,6 +10,7 @@
 //! kernel's block (1024 for the scan, 256 x tiles for the sort) tiles a
 //! segment exactly: no block ever straddles two bindings.
 
+use super::batch::{Batch, ReadSlot, Readback};
 use super::context::GpuContext;
 use super::memory::TrackedBuffer;
 use crate::error::{Error, Result};
@@ -56,23 +57,62 @@ impl SegmentedBuffer {
         })
     }
 
+    /// `len` elements as scratch of `batch` (see [`Batch::scratch`]).
+    pub fn scratch(batch: &mut Batch<'_>, label: &str, len: u64) -> Result<SegmentedBuffer> {
+        let ctx = batch.ctx();
+        let seg_elems = ctx.segment_elems();
+        let count = len.div_ceil(seg_elems);
+        let mut segments = Vec::with_capacity(count as usize);
+        for s in 0..count {
+            let n = (len - s * seg_elems).min(seg_elems);
+            segments.push(batch.scratch(&format!("{label}[{s}]"), n * 4)?);
+        }
+        Ok(SegmentedBuffer {
+            segments,
+            seg_elems,
+            len,
+        })
+    }
+
     pub fn from_words(ctx: &GpuContext, label: &str, words: &[u32]) -> Result<SegmentedBuffer> {
         let buf = Self::new(ctx, label, words.len() as u64)?;
         for (s, seg) in buf.segments.iter().enumerate() {
             let (start, n) = buf.segment_range(s);
             let slice = &words[start as usize..(start + n) as usize];
-            ctx.queue.write_buffer(seg, 0, bytemuck::cast_slice(slice));
+            ctx.write_words(seg, 0, slice);
         }
         Ok(buf)
     }
 
+    /// The whole array, read back in one submission and one wait.
     pub fn to_words(&self, ctx: &GpuContext) -> Result<Vec<u32>> {
-        let mut out = Vec::with_capacity(self.len as usize);
-        for (s, seg) in self.segments.iter().enumerate() {
-            let (_, n) = self.segment_range(s);
-            out.extend(ctx.read_words(seg, 0, n)?);
+        let mut batch = ctx.batch("segmented readback");
+        let slots = self.read_prefix(&mut batch, self.len);
+        Ok(slots.words(&batch.finish()?))
+    }
+
+    /// The first `count` elements (a compaction's kept prefix), one wait.
+    pub fn to_prefix_words(&self, ctx: &GpuContext, count: u64) -> Result<Vec<u32>> {
+        if count == 0 {
+            return Ok(Vec::new());
         }
-        Ok(out)
+        let mut batch = ctx.batch("segmented readback");
+        let slots = self.read_prefix(&mut batch, count);
+        Ok(slots.words(&batch.finish()?))
+    }
+
+    /// Ask `batch` for the first `count` elements (count <= len).
+    pub fn read_prefix(&self, batch: &mut Batch<'_>, count: u64) -> SegmentedRead {
+        let count = count.min(self.len);
+        let mut slots = Vec::new();
+        for (s, seg) in self.segments.iter().enumerate() {
+            let (start, n) = self.segment_range(s);
+            if start >= count {
+                break;
+            }
+            slots.push(batch.read_words(seg, 0, n.min(count - start)));
+        }
+        SegmentedRead { slots }
     }
 
     pub fn len(&self) -> u64 {
@@ -110,5 +150,21 @@ impl SegmentedBuffer {
     pub fn read_word(&self, ctx: &GpuContext, i: u64) -> Result<u32> {
         let (s, local) = self.locate(i);
         Ok(ctx.read_words(&self.segments[s], local, 1)?[0])
+    }
+}
+
+/// The slots of a [`SegmentedBuffer::read_prefix`], in element order.
+#[derive(Debug, Clone)]
+pub struct SegmentedRead {
+    slots: Vec<ReadSlot>,
+}
+
+impl SegmentedRead {
+    pub fn words(&self, back: &Readback) -> Vec<u32> {
+        let mut out = Vec::new();
+        for &slot in &self.slots {
+            out.extend(bytemuck::pod_collect_to_vec::<u8, u32>(back.bytes(slot)));
+        }
+        out
     }
 }

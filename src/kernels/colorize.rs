@@ -301,8 +301,7 @@ pub fn colorize_gpu(
         .flat_map(|p| [p[0], p[1], p[2], 0.0])
         .collect();
     let pts = ctx.storage_buffer("colorize points", n * 16)?;
-    ctx.queue
-        .write_buffer(&pts, 0, bytemuck::cast_slice(&packed));
+    ctx.write_bytes(&pts, 0, bytemuck::cast_slice(&packed));
     let init: Vec<u32> = (0..n)
         .flat_map(|_| [0, f32::INFINITY.to_bits(), UNSEEN_FRAME])
         .collect();
@@ -322,52 +321,48 @@ pub fn colorize_gpu(
         )?;
         let image = ctx.upload_words("colorize frame", &view.image.pixels)?;
         let m = rows(&view.cam_from_world);
-        let params = ctx.uniform(
-            "colorize params",
-            &Params {
-                n: n as u32,
-                image_width: w,
-                image_height: h,
-                depth_width: dw,
-                depth_height: dh,
-                frame: f as u32,
-                _pad0: 0,
-                _pad1: 0,
-                row0: Vec4f(m[0]),
-                row1: Vec4f(m[1]),
-                row2: Vec4f(m[2]),
-                splat_m: opts.splat_m,
-                tol_abs: opts.tol_abs,
-                tol_rel: opts.tol_rel,
-                min_range: opts.min_range,
-                mask_below: mask_below(opts),
-                _pad2: 0.0,
-                _pad3: 0.0,
-                _pad4: 0.0,
-            },
+        let params = Params {
+            n: n as u32,
+            image_width: w,
+            image_height: h,
+            depth_width: dw,
+            depth_height: dh,
+            frame: f as u32,
+            _pad0: 0,
+            _pad1: 0,
+            row0: Vec4f(m[0]),
+            row1: Vec4f(m[1]),
+            row2: Vec4f(m[2]),
+            splat_m: opts.splat_m,
+            tol_abs: opts.tol_abs,
+            tol_rel: opts.tol_rel,
+            min_range: opts.min_range,
+            mask_below: mask_below(opts),
+            _pad2: 0.0,
+            _pad3: 0.0,
+            _pad4: 0.0,
+        };
+        // One submission per frame and no wait: the frame's buffers go back
+        // to the pool and the next frame's writes queue behind this work.
+        let mut batch = ctx.batch("colorize frame");
+        batch.dispatch(
+            &splat,
+            &params,
+            &[pts.as_entire_binding(), depth.as_entire_binding()],
+            grid,
         )?;
-        let g1 = splat.bind(
-            ctx,
+        batch.dispatch(
+            &shade,
+            &params,
             &[
-                params.as_entire_binding(),
-                pts.as_entire_binding(),
-                depth.as_entire_binding(),
-            ],
-        )?;
-        let g2 = shade.bind(
-            ctx,
-            &[
-                params.as_entire_binding(),
                 pts.as_entire_binding(),
                 depth.as_entire_binding(),
                 image.as_entire_binding(),
                 best.as_entire_binding(),
             ],
+            grid,
         )?;
-        let mut encoder = ctx.encoder("colorize");
-        splat.dispatch(&mut encoder, &g1, grid);
-        shade.dispatch(&mut encoder, &g2, grid);
-        ctx.submit_and_wait(encoder, "colorize frame")?;
+        batch.submit()?;
     }
     let words = ctx.read_all_words(&best)?;
     let mut out = Colours::unseen(n as usize);

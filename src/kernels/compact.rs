@@ -3,10 +3,10 @@
 //! `compact_indices` returns `global_from_compact`, the source index of each
 //! kept element. Both scan the flags with the prefix-sum kernel first.
 
-use super::prefix_sum::{exclusive_scan_gpu, ScanMode};
+use super::prefix_sum::{record as exclusive_scan_record, ScanMode};
 use crate::error::Result;
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 
 pub const SHADER: &str = "compact";
 const SOURCE: &str = include_str!("../../shaders/compact.wgsl");
@@ -57,7 +57,7 @@ pub fn compact(compute: &Compute, values: &[u32], flags: &[u32]) -> Result<Vec<u
         Compute::Gpu(ctx) => {
             let v = SegmentedBuffer::from_words(ctx, "compact values", values)?;
             let f = SegmentedBuffer::from_words(ctx, "compact flags", flags)?;
-            compact_gpu(ctx, Some(&v), &f)?.to_words(ctx)
+            compact_gpu(ctx, Some(&v), &f)
         }
     }
 }
@@ -67,7 +67,7 @@ pub fn compact_indices(compute: &Compute, flags: &[u32]) -> Result<Vec<u32>> {
         Compute::Cpu => Ok(compact_indices_reference(flags)),
         Compute::Gpu(ctx) => {
             let f = SegmentedBuffer::from_words(ctx, "compact flags", flags)?;
-            compact_gpu(ctx, None, &f)?.to_words(ctx)
+            compact_gpu(ctx, None, &f)
         }
     }
 }
@@ -81,20 +81,57 @@ fn check_lengths(values: usize, flags: usize) -> Result<()> {
     Ok(())
 }
 
-/// Device-resident compaction; `values: None` emits source indices instead.
-/// The output holds exactly the kept count (read back from the scan total).
+/// The result of a recorded compaction: `values` has the input's length and
+/// holds the kept elements first; `count` (one word) says how many.
+pub struct Compacted {
+    pub values: SegmentedBuffer,
+    pub count: TrackedBuffer,
+}
+
+/// Compaction on the device, read back: two waits (the count, then exactly
+/// the kept elements), never the whole capacity.
 pub fn compact_gpu(
     ctx: &GpuContext,
     values: Option<&SegmentedBuffer>,
     flags: &SegmentedBuffer,
+) -> Result<Vec<u32>> {
+    let mut batch = ctx.batch("compact");
+    let out = record(&mut batch, values, flags)?;
+    let count = batch.read_words(&out.count, 0, 1);
+    let kept = batch.finish()?.words(count)[0] as u64;
+    out.values.to_prefix_words(ctx, kept)
+}
+
+/// Record a compaction into `batch`; `values: None` emits source indices
+/// (`global_from_compact`). Nothing is read back: the output is sized for
+/// every element kept, and the count stays on the device until the caller
+/// reads it with whatever else it needs.
+pub fn record(
+    batch: &mut Batch<'_>,
+    values: Option<&SegmentedBuffer>,
+    flags: &SegmentedBuffer,
+) -> Result<Compacted> {
+    let (offsets, count) = exclusive_scan_record(batch, flags, ScanMode::Predicate)?;
+    let values = record_scatter(batch, values, flags, &offsets, flags.len())?;
+    Ok(Compacted { values, count })
+}
+
+/// The scatter half of a compaction, for a caller that already holds the
+/// predicate scan of `flags` (`offsets`, [`ScanMode::Predicate`]) and knows
+/// that at most `capacity` elements are kept: the output has that length.
+pub fn record_scatter(
+    batch: &mut Batch<'_>,
+    values: Option<&SegmentedBuffer>,
+    flags: &SegmentedBuffer,
+    offsets: &SegmentedBuffer,
+    capacity: u64,
 ) -> Result<SegmentedBuffer> {
     if let Some(v) = values {
         check_lengths(v.len() as usize, flags.len() as usize)?;
     }
-    let (offsets, total) = exclusive_scan_gpu(ctx, flags, ScanMode::Predicate)?;
-    let kept = ctx.read_words(&total, 0, 1)?[0] as u64;
-    let out = SegmentedBuffer::new(ctx, "compacted", kept)?;
-    if kept == 0 {
+    let ctx = batch.ctx();
+    let out = SegmentedBuffer::scratch(batch, "compacted", capacity.min(flags.len()))?;
+    if flags.is_empty() || out.is_empty() {
         return Ok(out);
     }
     let kernel = ctx.kernel(
@@ -110,8 +147,6 @@ pub fn compact_gpu(
         ],
     )?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
-    let mut encoder = ctx.encoder("compact");
-    let mut keep = Vec::new();
     for s in 0..flags.segment_count() {
         let (src_start, len) = flags.segment_range(s);
         for d in 0..out.segment_count() {
@@ -121,8 +156,9 @@ pub fn compact_gpu(
             if dst_start >= src_start + len {
                 continue;
             }
-            let params = ctx.uniform(
-                "compact params",
+            let value_seg = values.map_or(flags.segment(s), |v| v.segment(s));
+            batch.dispatch(
+                &kernel,
                 &Params {
                     n: len as u32,
                     src_start: src_start as u32,
@@ -137,26 +173,15 @@ pub fn compact_gpu(
                     _pad1: 0,
                     _pad2: 0,
                 },
-            )?;
-            let value_seg = values.map_or(flags.segment(s), |v| v.segment(s));
-            let group = kernel.bind(
-                ctx,
                 &[
-                    params.as_entire_binding(),
                     value_seg.as_entire_binding(),
                     flags.segment(s).as_entire_binding(),
                     offsets.segment(s).as_entire_binding(),
                     out.segment(d).as_entire_binding(),
                 ],
-            )?;
-            kernel.dispatch(
-                &mut encoder,
-                &group,
                 fold_workgroups(len.div_ceil(WG), max_dim)?,
-            );
-            keep.push(params);
+            )?;
         }
     }
-    ctx.submit_and_wait(encoder, "compact scatter_kept")?;
     Ok(out)
 }

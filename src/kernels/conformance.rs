@@ -380,7 +380,7 @@ pub fn run_case(
     let ctx = contexts
         .get(case.binding_cap_bytes)
         .map_err(|e| e.to_string())?;
-    ctx.dispatch_stats().reset();
+    ctx.traffic_counters().reset_max_groups();
     let mut report = match spec.name.as_str() {
         "prefix_sum" => case_prefix_sum(&ctx, case),
         "compact" => case_compact(&ctx, case),
@@ -397,7 +397,7 @@ pub fn run_case(
         other => return Err(format!("no conformance runner for kernel '{other}'")),
     }
     .map_err(|e| format!("{}/{}: {e}", spec.name, case.name))?;
-    report.max_workgroups = ctx.dispatch_stats().max_groups();
+    report.max_workgroups = ctx.traffic_counters().max_groups();
     if let Some(m) = &report.mismatch {
         return Err(format!("{}/{}: {m}", spec.name, case.name));
     }

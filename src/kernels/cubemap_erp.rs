@@ -182,46 +182,38 @@ pub fn cubemap_to_erp_gpu(
     )?;
     let k = FaceIntrinsics::new(n);
     let rows = rotation_rows_face_pano();
-    let params = ctx.uniform(
-        "cubemap_erp params",
-        &Params {
-            erp_width,
-            erp_height,
-            face_size: n,
-            sampling: match filter {
-                Filter::Bilinear => 0,
-                Filter::Nearest => 1,
-            },
-            focal: k.f as f32,
-            cx: k.cx as f32,
-            cy: k.cy as f32,
-            _pad: 0.0,
-            rot: rows.map(|r| Vec4f([r[0], r[1], r[2], 0.0])),
+    let params = Params {
+        erp_width,
+        erp_height,
+        face_size: n,
+        sampling: match filter {
+            Filter::Bilinear => 0,
+            Filter::Nearest => 1,
         },
-    )?;
+        focal: k.f as f32,
+        cx: k.cx as f32,
+        cy: k.cy as f32,
+        _pad: 0.0,
+        rot: rows.map(|r| Vec4f([r[0], r[1], r[2], 0.0])),
+    };
     let uploaded: Vec<_> = faces
         .iter()
         .zip(Face::ALL)
         .map(|(img, f)| ctx.upload_words(&format!("face {}", f.letter()), &img.pixels))
         .collect::<Result<_>>()?;
     let out = ctx.storage_buffer("erp out", pixels * 4)?;
-    let mut resources = vec![params.as_entire_binding()];
-    resources.extend(uploaded.iter().map(|b| b.as_entire_binding()));
+    let mut resources: Vec<_> = uploaded.iter().map(|b| b.as_entire_binding()).collect();
     resources.push(out.as_entire_binding());
-    let group = kernel.bind(ctx, &resources)?;
-    let mut encoder = ctx.encoder("face_to_erp");
-    kernel.dispatch(
-        &mut encoder,
-        &group,
+    let mut batch = ctx.batch("cubemap_erp");
+    batch.dispatch(
+        &kernel,
+        &params,
+        &resources,
         fold_workgroups(
             pixels.div_ceil(WG),
             ctx.limits().max_compute_workgroups_per_dimension,
         )?,
-    );
-    ctx.submit_and_wait(encoder, "cubemap_erp face_to_erp")?;
-    Ok(PackedImage::new(
-        erp_width,
-        erp_height,
-        ctx.read_all_words(&out)?,
-    ))
+    )?;
+    let slot = batch.read_words(&out, 0, pixels);
+    Ok(PackedImage::new(erp_width, erp_height, batch.finish()?.words(slot)))
 }

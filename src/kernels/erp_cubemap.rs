@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::{Face, FaceIntrinsics};
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext, Vec4f};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer, Vec4f};
 use crate::io::image::PackedImage;
 
 pub const SHADER: &str = "erp_cubemap";
@@ -244,7 +244,9 @@ pub fn erp_to_cubemap_gpu(
     erp_to_faces_gpu(ctx, erp, &Face::ALL, face_size, filter)
 }
 
-/// Some of the faces (in the order given), each launched into its own buffer.
+/// Some of the faces (in the order given): the panorama goes up once, every
+/// face is launched into its own buffer in one batch, and all of them come
+/// back with one wait.
 pub fn erp_to_faces_gpu(
     ctx: &GpuContext,
     erp: &PackedImage,
@@ -253,6 +255,30 @@ pub fn erp_to_faces_gpu(
     filter: Filter,
 ) -> Result<Vec<PackedImage>> {
     validate_for_device(ctx, erp.width, erp.height, face_size)?;
+    let source = ctx.upload_words("erp", &erp.pixels)?;
+    let mut batch = ctx.batch("erp_cubemap");
+    let faces = record(&mut batch, &source, erp.width, erp.height, which, face_size, filter)?;
+    let slots: Vec<_> = faces.iter().map(|f| batch.read_words(f, 0, f.size() / 4)).collect();
+    let back = batch.finish()?;
+    Ok(slots
+        .into_iter()
+        .map(|s| PackedImage::new(face_size, face_size, back.words(s)))
+        .collect())
+}
+
+/// Record the faces of a panorama already on the device (`source`: RGBA8
+/// words) into `batch`; returns one device buffer per face.
+pub fn record(
+    batch: &mut Batch<'_>,
+    source: &TrackedBuffer,
+    erp_width: u32,
+    erp_height: u32,
+    which: &[Face],
+    face_size: u32,
+    filter: Filter,
+) -> Result<Vec<TrackedBuffer>> {
+    let ctx = batch.ctx();
+    validate_for_device(ctx, erp_width, erp_height, face_size)?;
     let kernel = ctx.kernel(
         SHADER,
         SOURCE,
@@ -263,7 +289,6 @@ pub fn erp_to_faces_gpu(
             (2, B::StorageReadWrite),
         ],
     )?;
-    let source = ctx.upload_words("erp", &erp.pixels)?;
     let k = FaceIntrinsics::new(face_size);
     let pixels = face_size as u64 * face_size as u64;
     let grid = fold_workgroups(
@@ -274,11 +299,12 @@ pub fn erp_to_faces_gpu(
     for &face in which {
         let r = rotation_rows(face);
         let row = |x: [f32; 3]| Vec4f([x[0], x[1], x[2], 0.0]);
-        let params = ctx.uniform(
-            "erp_cubemap params",
+        let out = ctx.storage_buffer(&format!("face {}", face.letter()), pixels * 4)?;
+        batch.dispatch(
+            &kernel,
             &Params {
-                erp_width: erp.width,
-                erp_height: erp.height,
+                erp_width,
+                erp_height,
                 face_size,
                 sampling: filter.code(),
                 focal: k.f as f32,
@@ -289,24 +315,10 @@ pub fn erp_to_faces_gpu(
                 rot_row1: row(r[1]),
                 rot_row2: row(r[2]),
             },
+            &[source.as_entire_binding(), out.as_entire_binding()],
+            grid,
         )?;
-        let out = ctx.storage_buffer(&format!("face {}", face.letter()), pixels * 4)?;
-        let group = kernel.bind(
-            ctx,
-            &[
-                params.as_entire_binding(),
-                source.as_entire_binding(),
-                out.as_entire_binding(),
-            ],
-        )?;
-        let mut encoder = ctx.encoder("erp_to_face");
-        kernel.dispatch(&mut encoder, &group, grid);
-        ctx.submit_and_wait(encoder, "erp_cubemap erp_to_face")?;
-        faces.push(PackedImage::new(
-            face_size,
-            face_size,
-            ctx.read_all_words(&out)?,
-        ));
+        faces.push(out);
     }
     Ok(faces)
 }

@@ -153,10 +153,8 @@ pub fn describe_gpu(
             (5, B::StorageReadWrite),
         ],
     )?;
-    let image = ctx.upload_words(
-        "orb gray",
-        &gray.iter().map(|&g| g as u32).collect::<Vec<_>>(),
-    )?;
+    // Grey goes up packed, four pixels per word.
+    let image = ctx.upload_bytes("orb gray", gray)?;
     let kps = ctx.upload_words(
         "orb keypoints",
         &keypoints
@@ -173,38 +171,32 @@ pub fn describe_gpu(
     )?;
     let descs = ctx.storage_buffer("orb descriptors", n * 32)?;
     let angles = ctx.storage_buffer("orb angles", n * 8)?;
-    let params = ctx.uniform(
-        "orb_describe params",
+    let mut batch = ctx.batch("orb_describe");
+    batch.dispatch(
+        &kernel,
         &Params {
             width,
             height,
             n: n as u32,
             _pad: 0,
         },
-    )?;
-    let group = kernel.bind(
-        ctx,
         &[
-            params.as_entire_binding(),
             image.as_entire_binding(),
             kps.as_entire_binding(),
             pattern.as_entire_binding(),
             descs.as_entire_binding(),
             angles.as_entire_binding(),
         ],
-    )?;
-    let mut encoder = ctx.encoder("orb describe");
-    kernel.dispatch(
-        &mut encoder,
-        &group,
         fold_workgroups(
             n.div_ceil(WG),
             ctx.limits().max_compute_workgroups_per_dimension,
         )?,
-    );
-    ctx.submit_and_wait(encoder, "orb_describe describe")?;
-    let words = ctx.read_all_words(&descs)?;
-    let a = ctx.read_all_words(&angles)?;
+    )?;
+    let ds = batch.read_words(&descs, 0, n * 8);
+    let an = batch.read_words(&angles, 0, n * 2);
+    let back = batch.finish()?;
+    let words = back.words(ds);
+    let a = back.words(an);
     Ok((
         words
             .chunks(8)

@@ -7,8 +7,8 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext};
-use crate::kernels::compact::compact_gpu;
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
+use crate::kernels::compact;
 
 pub const SHADER: &str = "orb_fast";
 const SOURCE: &str = include_str!("../../shaders/orb_fast.wgsl");
@@ -160,24 +160,22 @@ pub fn detect(
             let s = fast_harris_reference(gray, width, height, threshold)?;
             Ok(corners_of(&nms_reference(&s, width, height), width))
         }
-        Compute::Gpu(ctx) => Ok(detect_gpu(ctx, gray, width, height, threshold)?.1),
+        Compute::Gpu(ctx) => detect_gpu(ctx, gray, width, height, threshold),
     }
 }
 
-/// GPU scores (before NMS) and corners (after NMS, compacted on the device).
-pub fn detect_gpu(
-    ctx: &GpuContext,
-    gray: &[u8],
+/// Record FAST + Harris and NMS of an image already on the device (`image`:
+/// packed grey, four pixels per word); returns (scores, kept scores).
+fn record_scores(
+    batch: &mut Batch<'_>,
+    image: &TrackedBuffer,
     width: u32,
     height: u32,
     threshold: u8,
-) -> Result<(Vec<f32>, Vec<Corner>)> {
-    check(gray, width, height)?;
+) -> Result<(TrackedBuffer, SegmentedBuffer)> {
+    let ctx = batch.ctx();
     let n = width as u64 * height as u64;
-    if n == 0 {
-        return Ok((Vec::new(), Vec::new()));
-    }
-    ctx.check_binding(&format!("a {width}x{height} grey image"), n * 4)?;
+    ctx.check_binding(&format!("a {width}x{height} score image"), n * 4)?;
     let fast = ctx.kernel(
         SHADER,
         SOURCE,
@@ -198,10 +196,8 @@ pub fn detect_gpu(
             (4, B::StorageReadWrite),
         ],
     )?;
-    let words: Vec<u32> = gray.iter().map(|&g| g as u32).collect();
-    let image = ctx.upload_words("orb gray", &words)?;
-    let score = ctx.storage_buffer("orb score", n * 4)?;
-    let kept = crate::gpu::SegmentedBuffer::new(ctx, "orb kept", n)?;
+    let score = batch.scratch("orb score", n * 4)?;
+    let kept = SegmentedBuffer::scratch(batch, "orb kept", n)?;
     if kept.segment_count() != 1 {
         return Err(Error::OverLimit {
             what: "an ORB score image".into(),
@@ -210,51 +206,90 @@ pub fn detect_gpu(
             limit_name: "max_storage_buffer_binding_size",
         });
     }
-    let params = ctx.uniform(
-        "orb params",
-        &Params {
-            width,
-            height,
-            threshold: threshold as u32,
-            _pad: 0,
-        },
-    )?;
-    let g1 = fast.bind(
-        ctx,
-        &[
-            params.as_entire_binding(),
-            image.as_entire_binding(),
-            score.as_entire_binding(),
-        ],
-    )?;
-    let g2 = nms.bind(
-        ctx,
-        &[
-            params.as_entire_binding(),
-            score.as_entire_binding(),
-            kept.segment(0).as_entire_binding(),
-        ],
-    )?;
+    let params = Params {
+        width,
+        height,
+        threshold: threshold as u32,
+        _pad: 0,
+    };
     let grid = fold_workgroups(
         n.div_ceil(WG),
         ctx.limits().max_compute_workgroups_per_dimension,
     )?;
-    let mut encoder = ctx.encoder("orb detect");
-    fast.dispatch(&mut encoder, &g1, grid);
-    nms.dispatch(&mut encoder, &g2, grid);
-    ctx.submit_and_wait(encoder, "orb_fast fast_harris + nms")?;
-    // Survivors: compact their pixel indices on the device, then fetch scores.
-    let indices = compact_gpu(ctx, None, &kept)?.to_words(ctx)?;
-    let scores = ctx.read_all_words(&score)?;
-    let corners = indices
-        .iter()
-        .map(|&i| Corner {
+    batch.dispatch(
+        &fast,
+        &params,
+        &[image.as_entire_binding(), score.as_entire_binding()],
+        grid,
+    )?;
+    batch.dispatch(
+        &nms,
+        &params,
+        &[score.as_entire_binding(), kept.segment(0).as_entire_binding()],
+        grid,
+    )?;
+    Ok((score, kept))
+}
+
+/// Corners after NMS: detection, suppression and compaction run on the
+/// device and only the survivors come back (index and score of each), with
+/// two waits (their count, then exactly them).
+pub fn detect_gpu(
+    ctx: &GpuContext,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    threshold: u8,
+) -> Result<Vec<Corner>> {
+    check(gray, width, height)?;
+    let n = width as u64 * height as u64;
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let image = ctx.upload_bytes("orb gray", gray)?;
+    let mut batch = ctx.batch("orb_fast detect");
+    let (_score, kept) = record_scores(&mut batch, &image, width, height, threshold)?;
+    let where_kept = compact::record(&mut batch, None, &kept)?;
+    let score_kept = compact::record(&mut batch, Some(&kept), &kept)?;
+    let count = batch.read_words(&where_kept.count, 0, 1);
+    let found = batch.finish()?.words(count)[0] as u64;
+    if found == 0 {
+        return Ok(Vec::new());
+    }
+    let mut batch = ctx.batch("orb_fast survivors");
+    let indices = where_kept.values.read_prefix(&mut batch, found);
+    let scores = score_kept.values.read_prefix(&mut batch, found);
+    let back = batch.finish()?;
+    Ok(indices
+        .words(&back)
+        .into_iter()
+        .zip(scores.words(&back))
+        .map(|(i, s)| Corner {
             x: i % width,
             y: i / width,
-            score: f32::from_bits(scores[i as usize]),
+            score: f32::from_bits(s),
         })
-        .collect();
-    Ok((scores.into_iter().map(f32::from_bits).collect(), corners))
+        .collect())
+}
+
+/// The whole score image before NMS (for the conformance check only).
+pub fn scores_gpu(
+    ctx: &GpuContext,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    threshold: u8,
+) -> Result<Vec<f32>> {
+    check(gray, width, height)?;
+    let n = width as u64 * height as u64;
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let image = ctx.upload_bytes("orb gray", gray)?;
+    let mut batch = ctx.batch("orb_fast scores");
+    let (score, _kept) = record_scores(&mut batch, &image, width, height, threshold)?;
+    let slot = batch.read_words(&score, 0, n);
+    Ok(batch.finish()?.floats(slot))
 }
 
 // ---------- conformance ----------
@@ -277,7 +312,8 @@ pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<Case
         let img = case_image(w, h, data, case.seed)?;
         img.pixels.iter().map(|p| (p & 0xff) as u8).collect()
     };
-    let (got_scores, got) = detect_gpu(ctx, &gray, w, h, t)?;
+    let got_scores = scores_gpu(ctx, &gray, w, h, t)?;
+    let got = detect_gpu(ctx, &gray, w, h, t)?;
     let want_scores = fast_harris_reference(&gray, w, h, t)?;
     let want = corners_of(&nms_reference(&want_scores, w, h), w);
     if case.data == "random" && w as u64 * h as u64 > 1000 && want.is_empty() {

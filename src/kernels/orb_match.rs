@@ -82,36 +82,29 @@ pub fn nearest_gpu(
     let q = ctx.upload_words("match queries", &query.concat())?;
     let t = ctx.upload_words("match train", &train.concat())?;
     let out = ctx.storage_buffer("match best", n * 16)?;
-    let params = ctx.uniform(
-        "orb_match params",
+    let mut batch = ctx.batch("orb_match");
+    batch.dispatch(
+        &kernel,
         &Params {
             queries: n as u32,
             train: m as u32,
             _pad0: 0,
             _pad1: 0,
         },
-    )?;
-    let group = kernel.bind(
-        ctx,
         &[
-            params.as_entire_binding(),
             q.as_entire_binding(),
             t.as_entire_binding(),
             out.as_entire_binding(),
         ],
-    )?;
-    let mut encoder = ctx.encoder("orb match");
-    kernel.dispatch(
-        &mut encoder,
-        &group,
         fold_workgroups(
             n.div_ceil(WG),
             ctx.limits().max_compute_workgroups_per_dimension,
         )?,
-    );
-    ctx.submit_and_wait(encoder, "orb_match match_nearest")?;
-    Ok(ctx
-        .read_all_words(&out)?
+    )?;
+    let slot = batch.read_words(&out, 0, n * 4);
+    Ok(batch
+        .finish()?
+        .words(slot)
         .chunks(4)
         .map(|c| (c[0], c[1], c[2]))
         .collect())

@@ -201,7 +201,7 @@ pub fn pyramid_gpu(
     }
     ctx.check_binding(
         &format!("a {width}x{height} grey image"),
-        gray.len() as u64 * 4,
+        gray.len() as u64,
     )?;
     let kernel = ctx.kernel(
         SHADER,
@@ -213,44 +213,36 @@ pub fn pyramid_gpu(
             (2, B::StorageReadWrite),
         ],
     )?;
-    let words: Vec<u32> = gray.iter().map(|&g| g as u32).collect();
-    let src = ctx.upload_words("pyramid source", &words)?;
-    let mut encoder = ctx.encoder("orb pyramid");
+    // Grey goes up packed, four pixels per word.
+    let src = ctx.upload_bytes("pyramid source", gray)?;
+    let mut batch = ctx.batch("orb_pyramid");
     let mut outputs = Vec::with_capacity(work.len());
     for &l in &work {
         let (w, h) = sizes[l];
         let n = w as u64 * h as u64;
         ctx.check_binding(&format!("a {w}x{h} pyramid level"), n * 4)?;
         let dst = ctx.storage_buffer("pyramid level", n * 4)?;
-        let params = ctx.uniform(
-            "orb_pyramid params",
+        let grid = fold_workgroups(
+            n.div_ceil(WG),
+            ctx.limits().max_compute_workgroups_per_dimension,
+        )?;
+        batch.dispatch(
+            &kernel,
             &Params {
                 in_width: width,
                 in_height: height,
                 out_width: w,
                 out_height: h,
             },
+            &[src.as_entire_binding(), dst.as_entire_binding()],
+            grid,
         )?;
-        let group = kernel.bind(
-            ctx,
-            &[
-                params.as_entire_binding(),
-                src.as_entire_binding(),
-                dst.as_entire_binding(),
-            ],
-        )?;
-        let grid = fold_workgroups(
-            n.div_ceil(WG),
-            ctx.limits().max_compute_workgroups_per_dimension,
-        )?;
-        kernel.dispatch(&mut encoder, &group, grid);
-        outputs.push((l, dst, params));
+        let slot = batch.read_words(&dst, 0, n);
+        outputs.push((l, dst, slot));
     }
-    ctx.submit_and_wait(encoder, "orb_pyramid downsample")?;
-    for (l, dst, _params) in &outputs {
-        let n = sizes[*l].0 as u64 * sizes[*l].1 as u64;
-        let words = ctx.read_words(dst, 0, n)?;
-        levels[*l].pixels = words.iter().map(|&v| v.min(255) as u8).collect();
+    let back = batch.finish()?;
+    for (l, _dst, slot) in &outputs {
+        levels[*l].pixels = back.words(*slot).iter().map(|&v| v.min(255) as u8).collect();
     }
     Ok(levels)
 }

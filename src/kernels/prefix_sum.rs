@@ -7,7 +7,7 @@
 
 use crate::error::Result;
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 
 pub const SHADER: &str = "prefix_sum";
 const SOURCE: &str = include_str!("../../shaders/prefix_sum.wgsl");
@@ -73,40 +73,75 @@ pub fn exclusive_scan_with(
         Compute::Cpu => Ok(exclusive_scan_reference(values, mode)),
         Compute::Gpu(ctx) => {
             let input = SegmentedBuffer::from_words(ctx, "scan input", values)?;
-            let (out, total) = exclusive_scan_gpu_with(ctx, &input, mode, items)?;
-            Ok((out.to_words(ctx)?, ctx.read_words(&total, 0, 1)?[0]))
+            let mut batch = ctx.batch("prefix_sum");
+            let (out, total) = record_with(&mut batch, &input, mode, items)?;
+            let out_slots = out.read_prefix(&mut batch, out.len());
+            let total_slot = batch.read_words(&total, 0, 1);
+            let back = batch.finish()?;
+            Ok((out_slots.words(&back), back.words(total_slot)[0]))
         }
     }
 }
 
-/// Device-resident scan: returns the scanned array and a one-word buffer with the total.
+/// Device-resident scan in its own batch (submitted, not waited on):
+/// returns the scanned array and a one-word buffer with the total.
 pub fn exclusive_scan_gpu(
     ctx: &GpuContext,
     input: &SegmentedBuffer,
     mode: ScanMode,
 ) -> Result<(SegmentedBuffer, TrackedBuffer)> {
-    exclusive_scan_gpu_with(ctx, input, mode, DEFAULT_ITEMS)
+    let mut batch = ctx.batch("prefix_sum");
+    let out = record(&mut batch, input, mode)?;
+    batch.submit()?;
+    Ok(out)
 }
 
-/// As [`exclusive_scan_gpu`] with `items` (1, 2 or 4) elements per thread.
-pub fn exclusive_scan_gpu_with(
-    ctx: &GpuContext,
+/// Record a scan of `input` into `batch`: returns the scanned array and a
+/// one-word buffer with the total, both valid once the batch has run.
+pub fn record(
+    batch: &mut Batch<'_>,
+    input: &SegmentedBuffer,
+    mode: ScanMode,
+) -> Result<(SegmentedBuffer, TrackedBuffer)> {
+    record_with(batch, input, mode, DEFAULT_ITEMS)
+}
+
+/// As [`record`] with `items` (1, 2 or 4) elements per thread.
+pub fn record_with(
+    batch: &mut Batch<'_>,
     input: &SegmentedBuffer,
     mode: ScanMode,
     items: u32,
 ) -> Result<(SegmentedBuffer, TrackedBuffer)> {
+    let output = SegmentedBuffer::scratch(batch, "scan output", input.len())?;
+    let total = batch.scratch("scan total", 4)?;
+    record_into(batch, input, &output, &total, mode, items)?;
+    Ok((output, total))
+}
+
+/// Record a scan of `input` into caller-owned `output` (at least as long)
+/// and `total` (one word), so a caller that scans every pass (the radix
+/// sort) reuses its buffers. The block sums are scanned by recursion into
+/// the same batch: no host wait at any level.
+pub fn record_into(
+    batch: &mut Batch<'_>,
+    input: &SegmentedBuffer,
+    output: &SegmentedBuffer,
+    total: &TrackedBuffer,
+    mode: ScanMode,
+    items: u32,
+) -> Result<()> {
     if ![1, 2, 4].contains(&items) {
         return Err(crate::Error::InvalidArgument(format!(
             "prefix sum items per thread must be 1, 2 or 4, got {items}"
         )));
     }
+    let ctx = batch.ctx();
     let block_len = WG * items as u64;
     let n = input.len();
-    let output = SegmentedBuffer::new(ctx, "scan output", n)?;
-    let total = ctx.storage_buffer("scan total", 4)?;
     if n == 0 {
-        ctx.queue.write_buffer(&total, 0, bytemuck::bytes_of(&0u32));
-        return Ok((output, total));
+        batch.clear(total, 4);
+        return Ok(());
     }
     let reduce = ctx.kernel(
         SHADER,
@@ -133,55 +168,41 @@ pub fn exclusive_scan_gpu_with(
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let num_blocks = n.div_ceil(block_len);
     let blocks_per_segment = input.seg_elems() / block_len;
+    let params = |len: u64, block_base: u64, flags: u32| Params {
+        n: len as u32,
+        block_base: block_base as u32,
+        mode: mode as u32,
+        flags,
+        items,
+        _pad0: 0,
+        _pad1: 0,
+        _pad2: 0,
+    };
 
     // Block offsets: one sum per block, scanned recursively. A single block
     // needs none (its offset is 0), which is where the recursion stops.
     let block_offsets = if num_blocks > 1 {
-        let sums = SegmentedBuffer::new(ctx, "scan block sums", num_blocks)?;
-        let mut encoder = ctx.encoder("prefix_sum reduce");
-        let mut keep = Vec::new();
+        let sums = SegmentedBuffer::scratch(batch, "scan block sums", num_blocks)?;
         for s in 0..input.segment_count() {
             let (_, len) = input.segment_range(s);
             let (sum_seg, sum_local) = sums.locate(s as u64 * blocks_per_segment);
-            let params = ctx.uniform(
-                "prefix_sum params",
-                &Params {
-                    n: len as u32,
-                    block_base: sum_local as u32,
-                    mode: mode as u32,
-                    flags: 0,
-                    items,
-                    _pad0: 0,
-                    _pad1: 0,
-                    _pad2: 0,
-                },
-            )?;
-            let group = reduce.bind(
-                ctx,
+            batch.dispatch(
+                &reduce,
+                &params(len, sum_local, 0),
                 &[
-                    params.as_entire_binding(),
                     input.segment(s).as_entire_binding(),
                     sums.segment(sum_seg).as_entire_binding(),
                 ],
-            )?;
-            reduce.dispatch(
-                &mut encoder,
-                &group,
                 fold_workgroups(len.div_ceil(block_len), max_dim)?,
-            );
-            keep.push(params);
+            )?;
         }
-        ctx.submit_and_wait(encoder, "prefix_sum reduce_blocks")?;
-        drop(keep);
-        let (scanned, _) = exclusive_scan_gpu(ctx, &sums, ScanMode::Raw)?;
+        let (scanned, _) = record(batch, &sums, ScanMode::Raw)?;
         Some(scanned)
     } else {
         None
     };
 
-    let dummy = ctx.storage_buffer("scan no block offsets", 4)?;
-    let mut encoder = ctx.encoder("prefix_sum scan");
-    let mut keep = Vec::new();
+    let dummy = batch.scratch("scan no block offsets", 4)?;
     let last = input.segment_count() - 1;
     for s in 0..input.segment_count() {
         let (_, len) = input.segment_range(s);
@@ -190,42 +211,23 @@ pub fn exclusive_scan_gpu_with(
             Some(b) => {
                 flags |= FLAG_ADD_BLOCK_OFFSETS;
                 let (seg, local) = b.locate(s as u64 * blocks_per_segment);
-                (b.segment(seg).buffer(), local)
+                (b.segment(seg), local)
             }
-            None => (dummy.buffer(), 0),
+            None => (&dummy, 0),
         };
-        let params = ctx.uniform(
-            "prefix_sum params",
-            &Params {
-                n: len as u32,
-                block_base: local as u32,
-                mode: mode as u32,
-                flags,
-                items,
-                _pad0: 0,
-                _pad1: 0,
-                _pad2: 0,
-            },
-        )?;
-        let group = scan.bind(
-            ctx,
+        batch.dispatch(
+            &scan,
+            &params(len, local, flags),
             &[
-                params.as_entire_binding(),
                 input.segment(s).as_entire_binding(),
                 output.segment(s).as_entire_binding(),
                 offsets.as_entire_binding(),
                 total.as_entire_binding(),
             ],
-        )?;
-        scan.dispatch(
-            &mut encoder,
-            &group,
             fold_workgroups(len.div_ceil(block_len), max_dim)?,
-        );
-        keep.push(params);
+        )?;
     }
-    ctx.submit_and_wait(encoder, "prefix_sum scan_blocks")?;
-    Ok((output, total))
+    Ok(())
 }
 
 #[cfg(test)]

@@ -23,10 +23,10 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
-use super::compact::compact_gpu;
 use super::conformance::{random_words, CaseReport, CaseSpec};
-use super::prefix_sum::{exclusive_scan_gpu, ScanMode};
-use super::radix_sort::{sort_pairs_gpu, SortOptions};
+use super::prefix_sum::ScanMode;
+use super::radix_sort::SortOptions;
+use super::{compact, prefix_sum, radix_sort};
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer};
@@ -331,6 +331,10 @@ struct Params {
     space: u32,
     seed: u32,
     keep: u32,
+    segment: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 /// Device-resident PRISM over packed colours ([`pack_rgb`]); see the module docs.
@@ -366,101 +370,87 @@ pub fn sweep_gpu(
         });
     }
 
-    let zero = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "zero_words",
-        &[(0, B::Uniform), (9, B::StorageReadWrite)],
-    )?;
-    let bin_keys = ctx.kernel(
-        SHADER,
-        SOURCE,
+    let kernel = |entry: &'static str, bindings: &[(u32, B)]| {
+        ctx.kernel(SHADER, SOURCE, entry, bindings)
+    };
+    let bin_keys = kernel(
         "bin_keys",
         &[
             (0, B::Uniform),
             (1, B::StorageRead),
             (2, B::StorageReadWrite),
             (3, B::StorageReadWrite),
-            (4, B::StorageReadWrite),
         ],
     )?;
-    let mark = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "mark_survivors",
+    let run_heads = kernel(
+        "run_heads",
         &[
             (0, B::Uniform),
             (5, B::StorageRead),
+            (10, B::StorageRead),
+            (11, B::StorageReadWrite),
+        ],
+    )?;
+    let run_rank = kernel(
+        "run_rank",
+        &[
+            (0, B::Uniform),
+            (12, B::StorageRead),
+            (13, B::StorageRead),
+            (14, B::StorageRead),
+            (15, B::StorageReadWrite),
+        ],
+    )?;
+    let mark = kernel(
+        "mark_survivors",
+        &[
+            (0, B::Uniform),
             (6, B::StorageRead),
-            (7, B::StorageRead),
             (8, B::StorageReadWrite),
+            (16, B::StorageRead),
         ],
     )?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let seed32 = mix_seed(options.seed);
-    let params = |n: u64, start: u64, dst_start: u64, dst_len: u64, keep: u32| {
-        ctx.uniform(
-            "prism params",
-            &Params {
-                n: n as u32,
-                start: start as u32,
-                dst_start: dst_start as u32,
-                dst_len: dst_len as u32,
-                quant: options.q,
-                space: options.space as u32,
-                seed: seed32,
-                keep,
-            },
-        )
-    };
-    let mut keep_alive = Vec::new();
-    let mut zero_all = |encoder: &mut wgpu::CommandEncoder, buf: &SegmentedBuffer| -> Result<()> {
-        for s in 0..buf.segment_count() {
-            let (_, len) = buf.segment_range(s);
-            let p = params(len, 0, 0, 0, 0)?;
-            let group = zero.bind(
-                ctx,
-                &[p.as_entire_binding(), buf.segment(s).as_entire_binding()],
-            )?;
-            zero.dispatch(encoder, &group, fold_workgroups(len.div_ceil(WG), max_dim)?);
-            keep_alive.push(p);
+    let params = |n: u64, start: u64, dst_start: u64, dst_len: u64, keep: u32, segment: usize| {
+        Params {
+            n: n as u32,
+            start: start as u32,
+            dst_start: dst_start as u32,
+            dst_len: dst_len as u32,
+            quant: options.q,
+            space: options.space as u32,
+            seed: seed32,
+            keep,
+            segment: segment as u32,
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
         }
-        Ok(())
     };
+    let groups = |len: u64| fold_workgroups(len.div_ceil(WG), max_dim);
 
-    // Bins, keys and the histogram.
-    let hist = SegmentedBuffer::new(ctx, "prism histogram", num_bins)?;
-    let keys = SegmentedBuffer::new(ctx, "prism keys", points)?;
-    let bins = SegmentedBuffer::new(ctx, "prism bins", points)?;
-    let mut encoder = ctx.encoder("prism bin_keys");
-    zero_all(&mut encoder, &hist)?;
-    let mut uniforms = Vec::new();
+    // Batch 1: bins and keys, the two sorts, the runs and every position's
+    // rank in its run; only the number of runs comes back.
+    let mut batch = ctx.batch("prism runs");
+    let keys = SegmentedBuffer::scratch(&mut batch, "prism keys", points)?;
+    let bins = SegmentedBuffer::scratch(&mut batch, "prism bins", points)?;
     for s in 0..colours.segment_count() {
         let (start, len) = colours.segment_range(s);
-        let p = params(len, start, 0, 0, 0)?;
-        let group = bin_keys.bind(
-            ctx,
+        batch.dispatch(
+            &bin_keys,
+            &params(len, start, 0, 0, 0, s),
             &[
-                p.as_entire_binding(),
                 colours.segment(s).as_entire_binding(),
                 keys.segment(s).as_entire_binding(),
                 bins.segment(s).as_entire_binding(),
-                hist.segment(0).as_entire_binding(),
             ],
+            groups(len)?,
         )?;
-        bin_keys.dispatch(
-            &mut encoder,
-            &group,
-            fold_workgroups(len.div_ceil(WG), max_dim)?,
-        );
-        uniforms.push(p);
     }
-    ctx.submit_and_wait(encoder, "prism bin_keys")?;
-
-    // Each bin a run in key order; each run's first position.
-    let (keys, bins) = sort_pairs_gpu(ctx, keys, bins, SortOptions::default())?;
-    let (bins, keys) = sort_pairs_gpu(
-        ctx,
+    let (keys, bins) = radix_sort::record(&mut batch, keys, bins, SortOptions::default())?;
+    let (bins, keys) = radix_sort::record(
+        &mut batch,
         bins,
         keys,
         SortOptions {
@@ -468,55 +458,109 @@ pub fn sweep_gpu(
             ..SortOptions::default()
         },
     )?;
-    let (offsets, _) = exclusive_scan_gpu(ctx, &hist, ScanMode::Raw)?;
-    let counts = hist.to_words(ctx)?;
-    let occupied = counts
+    // The previous segment's last bin, for each segment's first comparison.
+    let boundary = batch.scratch("prism segment boundaries", bins.segment_count() as u64 * 4)?;
+    for s in 1..bins.segment_count() {
+        let (_, len) = bins.segment_range(s - 1);
+        batch.copy(bins.segment(s - 1), (len - 1) * 4, &boundary, s as u64 * 4, 4);
+    }
+    let heads = SegmentedBuffer::scratch(&mut batch, "prism run heads", points)?;
+    for s in 0..bins.segment_count() {
+        let (start, len) = bins.segment_range(s);
+        batch.dispatch(
+            &run_heads,
+            &params(len, start, 0, 0, 0, s),
+            &[
+                bins.segment(s).as_entire_binding(),
+                boundary.as_entire_binding(),
+                heads.segment(s).as_entire_binding(),
+            ],
+            groups(len)?,
+        )?;
+    }
+    let (head_offsets, runs) = prefix_sum::record(&mut batch, &heads, ScanMode::Predicate)?;
+    // There are at most as many runs as bins, which fit one segment (checked above).
+    let capacity = num_bins.min(points);
+    let run_starts = compact::record_scatter(&mut batch, None, &heads, &head_offsets, capacity)?;
+    let run_bins =
+        compact::record_scatter(&mut batch, Some(&bins), &heads, &head_offsets, capacity)?;
+    let ranks = SegmentedBuffer::scratch(&mut batch, "prism ranks", points)?;
+    for s in 0..bins.segment_count() {
+        let (start, len) = bins.segment_range(s);
+        batch.dispatch(
+            &run_rank,
+            &params(len, start, 0, 0, 0, s),
+            &[
+                heads.segment(s).as_entire_binding(),
+                head_offsets.segment(s).as_entire_binding(),
+                run_starts.segment(0).as_entire_binding(),
+                ranks.segment(s).as_entire_binding(),
+            ],
+            groups(len)?,
+        )?;
+    }
+    let runs_slot = batch.read_words(&runs, 0, 1);
+    let occupied = batch.finish()?.words(runs_slot)[0] as u64;
+    drop((heads, head_offsets, boundary));
+
+    // Batch 2: the occupied bins (each run's start and bin).
+    let mut batch = ctx.batch("prism bins");
+    let starts_read = run_starts.read_prefix(&mut batch, occupied);
+    let bins_read = run_bins.read_prefix(&mut batch, occupied);
+    let back = batch.finish()?;
+    let starts = starts_read.words(&back);
+    let run_bin_ids = bins_read.words(&back);
+    let occupied: Vec<BinCount> = run_bin_ids
         .iter()
         .enumerate()
-        .filter(|(_, &c)| c != 0)
-        .map(|(bin, &points)| BinCount {
-            bin: bin as u32,
-            points,
+        .map(|(r, &bin)| {
+            let end = starts.get(r + 1).map_or(points as u32, |&e| e);
+            BinCount {
+                bin,
+                points: end - starts[r],
+            }
         })
         .collect();
-    drop(hist);
+    drop((run_starts, run_bins));
 
-    // Per n: flag the first n of every run, compact the flags.
-    let flags = SegmentedBuffer::new(ctx, "prism survivor flags", points)?;
-    let mut kept = Vec::with_capacity(ns.len());
+    // Batch 3: per n, flag ranks < n at the original index and compact the
+    // flags into exactly Σ min(|bin|, n) slots; all lists come back at once.
+    let mut batch = ctx.batch("prism survivors");
+    let flags = SegmentedBuffer::scratch(&mut batch, "prism survivor flags", points)?;
+    let mut lists = Vec::with_capacity(ns.len());
+    let mut keep_alive = Vec::with_capacity(ns.len());
     for &n in ns {
-        let mut encoder = ctx.encoder("prism mark_survivors");
-        zero_all(&mut encoder, &flags)?;
+        for s in 0..flags.segment_count() {
+            let (_, len) = flags.segment_range(s);
+            batch.clear(flags.segment(s), len * 4);
+        }
         for s in 0..keys.segment_count() {
             let (start, len) = keys.segment_range(s);
             for d in 0..flags.segment_count() {
                 let (dst_start, dst_len) = flags.segment_range(d);
-                let p = params(len, start, dst_start, dst_len, n)?;
-                let group = mark.bind(
-                    ctx,
+                batch.dispatch(
+                    &mark,
+                    &params(len, start, dst_start, dst_len, n, s),
                     &[
-                        p.as_entire_binding(),
-                        bins.segment(s).as_entire_binding(),
                         keys.segment(s).as_entire_binding(),
-                        offsets.segment(0).as_entire_binding(),
                         flags.segment(d).as_entire_binding(),
+                        ranks.segment(s).as_entire_binding(),
                     ],
+                    groups(len)?,
                 )?;
-                mark.dispatch(
-                    &mut encoder,
-                    &group,
-                    fold_workgroups(len.div_ceil(WG), max_dim)?,
-                );
-                uniforms.push(p);
             }
         }
-        ctx.submit_and_wait(encoder, "prism mark_survivors")?;
-        kept.push(compact_gpu(ctx, None, &flags)?.to_words(ctx)?);
+        let kept = expected_kept(&occupied, n);
+        let (offsets, _) = prefix_sum::record(&mut batch, &flags, ScanMode::Predicate)?;
+        let list = compact::record_scatter(&mut batch, None, &flags, &offsets, kept)?;
+        lists.push(list.read_prefix(&mut batch, kept));
+        keep_alive.push(list);
     }
+    let back = batch.finish()?;
     drop(keep_alive);
     Ok(PrismSelection {
         bins: occupied,
-        kept,
+        kept: lists.iter().map(|l| l.words(&back)).collect(),
     })
 }
 

@@ -6,10 +6,10 @@
 //! are segmented; the per-block histogram must fit one binding, which at 16
 //! bins per 4096-element block allows n up to 16x the binding size in bytes.
 
-use super::prefix_sum::{exclusive_scan_gpu, ScanMode};
+use super::prefix_sum::{record_into as record_scan_into, ScanMode};
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer};
 
 pub const SHADER: &str = "radix_sort";
 const SOURCE: &str = include_str!("../../shaders/radix_sort.wgsl");
@@ -108,20 +108,41 @@ pub fn sort_pairs(
         Compute::Gpu(ctx) => {
             let k = SegmentedBuffer::from_words(ctx, "sort keys", keys)?;
             let v = SegmentedBuffer::from_words(ctx, "sort values", values)?;
-            let (k, v) = sort_pairs_gpu(ctx, k, v, options)?;
-            Ok((k.to_words(ctx)?, v.to_words(ctx)?))
+            let mut batch = ctx.batch("radix_sort");
+            let (k, v) = record(&mut batch, k, v, options)?;
+            let ks = k.read_prefix(&mut batch, k.len());
+            let vs = v.read_prefix(&mut batch, v.len());
+            let back = batch.finish()?;
+            Ok((ks.words(&back), vs.words(&back)))
         }
     }
 }
 
-/// Device-resident sort; consumes the inputs (they become ping-pong buffers).
+/// Device-resident sort in its own batch (submitted, not waited on);
+/// consumes the inputs (they become ping-pong buffers).
 pub fn sort_pairs_gpu(
     ctx: &GpuContext,
     keys: SegmentedBuffer,
     values: SegmentedBuffer,
     options: SortOptions,
 ) -> Result<(SegmentedBuffer, SegmentedBuffer)> {
+    let mut batch = ctx.batch("radix_sort");
+    let out = record(&mut batch, keys, values, options)?;
+    batch.submit()?;
+    Ok(out)
+}
+
+/// Record every pass of the sort into `batch`: per 4-bit pass a histogram,
+/// a scan of it (recursive, same batch) and a scatter, with the histogram,
+/// its scan and the ping-pong arrays allocated once for all passes.
+pub fn record(
+    batch: &mut Batch<'_>,
+    keys: SegmentedBuffer,
+    values: SegmentedBuffer,
+    options: SortOptions,
+) -> Result<(SegmentedBuffer, SegmentedBuffer)> {
     validate(keys.len() as usize, values.len() as usize, options)?;
+    let ctx = batch.ctx();
     let n = keys.len();
     if n <= 1 {
         return Ok((keys, values));
@@ -162,82 +183,65 @@ pub fn sort_pairs_gpu(
     )?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let blocks_per_segment = keys.seg_elems() / block_len;
-    let hist = SegmentedBuffer::new(ctx, "sort histogram", hist_len)?;
+    let hist = SegmentedBuffer::scratch(batch, "sort histogram", hist_len)?;
+    let offsets = SegmentedBuffer::scratch(batch, "sort digit offsets", hist_len)?;
+    let offsets_total = batch.scratch("sort histogram total", 4)?;
     let mut src = (keys, values);
     let mut dst = (
-        SegmentedBuffer::new(ctx, "sort keys alt", n)?,
-        SegmentedBuffer::new(ctx, "sort values alt", n)?,
+        SegmentedBuffer::scratch(batch, "sort keys alt", n)?,
+        SegmentedBuffer::scratch(batch, "sort values alt", n)?,
     );
     let passes = options.key_bits.div_ceil(BITS_PER_PASS);
     for pass in 0..passes {
         let shift = pass * BITS_PER_PASS;
-        let params_for = |s: usize, dst_start: u64, dst_len: u64| -> Result<_> {
-            let (_, len) = src.0.segment_range(s);
-            ctx.uniform(
-                "radix_sort params",
-                &Params {
-                    n: len as u32,
-                    block_base: (s as u64 * blocks_per_segment) as u32,
-                    num_blocks: num_blocks as u32,
-                    shift,
-                    tiles: options.tiles,
-                    dst_start: dst_start as u32,
-                    dst_len: dst_len as u32,
-                    _pad: 0,
-                },
-            )
+        let params_for = |s: usize, len: u64, dst_start: u64, dst_len: u64| Params {
+            n: len as u32,
+            block_base: (s as u64 * blocks_per_segment) as u32,
+            num_blocks: num_blocks as u32,
+            shift,
+            tiles: options.tiles,
+            dst_start: dst_start as u32,
+            dst_len: dst_len as u32,
+            _pad: 0,
         };
-
-        let mut encoder = ctx.encoder("radix_sort histogram");
-        let mut keep = Vec::new();
         for s in 0..src.0.segment_count() {
             let (_, len) = src.0.segment_range(s);
-            let params = params_for(s, 0, 0)?;
-            let group = histogram.bind(
-                ctx,
+            batch.dispatch(
+                &histogram,
+                &params_for(s, len, 0, 0),
                 &[
-                    params.as_entire_binding(),
                     src.0.segment(s).as_entire_binding(),
                     hist.segment(0).as_entire_binding(),
                 ],
-            )?;
-            histogram.dispatch(
-                &mut encoder,
-                &group,
                 fold_workgroups(len.div_ceil(block_len), max_dim)?,
-            );
-            keep.push(params);
+            )?;
         }
-        ctx.submit_and_wait(encoder, "radix_sort histogram")?;
-
-        let (offsets, _) = exclusive_scan_gpu(ctx, &hist, ScanMode::Raw)?;
-
-        let mut encoder = ctx.encoder("radix_sort scatter");
+        record_scan_into(
+            batch,
+            &hist,
+            &offsets,
+            &offsets_total,
+            ScanMode::Raw,
+            crate::kernels::prefix_sum::DEFAULT_ITEMS,
+        )?;
         for s in 0..src.0.segment_count() {
             let (_, len) = src.0.segment_range(s);
             for d in 0..dst.0.segment_count() {
                 let (dst_start, dst_len) = dst.0.segment_range(d);
-                let params = params_for(s, dst_start, dst_len)?;
-                let group = scatter.bind(
-                    ctx,
+                batch.dispatch(
+                    &scatter,
+                    &params_for(s, len, dst_start, dst_len),
                     &[
-                        params.as_entire_binding(),
                         src.0.segment(s).as_entire_binding(),
                         offsets.segment(0).as_entire_binding(),
                         src.1.segment(s).as_entire_binding(),
                         dst.0.segment(d).as_entire_binding(),
                         dst.1.segment(d).as_entire_binding(),
                     ],
-                )?;
-                scatter.dispatch(
-                    &mut encoder,
-                    &group,
                     fold_workgroups(len.div_ceil(block_len), max_dim)?,
-                );
-                keep.push(params);
+                )?;
             }
         }
-        ctx.submit_and_wait(encoder, "radix_sort scatter")?;
         std::mem::swap(&mut src, &mut dst);
     }
     Ok(src)

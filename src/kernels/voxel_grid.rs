@@ -16,7 +16,7 @@ use crate::error::{Error, Result};
 use crate::geometry::kdtree::KdTree;
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
-use crate::kernels::radix_sort::{sort_pairs_gpu, SortOptions};
+use crate::kernels::radix_sort::{self, SortOptions};
 
 pub const SHADER: &str = "voxel_grid";
 const SOURCE: &str = include_str!("../../shaders/voxel_grid.wgsl");
@@ -215,35 +215,30 @@ impl GpuVoxelGrid {
         let table_mask = (table - 1) as u32;
         let inv_voxel = 1.0 / voxel;
         let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
-        let params = |n: u32| {
-            ctx.uniform(
-                "voxel_grid params",
-                &Params {
-                    n,
-                    table_mask,
-                    k: 0,
-                    _pad0: 0,
-                    inv_voxel,
-                    radius2: 0.0,
-                    _pad1: 0.0,
-                    _pad2: 0.0,
-                },
-            )
+        let params = Params {
+            n: n as u32,
+            table_mask,
+            k: 0,
+            _pad0: 0,
+            inv_voxel,
+            radius2: 0.0,
+            _pad1: 0.0,
+            _pad2: 0.0,
         };
-        let packed = pack(points);
         let source = ctx.storage_buffer("grid points", n * 16)?;
         if n > 0 {
-            ctx.queue
-                .write_buffer(&source, 0, bytemuck::cast_slice(&packed));
+            ctx.write_bytes(&source, 0, bytemuck::cast_slice(&pack(points)));
         }
         let slots = SegmentedBuffer::new(ctx, "grid slots", n)?;
         let order = SegmentedBuffer::new(ctx, "grid order", n)?;
         let cells = ctx.storage_buffer("grid cells", table * 8)?;
         let sorted_points = ctx.storage_buffer("grid sorted points", n * 16)?;
-        let mut encoder = ctx.encoder("voxel_grid clear");
-        encoder.clear_buffer(&cells, 0, None);
-        ctx.submit_and_wait(encoder, "voxel_grid clear cells")?;
+        // The whole build is one submission with no wait: the first query
+        // batch queues behind it.
+        let mut batch = ctx.batch("voxel_grid build");
+        batch.clear(&cells, table * 8);
         if n == 0 {
+            batch.submit()?;
             return Ok(GpuVoxelGrid {
                 ctx: ctx.clone(),
                 n: 0,
@@ -255,25 +250,19 @@ impl GpuVoxelGrid {
             });
         }
         let grid = fold_workgroups(n.div_ceil(WG), max_dim)?;
-
-        let p = params(n as u32)?;
-        let k = kernel(ctx, "voxel_slots")?;
-        let group = k.bind(
-            ctx,
+        batch.dispatch(
+            &*kernel(ctx, "voxel_slots")?,
+            &params,
             &[
-                p.as_entire_binding(),
                 source.as_entire_binding(),
                 slots.segment(0).as_entire_binding(),
                 order.segment(0).as_entire_binding(),
             ],
+            grid,
         )?;
-        let mut encoder = ctx.encoder("voxel_slots");
-        k.dispatch(&mut encoder, &group, grid);
-        ctx.submit_and_wait(encoder, "voxel_grid voxel_slots")?;
-
         let key_bits = (table.trailing_zeros()).max(1);
-        let (sorted_slots, sorted_index) = sort_pairs_gpu(
-            ctx,
+        let (sorted_slots, sorted_index) = radix_sort::record(
+            &mut batch,
             slots,
             order,
             SortOptions {
@@ -281,30 +270,26 @@ impl GpuVoxelGrid {
                 ..Default::default()
             },
         )?;
-
-        let ranges = kernel(ctx, "cell_ranges")?;
-        let g1 = ranges.bind(
-            ctx,
+        batch.dispatch(
+            &*kernel(ctx, "cell_ranges")?,
+            &params,
             &[
-                p.as_entire_binding(),
                 sorted_slots.segment(0).as_entire_binding(),
                 cells.as_entire_binding(),
             ],
+            grid,
         )?;
-        let gather = kernel(ctx, "gather")?;
-        let g2 = gather.bind(
-            ctx,
+        batch.dispatch(
+            &*kernel(ctx, "gather")?,
+            &params,
             &[
-                p.as_entire_binding(),
                 source.as_entire_binding(),
                 sorted_index.segment(0).as_entire_binding(),
                 sorted_points.as_entire_binding(),
             ],
+            grid,
         )?;
-        let mut encoder = ctx.encoder("voxel_grid ranges");
-        ranges.dispatch(&mut encoder, &g1, grid);
-        gather.dispatch(&mut encoder, &g2, grid);
-        ctx.submit_and_wait(encoder, "voxel_grid cell_ranges + gather")?;
+        batch.submit()?;
         Ok(GpuVoxelGrid {
             ctx: ctx.clone(),
             n: n as u32,
@@ -358,16 +343,19 @@ impl GpuVoxelGrid {
         let entry = kernel(ctx, "knn")?;
         let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
         tracing::trace!(chunk, per_query, "voxel grid queries");
+        // Every chunk of this call in one batch, all results back with one wait.
+        let mut batch = ctx.batch("voxel_grid knn");
+        let mut reads = Vec::new();
+        let mut keep = Vec::new();
         for part in queries.chunks(chunk) {
             let m = part.len() as u64;
             let q = ctx.storage_buffer("grid queries", m * 16)?;
-            ctx.queue
-                .write_buffer(&q, 0, bytemuck::cast_slice(&pack(part)));
+            ctx.write_bytes(&q, 0, bytemuck::cast_slice(&pack(part)));
             let oi = ctx.storage_buffer("knn index", (m * k as u64).max(1) * 4)?;
             let od = ctx.storage_buffer("knn dist2", (m * k as u64).max(1) * 4)?;
             let oc = ctx.storage_buffer("knn count", m * 4)?;
-            let p = ctx.uniform(
-                "voxel_grid params",
+            batch.dispatch(
+                &entry,
                 &Params {
                     n: m as u32,
                     table_mask: self.table_mask,
@@ -378,11 +366,7 @@ impl GpuVoxelGrid {
                     _pad1: 0.0,
                     _pad2: 0.0,
                 },
-            )?;
-            let group = entry.bind(
-                ctx,
                 &[
-                    p.as_entire_binding(),
                     self.sorted_points.as_entire_binding(),
                     self.sorted_index.segment(0).as_entire_binding(),
                     self.cells.as_entire_binding(),
@@ -391,23 +375,27 @@ impl GpuVoxelGrid {
                     od.as_entire_binding(),
                     oc.as_entire_binding(),
                 ],
-            )?;
-            let mut encoder = ctx.encoder("knn");
-            entry.dispatch(
-                &mut encoder,
-                &group,
                 fold_workgroups(m.div_ceil(KNN_WG), max_dim)?,
-            );
-            ctx.submit_and_wait(encoder, "voxel_grid knn")?;
-            if k > 0 {
-                out.index.extend(ctx.read_words(&oi, 0, m * k as u64)?);
-                out.dist2.extend(
-                    ctx.read_words(&od, 0, m * k as u64)?
-                        .into_iter()
-                        .map(f32::from_bits),
-                );
+            )?;
+            let slots = if k > 0 {
+                Some((
+                    batch.read_words(&oi, 0, m * k as u64),
+                    batch.read_words(&od, 0, m * k as u64),
+                ))
+            } else {
+                None
+            };
+            reads.push((slots, batch.read_words(&oc, 0, m)));
+            keep.push((q, oi, od, oc));
+        }
+        let back = batch.finish()?;
+        drop(keep);
+        for (slots, count) in reads {
+            if let Some((i, d)) = slots {
+                out.index.extend(back.words(i));
+                out.dist2.extend(back.floats(d));
             }
-            out.count.extend(ctx.read_words(&oc, 0, m)?);
+            out.count.extend(back.words(count));
         }
         for d in &mut out.dist2 {
             if *d >= 3.0e38 {
