@@ -1,5 +1,7 @@
-// One level of the ORB image pyramid: a grey image (one u32 per pixel,
-// 0..255) shrunk to out_width x out_height by area (box) resampling.
+// One level of the ORB image pyramid: a grey image (packed, four 8-bit
+// pixels per u32, little-endian) shrunk to out_width x out_height by area
+// (box) resampling, written packed the same way: each invocation makes the
+// four pixels of one output word, so 64 invocations cover 256 pixels.
 //
 // Output pixel (X, Y) is the mean of the source over its footprint
 // [X sx, (X + 1) sx) x [Y sy, (Y + 1) sy), sx = in_width / out_width,
@@ -12,7 +14,7 @@
 // level (ties up). With both sides at most 65,535 every intermediate fits a
 // u32, so the shader and the CPU reference agree bit for bit.
 
-const WG: u32 = 256u;
+const WG: u32 = 64u;
 
 struct Params {
     in_width: u32,
@@ -25,20 +27,32 @@ struct Params {
 @group(0) @binding(1) var<storage, read> src: array<u32>; // 4 pixels per word, little-endian bytes
 @group(0) @binding(2) var<storage, read_write> dst: array<u32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(64)
 fn downsample(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = (wid.x + wid.y * nwg.x) * WG + lid;
+    let word = (wid.x + wid.y * nwg.x) * WG + lid;
+    let total = params.out_width * params.out_height;
+    if word * 4u >= total {
+        return;
+    }
+    var packed = 0u;
+    for (var k = 0u; k < 4u; k = k + 1u) {
+        let o = word * 4u + k;
+        if o < total {
+            packed = packed | (level_pixel(o) << (8u * k));
+        }
+    }
+    dst[word] = packed;
+}
+
+fn level_pixel(o: u32) -> u32 {
     let iw = params.in_width;
     let ih = params.in_height;
     let ow = params.out_width;
     let oh = params.out_height;
-    if o >= ow * oh {
-        return;
-    }
     let ox = o % ow;
     let oy = o / ow;
     // Footprint, in 1/ow (1/oh) source-pixel units, and the pixels it touches.
@@ -63,5 +77,5 @@ fn downsample(
         acc = acc + wy * ((row * 256u + iw / 2u) / iw);
     }
     // Rows' weights sum to ih.
-    dst[o] = (acc + ih * 128u) / (ih * 256u);
+    return (acc + ih * 128u) / (ih * 256u);
 }

@@ -34,6 +34,13 @@ enum Command {
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
+        /// Print the cost model (RTX 4080 parameters) that prices a stage's
+        /// GPU traffic, and price the `stage.json` files given.
+        #[arg(long)]
+        cost_model: bool,
+        /// `stage.json` files (or run folders) to price with the cost model.
+        #[arg(long = "stage", requires = "cost_model")]
+        stages: Vec<PathBuf>,
     },
     /// Convert equirectangular panoramas into six 90° pinhole cube faces (F R B L U D).
     Cubemap {
@@ -212,10 +219,81 @@ fn init_logging(filter: &str) {
         .init();
 }
 
+/// `info --cost-model`: the model, then each stage's traffic priced by it.
+fn print_cost_model(paths: &[PathBuf], json: bool) -> anyhow::Result<()> {
+    use omnisplat::gpu::CostModel;
+    let model = CostModel::RTX_4080;
+    let mut files = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| omnisplat::Error::io(p, e))?
+                .filter_map(|e| e.ok().map(|e| e.path().join("stage.json")))
+                .filter(|f| f.is_file())
+                .collect();
+            found.sort();
+            files.extend(found);
+        } else {
+            files.push(p.clone());
+        }
+    }
+    let mut rows = Vec::new();
+    for f in &files {
+        let bytes = std::fs::read(f).map_err(|e| omnisplat::Error::io(f, e))?;
+        let record: omnisplat::artifacts::StageRecord = serde_json::from_slice(&bytes)
+            .map_err(|e| omnisplat::Error::bad_file(f, format!("not a stage.json: {e}")))?;
+        rows.push((record.stage.clone(), record.gpu_traffic, model.estimate(&record.gpu_traffic)));
+    }
+    if json {
+        let stages: Vec<_> = rows
+            .iter()
+            .map(|(s, t, e)| serde_json::json!({"stage": s, "traffic": t, "estimate": e}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"model": model, "stages": stages}))?
+        );
+        return Ok(());
+    }
+    println!("cost model: {} -- an estimate from counted traffic, not a measurement", model.name);
+    println!("  memory bandwidth   {:.1} GB/s", model.memory_bandwidth / 1e9);
+    println!("  PCIe bandwidth     {:.1} GB/s", model.pcie_bandwidth / 1e9);
+    println!("  host wait          {:.0} us", model.sync_latency * 1e6);
+    println!("  submission         {:.0} us", model.submit_overhead * 1e6);
+    println!("  dispatch           {:.0} us", model.dispatch_overhead * 1e6);
+    println!("  t = waits*wait + submissions*submission + (bytes up + back)/PCIe");
+    println!("      + bytes bound/memory bandwidth + dispatches*dispatch");
+    if !rows.is_empty() {
+        println!(
+            "{:<10} {:>7} {:>7} {:>9} {:>9} {:>9} {:>10} {:>10}",
+            "stage", "submits", "waits", "dispatch", "MB up", "MB back", "model ms", "sync ms"
+        );
+    }
+    for (stage, t, e) in &rows {
+        println!(
+            "{:<10} {:>7} {:>7} {:>9} {:>9.1} {:>9.1} {:>10.2} {:>10.2}",
+            stage,
+            t.submissions,
+            t.host_waits,
+            t.dispatches,
+            t.bytes_uploaded as f64 / 1e6,
+            t.bytes_read_back as f64 / 1e6,
+            e.total_seconds * 1e3,
+            e.sync_seconds * 1e3
+        );
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     let compute = Compute::open(cli.device)?;
     match cli.command {
-        Command::Info { json } => match &compute {
+        Command::Info {
+            cost_model: true,
+            stages,
+            json,
+        } => print_cost_model(&stages, json)?,
+        Command::Info { json, .. } => match &compute {
             Compute::Gpu(g) => {
                 if json {
                     println!("{}", serde_json::to_string_pretty(g.report())?);

@@ -159,6 +159,8 @@ pub struct GpuContext {
     /// Sentinel words for scratch buffers (test option only).
     sentinel_src: Mutex<Option<TrackedBuffer>>,
     traffic_mark: Mutex<Traffic>,
+    /// Constant tables kernels read (uploaded once per device).
+    constants: Mutex<HashMap<&'static str, Arc<TrackedBuffer>>>,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -274,6 +276,7 @@ impl GpuContext {
             staging: Mutex::new(None),
             sentinel_src: Mutex::new(None),
             traffic_mark: Mutex::new(Traffic::default()),
+            constants: Mutex::new(HashMap::new()),
         })
     }
 
@@ -510,6 +513,29 @@ impl GpuContext {
             *slot = Some(b);
         }
         Ok(slot.as_ref().map(|b| b.buffer().clone()))
+    }
+
+    /// A constant table (a kernel's lookup data), uploaded on first use and
+    /// kept for the life of the device.
+    pub fn constant_words(
+        &self,
+        name: &'static str,
+        make: impl FnOnce() -> Vec<u32>,
+    ) -> Result<Arc<TrackedBuffer>> {
+        let mut map = self.constants.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(b) = map.get(name) {
+            return Ok(b.clone());
+        }
+        let words = make();
+        let b = self.create_buffer(
+            name,
+            words.len() as u64 * 4,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+        )?;
+        self.write_words(&b, 0, &words);
+        let b = Arc::new(b);
+        map.insert(name, b.clone());
+        Ok(b)
     }
 
     /// A uniform chunk for a recording batch.

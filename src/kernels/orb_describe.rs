@@ -4,7 +4,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
 use crate::synth::rng::{hash3, normal};
 
 pub const SHADER: &str = "orb_describe";
@@ -126,19 +126,29 @@ pub fn describe(
     }
 }
 
-pub fn describe_gpu(
-    ctx: &GpuContext,
-    gray: &[u8],
+/// Keypoints as the kernel reads them: (x, y) word pairs.
+pub fn upload_keypoints(ctx: &GpuContext, keypoints: &[(u32, u32)]) -> Result<TrackedBuffer> {
+    ctx.upload_words(
+        "orb keypoints",
+        &keypoints
+            .iter()
+            .flat_map(|&(x, y)| [x, y])
+            .collect::<Vec<_>>(),
+    )
+}
+
+/// Record the description of `n` keypoints (`keypoints`: (x, y) word pairs)
+/// of a packed grey image on the device; returns (descriptors: 8 words per
+/// keypoint, angles: (cos, sin) per keypoint).
+pub fn record(
+    batch: &mut Batch<'_>,
+    image: &TrackedBuffer,
     width: u32,
     height: u32,
-    keypoints: &[(u32, u32)],
-) -> Result<Described> {
-    check(gray, width, height, keypoints)?;
-    let n = keypoints.len() as u64;
-    if n == 0 {
-        return Ok((Vec::new(), Vec::new()));
-    }
-    ctx.check_binding("a grey image", gray.len() as u64 * 4)?;
+    keypoints: &TrackedBuffer,
+    n: u64,
+) -> Result<(TrackedBuffer, TrackedBuffer)> {
+    let ctx = batch.ctx();
     ctx.check_binding("ORB descriptors", n * 32)?;
     let kernel = ctx.kernel(
         SHADER,
@@ -153,25 +163,15 @@ pub fn describe_gpu(
             (5, B::StorageReadWrite),
         ],
     )?;
-    // Grey goes up packed, four pixels per word.
-    let image = ctx.upload_bytes("orb gray", gray)?;
-    let kps = ctx.upload_words(
-        "orb keypoints",
-        &keypoints
-            .iter()
-            .flat_map(|&(x, y)| [x, y])
-            .collect::<Vec<_>>(),
-    )?;
-    let pattern = ctx.upload_words(
-        "orb pattern",
-        &brief_pattern()
+    // The sampling pattern is a constant: uploaded once per device.
+    let pattern = ctx.constant_words("orb pattern", || {
+        brief_pattern()
             .iter()
             .flat_map(|p| p.map(|v| v as u32))
-            .collect::<Vec<_>>(),
-    )?;
-    let descs = ctx.storage_buffer("orb descriptors", n * 32)?;
-    let angles = ctx.storage_buffer("orb angles", n * 8)?;
-    let mut batch = ctx.batch("orb_describe");
+            .collect()
+    })?;
+    let descs = batch.scratch("orb descriptors", n * 32)?;
+    let angles = batch.scratch("orb angles", n * 8)?;
     batch.dispatch(
         &kernel,
         &Params {
@@ -182,7 +182,7 @@ pub fn describe_gpu(
         },
         &[
             image.as_entire_binding(),
-            kps.as_entire_binding(),
+            keypoints.as_entire_binding(),
             pattern.as_entire_binding(),
             descs.as_entire_binding(),
             angles.as_entire_binding(),
@@ -192,6 +192,27 @@ pub fn describe_gpu(
             ctx.limits().max_compute_workgroups_per_dimension,
         )?,
     )?;
+    Ok((descs, angles))
+}
+
+pub fn describe_gpu(
+    ctx: &GpuContext,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    keypoints: &[(u32, u32)],
+) -> Result<Described> {
+    check(gray, width, height, keypoints)?;
+    let n = keypoints.len() as u64;
+    if n == 0 {
+        return Ok((Vec::new(), Vec::new()));
+    }
+    ctx.check_binding("a grey image", gray.len() as u64)?;
+    // Grey goes up packed, four pixels per word.
+    let image = ctx.upload_bytes("orb gray", gray)?;
+    let kps = upload_keypoints(ctx, keypoints)?;
+    let mut batch = ctx.batch("orb_describe");
+    let (descs, angles) = record(&mut batch, &image, width, height, &kps, n)?;
     let ds = batch.read_words(&descs, 0, n * 8);
     let an = batch.read_words(&angles, 0, n * 2);
     let back = batch.finish()?;

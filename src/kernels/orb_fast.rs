@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 use crate::kernels::compact;
+use crate::kernels::prefix_sum::{self, ScanMode};
 
 pub const SHADER: &str = "orb_fast";
 const SOURCE: &str = include_str!("../../shaders/orb_fast.wgsl");
@@ -166,7 +167,7 @@ pub fn detect(
 
 /// Record FAST + Harris and NMS of an image already on the device (`image`:
 /// packed grey, four pixels per word); returns (scores, kept scores).
-fn record_scores(
+pub fn record_scores(
     batch: &mut Batch<'_>,
     image: &TrackedBuffer,
     width: u32,
@@ -231,6 +232,23 @@ fn record_scores(
     Ok((score, kept))
 }
 
+/// Record detection, suppression and compaction of a packed grey image on
+/// the device: the survivors' pixel indices and their scores (f32 bits),
+/// and the survivor count (one word).
+pub fn record_detect(
+    batch: &mut Batch<'_>,
+    image: &TrackedBuffer,
+    width: u32,
+    height: u32,
+    threshold: u8,
+) -> Result<(SegmentedBuffer, SegmentedBuffer, TrackedBuffer)> {
+    let (_score, kept) = record_scores(batch, image, width, height, threshold)?;
+    let (offsets, count) = prefix_sum::record(batch, &kept, ScanMode::Predicate)?;
+    let indices = compact::record_scatter(batch, None, &kept, &offsets, kept.len())?;
+    let scores = compact::record_scatter(batch, Some(&kept), &kept, &offsets, kept.len())?;
+    Ok((indices, scores, count))
+}
+
 /// Corners after NMS: detection, suppression and compaction run on the
 /// device and only the survivors come back (index and score of each), with
 /// two waits (their count, then exactly them).
@@ -248,17 +266,16 @@ pub fn detect_gpu(
     }
     let image = ctx.upload_bytes("orb gray", gray)?;
     let mut batch = ctx.batch("orb_fast detect");
-    let (_score, kept) = record_scores(&mut batch, &image, width, height, threshold)?;
-    let where_kept = compact::record(&mut batch, None, &kept)?;
-    let score_kept = compact::record(&mut batch, Some(&kept), &kept)?;
-    let count = batch.read_words(&where_kept.count, 0, 1);
+    let (where_kept, score_kept, count) =
+        record_detect(&mut batch, &image, width, height, threshold)?;
+    let count = batch.read_words(&count, 0, 1);
     let found = batch.finish()?.words(count)[0] as u64;
     if found == 0 {
         return Ok(Vec::new());
     }
     let mut batch = ctx.batch("orb_fast survivors");
-    let indices = where_kept.values.read_prefix(&mut batch, found);
-    let scores = score_kept.values.read_prefix(&mut batch, found);
+    let indices = where_kept.read_prefix(&mut batch, found);
+    let scores = score_kept.read_prefix(&mut batch, found);
     let back = batch.finish()?;
     Ok(indices
         .words(&back)

@@ -20,11 +20,12 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Compute, GpuContext};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
 
 pub const SHADER: &str = "orb_pyramid";
 const SOURCE: &str = include_str!("../../shaders/orb_pyramid.wgsl");
-const WG: u64 = 256;
+/// Invocations per workgroup; each makes four pixels (one packed word).
+const WG: u64 = 64;
 /// The largest side either path accepts: it keeps every integer the
 /// resampler forms below 2^32.
 pub const MAX_SIDE: u32 = 65_535;
@@ -203,6 +204,35 @@ pub fn pyramid_gpu(
         &format!("a {width}x{height} grey image"),
         gray.len() as u64,
     )?;
+
+    // Grey goes up packed, four pixels per word, and levels come back packed.
+    let src = ctx.upload_bytes("pyramid source", gray)?;
+    let mut batch = ctx.batch("orb_pyramid");
+    let outputs = record(&mut batch, &src, width, height, &work.iter().map(|&l| sizes[l]).collect::<Vec<_>>())?;
+    let slots: Vec<_> = outputs
+        .iter()
+        .map(|b| batch.read(b, 0, b.size()))
+        .collect();
+    let back = batch.finish()?;
+    for (&l, slot) in work.iter().zip(slots) {
+        let n = sizes[l].0 as usize * sizes[l].1 as usize;
+        let mut bytes = back.bytes(slot).to_vec();
+        bytes.truncate(n);
+        levels[l].pixels = bytes;
+    }
+    Ok(levels)
+}
+
+/// Record the levels of `sizes` (each with both sides > 0) from a packed
+/// grey image on the device; returns one packed level buffer each.
+pub fn record(
+    batch: &mut Batch<'_>,
+    src: &TrackedBuffer,
+    width: u32,
+    height: u32,
+    sizes: &[(u32, u32)],
+) -> Result<Vec<TrackedBuffer>> {
+    let ctx = batch.ctx();
     let kernel = ctx.kernel(
         SHADER,
         SOURCE,
@@ -213,17 +243,14 @@ pub fn pyramid_gpu(
             (2, B::StorageReadWrite),
         ],
     )?;
-    // Grey goes up packed, four pixels per word.
-    let src = ctx.upload_bytes("pyramid source", gray)?;
-    let mut batch = ctx.batch("orb_pyramid");
-    let mut outputs = Vec::with_capacity(work.len());
-    for &l in &work {
-        let (w, h) = sizes[l];
+    let mut outputs = Vec::with_capacity(sizes.len());
+    for &(w, h) in sizes {
         let n = w as u64 * h as u64;
-        ctx.check_binding(&format!("a {w}x{h} pyramid level"), n * 4)?;
-        let dst = ctx.storage_buffer("pyramid level", n * 4)?;
+        ctx.check_binding(&format!("a {w}x{h} pyramid level"), n)?;
+        let dst = batch.scratch("pyramid level", n)?;
+        // One invocation per output word of four pixels.
         let grid = fold_workgroups(
-            n.div_ceil(WG),
+            n.div_ceil(4 * WG),
             ctx.limits().max_compute_workgroups_per_dimension,
         )?;
         batch.dispatch(
@@ -237,14 +264,9 @@ pub fn pyramid_gpu(
             &[src.as_entire_binding(), dst.as_entire_binding()],
             grid,
         )?;
-        let slot = batch.read_words(&dst, 0, n);
-        outputs.push((l, dst, slot));
+        outputs.push(dst);
     }
-    let back = batch.finish()?;
-    for (l, _dst, slot) in &outputs {
-        levels[*l].pixels = back.words(*slot).iter().map(|&v| v.min(255) as u8).collect();
-    }
-    Ok(levels)
+    Ok(outputs)
 }
 
 // ---------- conformance ----------

@@ -16,10 +16,10 @@
 //! only reorder two corners whose scores tie to within it).
 
 use crate::error::{Error, Result};
-use crate::gpu::Compute;
+use crate::gpu::{Compute, GpuContext, TrackedBuffer};
 use crate::io::image::{unpack, PackedImage};
-use crate::kernels::orb_describe::{describe, Descriptor};
-use crate::kernels::orb_fast::{detect, Corner, BORDER};
+use crate::kernels::orb_describe::{self, describe, Described, Descriptor};
+use crate::kernels::orb_fast::{self, detect, Corner, BORDER};
 use crate::kernels::orb_pyramid::{self, GrayImage};
 
 /// Extractor settings.
@@ -202,13 +202,7 @@ pub fn extract(
         return Ok(Features::default());
     }
     let plan = level_plan(width, height, params)?;
-    let scales: Vec<f32> = plan[1..].iter().map(|&(_, s)| s).collect();
-    let mut images = vec![GrayImage {
-        width,
-        height,
-        pixels: Vec::new(),
-    }];
-    images.extend(orb_pyramid::pyramid(compute, gray, width, height, &scales)?);
+    let sizes: Vec<(u32, u32)> = plan.iter().map(|&(size, _)| size).collect();
 
     // Budgets in proportion to level area; the rounding remainder goes to level 0.
     let areas: Vec<f64> = plan
@@ -222,23 +216,33 @@ pub fn extract(
         .collect();
     budgets[0] += params.max_features - budgets.iter().sum::<usize>();
 
+    let mut levels: Box<dyn LevelSource> = match compute {
+        Compute::Cpu => Box::new(CpuLevels::new(gray, width, height, &plan)?),
+        Compute::Gpu(ctx) => Box::new(GpuLevels::new(ctx, gray, width, height, &sizes)?),
+    };
+    let detected = levels.detect(params.fast_threshold)?;
+    let kept: Vec<Vec<Corner>> = detected
+        .into_iter()
+        .enumerate()
+        .map(|(level, corners)| {
+            let (w, h) = sizes[level];
+            let e = params.edge;
+            let inside: Vec<Corner> = corners
+                .into_iter()
+                .filter(|c| c.x >= e && c.y >= e && c.x + e < w && c.y + e < h)
+                .collect();
+            spread(inside, w, h, params.grid, budgets[level])
+        })
+        .collect();
+    let positions: Vec<Vec<(u32, u32)>> = kept
+        .iter()
+        .map(|k| k.iter().map(|c| (c.x, c.y)).collect())
+        .collect();
+    let described = levels.describe(&positions)?;
+
     let mut all: Vec<(Keypoint, u32, u32, Descriptor)> = Vec::new();
-    for (level, img) in images.iter().enumerate() {
-        let (w, h) = (img.width, img.height);
-        let pixels: &[u8] = if level == 0 { gray } else { &img.pixels };
-        let corners: Vec<Corner> = detect(compute, pixels, w, h, params.fast_threshold)?
-            .into_iter()
-            .filter(|c| {
-                let e = params.edge;
-                c.x >= e && c.y >= e && c.x + e < w && c.y + e < h
-            })
-            .collect();
-        let kept = spread(corners, w, h, params.grid, budgets[level]);
-        if kept.is_empty() {
-            continue;
-        }
-        let positions: Vec<(u32, u32)> = kept.iter().map(|c| (c.x, c.y)).collect();
-        let (descriptors, angles) = describe(compute, pixels, w, h, &positions)?;
+    for (level, (kept, (descriptors, angles))) in kept.iter().zip(described).enumerate() {
+        let (w, h) = sizes[level];
         let sx = width as f64 / w as f64;
         let sy = height as f64 / h as f64;
         for ((c, d), (cos, sin)) in kept.iter().zip(descriptors).zip(angles) {
@@ -263,4 +267,154 @@ pub fn extract(
         keypoints: all.iter().map(|a| a.0).collect(),
         descriptors: all.into_iter().map(|a| a.3).collect(),
     })
+}
+
+/// The pyramid levels of one image, wherever they live: detection on every
+/// level, then description of the chosen corners on their own level.
+trait LevelSource {
+    /// Corners after NMS, per level, in row-major order.
+    fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>>;
+    /// Descriptors and angles of `positions[l]` on level l.
+    fn describe(&mut self, positions: &[Vec<(u32, u32)>]) -> Result<Vec<Described>>;
+}
+
+/// The CPU path: levels as host images, the kernels' references.
+struct CpuLevels {
+    images: Vec<GrayImage>,
+}
+
+impl CpuLevels {
+    fn new(gray: &[u8], width: u32, height: u32, plan: &[((u32, u32), f32)]) -> Result<Self> {
+        let scales: Vec<f32> = plan[1..].iter().map(|&(_, s)| s).collect();
+        let mut images = vec![GrayImage {
+            width,
+            height,
+            pixels: gray.to_vec(),
+        }];
+        images.extend(orb_pyramid::pyramid(&Compute::Cpu, gray, width, height, &scales)?);
+        Ok(CpuLevels { images })
+    }
+}
+
+impl LevelSource for CpuLevels {
+    fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>> {
+        self.images
+            .iter()
+            .map(|img| detect(&Compute::Cpu, &img.pixels, img.width, img.height, threshold))
+            .collect()
+    }
+
+    fn describe(&mut self, positions: &[Vec<(u32, u32)>]) -> Result<Vec<Described>> {
+        self.images
+            .iter()
+            .zip(positions)
+            .map(|(img, p)| describe(&Compute::Cpu, &img.pixels, img.width, img.height, p))
+            .collect()
+    }
+}
+
+/// The GPU path: the image goes up once (packed grey) and every level stays
+/// on the device. Three waits per image: the survivor counts of all levels,
+/// the survivors (index and score), then the descriptors; the grid spread
+/// between them runs on the host over the survivors only.
+struct GpuLevels<'a> {
+    ctx: &'a GpuContext,
+    sizes: Vec<(u32, u32)>,
+    /// Level 0 (the upload) and the pyramid levels, packed four pixels a word.
+    images: Vec<TrackedBuffer>,
+}
+
+impl<'a> GpuLevels<'a> {
+    fn new(
+        ctx: &'a GpuContext,
+        gray: &[u8],
+        width: u32,
+        height: u32,
+        sizes: &[(u32, u32)],
+    ) -> Result<Self> {
+        ctx.check_binding(&format!("a {width}x{height} grey image"), gray.len() as u64)?;
+        let level0 = ctx.upload_bytes("orb gray", gray)?;
+        let mut batch = ctx.batch("orb pyramid");
+        let levels = orb_pyramid::record(&mut batch, &level0, width, height, &sizes[1..])?;
+        batch.submit()?;
+        let mut images = vec![level0];
+        images.extend(levels);
+        Ok(GpuLevels {
+            ctx,
+            sizes: sizes.to_vec(),
+            images,
+        })
+    }
+}
+
+impl LevelSource for GpuLevels<'_> {
+    fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>> {
+        let mut batch = self.ctx.batch("orb detect");
+        let mut found = Vec::with_capacity(self.images.len());
+        for (img, &(w, h)) in self.images.iter().zip(&self.sizes) {
+            let (indices, scores, count) = orb_fast::record_detect(&mut batch, img, w, h, threshold)?;
+            let slot = batch.read_words(&count, 0, 1);
+            found.push((indices, scores, count, slot));
+        }
+        let back = batch.finish()?;
+        let mut batch = self.ctx.batch("orb survivors");
+        let mut reads = Vec::with_capacity(found.len());
+        for (indices, scores, _count, slot) in &found {
+            let n = back.words(*slot)[0] as u64;
+            reads.push((
+                indices.read_prefix(&mut batch, n),
+                scores.read_prefix(&mut batch, n),
+            ));
+        }
+        let back = batch.finish()?;
+        Ok(reads
+            .iter()
+            .zip(&self.sizes)
+            .map(|((i, s), &(w, _))| {
+                i.words(&back)
+                    .into_iter()
+                    .zip(s.words(&back))
+                    .map(|(i, s)| Corner {
+                        x: i % w,
+                        y: i / w,
+                        score: f32::from_bits(s),
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
+    fn describe(&mut self, positions: &[Vec<(u32, u32)>]) -> Result<Vec<Described>> {
+        let mut batch = self.ctx.batch("orb describe");
+        let mut reads = Vec::with_capacity(positions.len());
+        let mut keep = Vec::new();
+        for ((img, &(w, h)), p) in self.images.iter().zip(&self.sizes).zip(positions) {
+            if p.is_empty() {
+                reads.push(None);
+                continue;
+            }
+            let n = p.len() as u64;
+            let kps = orb_describe::upload_keypoints(self.ctx, p)?;
+            let (descs, angles) = orb_describe::record(&mut batch, img, w, h, &kps, n)?;
+            reads.push(Some((
+                batch.read_words(&descs, 0, n * 8),
+                batch.read_words(&angles, 0, n * 2),
+            )));
+            keep.push((kps, descs, angles));
+        }
+        let back = batch.finish()?;
+        Ok(reads
+            .into_iter()
+            .map(|r| match r {
+                None => (Vec::new(), Vec::new()),
+                Some((d, a)) => (
+                    back.words(d)
+                        .chunks(8)
+                        .map(|c| std::array::from_fn(|i| c[i]))
+                        .collect(),
+                    back.floats(a).chunks(2).map(|c| (c[0], c[1])).collect(),
+                ),
+            })
+            .collect())
+    }
 }
