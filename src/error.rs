@@ -63,6 +63,32 @@ impl Error {
         }
     }
 
+    /// Name the stage a device error happened in (out of memory, lost
+    /// device, over a limit, a wgpu error); other errors already name their
+    /// file or parameter and pass through.
+    pub fn in_stage(self, stage: &str) -> Self {
+        match self {
+            Error::OutOfMemory(m) => Error::OutOfMemory(format!("stage {stage}: {m}")),
+            Error::DeviceLost(m) => Error::DeviceLost(format!("stage {stage}: {m}")),
+            Error::OverLimit {
+                what,
+                requested,
+                limit,
+                limit_name,
+            } => Error::OverLimit {
+                what: format!("stage {stage}: {what}"),
+                requested,
+                limit,
+                limit_name,
+            },
+            Error::Gpu { context, message } => Error::Gpu {
+                context: format!("stage {stage}: {context}"),
+                message,
+            },
+            other => other,
+        }
+    }
+
     pub fn bad_file(path: impl Into<PathBuf>, problem: impl Into<String>) -> Self {
         Error::BadFile {
             path: path.into(),

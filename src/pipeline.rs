@@ -9,7 +9,7 @@ use serde::Serialize;
 use crate::artifacts::{
     digest_file, fingerprint, up_to_date, FileDigest, StageRecord, StageWriter,
 };
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::atomic::{ensure_writable_dir, write_atomic};
 use crate::kernels::erp_cubemap::Filter;
@@ -99,7 +99,8 @@ impl Stages<'_> {
         let (record, status) = match up_to_date(&dir, &fp) {
             Some(r) => (r, "up to date"),
             None => (
-                body(StageWriter::begin(&dir, name, params, inputs, upstream)?)?,
+                body(StageWriter::begin(&dir, name, params, inputs, upstream)?)
+                    .map_err(|e| device_failure(&dir, e.in_stage(name)))?,
                 "ran",
             ),
         };
@@ -107,6 +108,26 @@ impl Stages<'_> {
             .push(summary(&record, status, t.elapsed().as_secs_f64()));
         Ok(record)
     }
+}
+
+/// A stage that failed on the device (out of memory, lost, over a limit)
+/// is left as `<stage>.partial/` holding only `error.txt`: nothing of it is
+/// published, the folder says what happened, and the next run replaces it.
+/// Bad input, by contrast, leaves nothing behind (the error names the file).
+fn device_failure(dir: &Path, e: Error) -> Error {
+    if matches!(
+        e,
+        Error::OutOfMemory(_) | Error::DeviceLost(_) | Error::OverLimit { .. } | Error::Gpu { .. }
+    ) {
+        let partial = dir.with_file_name(format!(
+            "{}.partial",
+            dir.file_name().unwrap_or_default().to_string_lossy()
+        ));
+        if std::fs::create_dir_all(&partial).is_ok() {
+            let _ = std::fs::write(partial.join("error.txt"), format!("{e}\n"));
+        }
+    }
+    e
 }
 
 fn json<T: Serialize>(v: &T) -> serde_json::Value {

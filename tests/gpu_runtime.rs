@@ -36,6 +36,7 @@ fn context(cap: Option<u64>) -> Option<GpuContext> {
             binding_cap_bytes: cap,
             sentinel: Some(0xDEAD_BEEF),
             adapter_name: None,
+            fail_allocations_after: None,
         })
         .unwrap(),
     )

@@ -53,6 +53,8 @@ pub struct Batch<'a> {
     encoder: Option<wgpu::CommandEncoder>,
     chunks: Vec<UniformChunk>,
     reads: Vec<Read>,
+    /// Buffers the recorded commands use that nobody else keeps alive.
+    keep: Vec<std::sync::Arc<TrackedBuffer>>,
     open: bool,
 }
 
@@ -89,6 +91,7 @@ impl<'a> Batch<'a> {
             encoder: Some(ctx.encoder(label)),
             chunks: Vec::new(),
             reads: Vec::new(),
+            keep: Vec::new(),
             open: true,
         }
     }
@@ -227,6 +230,8 @@ impl<'a> Batch<'a> {
         if let Some(src) = self.ctx.sentinel_source(buffer.size())? {
             let n = buffer.size();
             self.encoder().copy_buffer_to_buffer(&src, 0, &buffer, 0, n);
+            // Alive until submitted, even if a larger one replaces it.
+            self.keep.push(src);
         }
         Ok(buffer)
     }
@@ -284,6 +289,7 @@ impl<'a> Batch<'a> {
             for c in self.chunks.drain(..) {
                 self.ctx.return_uniform_chunk(c.buffer);
             }
+            self.keep.clear();
             self.ctx.pool().end_recording();
         }
     }

@@ -48,6 +48,10 @@ pub struct GpuOptions {
     /// Only accept an adapter whose name contains this (case-insensitive);
     /// `OMNISPLAT_ADAPTER` sets it from the environment.
     pub adapter_name: Option<String>,
+    /// Fail every device allocation after this many with
+    /// [`Error::OutOfMemory`], as a full device would: the fault test of the
+    /// stages' bad-input handling. `OMNISPLAT_GPU_OOM_AFTER` sets it.
+    pub fail_allocations_after: Option<u64>,
 }
 
 /// What `omnisplat info` prints and every `stage.json` records.
@@ -157,7 +161,7 @@ pub struct GpuContext {
     /// The readback staging buffer, grown on demand and kept.
     staging: Mutex<Option<TrackedBuffer>>,
     /// Sentinel words for scratch buffers (test option only).
-    sentinel_src: Mutex<Option<TrackedBuffer>>,
+    sentinel_src: Mutex<Option<Arc<TrackedBuffer>>>,
     traffic_mark: Mutex<Traffic>,
     /// Constant tables kernels read (uploaded once per device).
     constants: Mutex<HashMap<&'static str, Arc<TrackedBuffer>>>,
@@ -186,6 +190,11 @@ impl GpuContext {
     pub fn new(mut options: GpuOptions) -> Result<GpuContext> {
         if options.adapter_name.is_none() {
             options.adapter_name = std::env::var("OMNISPLAT_ADAPTER").ok();
+        }
+        if options.fail_allocations_after.is_none() {
+            options.fail_allocations_after = std::env::var("OMNISPLAT_GPU_OOM_AFTER")
+                .ok()
+                .and_then(|v| v.parse().ok());
         }
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
         desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
@@ -409,6 +418,13 @@ impl GpuContext {
 
     /// An untracked wgpu buffer; allocation failures become typed errors.
     fn raw_buffer(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
+        if let Some(limit) = self.options.fail_allocations_after {
+            if self.tracker.stats().allocations >= limit {
+                return Err(Error::OutOfMemory(format!(
+                    "buffer '{label}' of {size} bytes: the device is full (fail_allocations_after = {limit})"
+                )));
+            }
+        }
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -498,7 +514,7 @@ impl GpuContext {
 
     /// A buffer of at least `bytes` holding the test sentinel, to copy from
     /// in command order (see [`super::Batch::scratch`]).
-    pub(crate) fn sentinel_source(&self, bytes: u64) -> Result<Option<wgpu::Buffer>> {
+    pub(crate) fn sentinel_source(&self, bytes: u64) -> Result<Option<Arc<TrackedBuffer>>> {
         let Some(word) = self.options.sentinel else {
             return Ok(None);
         };
@@ -510,9 +526,10 @@ impl GpuContext {
                 wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             )?;
             self.fill_words(&b, word);
-            *slot = Some(b);
+            // A batch that copied from the smaller one holds its own Arc.
+            *slot = Some(Arc::new(b));
         }
-        Ok(slot.as_ref().map(|b| b.buffer().clone()))
+        Ok(slot.clone())
     }
 
     /// A constant table (a kernel's lookup data), uploaded on first use and

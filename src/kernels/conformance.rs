@@ -365,6 +365,7 @@ impl Contexts {
             binding_cap_bytes: cap,
             sentinel: Some(SENTINEL),
             adapter_name: None,
+            fail_allocations_after: None,
         })?);
         self.by_cap.insert(cap, ctx.clone());
         Ok(ctx)

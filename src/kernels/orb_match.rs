@@ -62,12 +62,42 @@ pub fn nearest_gpu(
     query: &[Descriptor],
     train: &[Descriptor],
 ) -> Result<Vec<Nearest>> {
-    let (n, m) = (query.len() as u64, train.len() as u64);
-    if n == 0 {
-        return Ok(Vec::new());
+    Ok(nearest_pairs_gpu(ctx, &[query, train], &[(0, 1)])?.remove(0))
+}
+
+/// Nearest neighbours for many (query set, train set) pairs of `sets`: on
+/// the GPU every set goes up once and every pair runs in one batch with one
+/// wait, so scoring a keyframe against all others costs one round trip.
+pub fn nearest_pairs(
+    compute: &Compute,
+    sets: &[&[Descriptor]],
+    pairs: &[(usize, usize)],
+) -> Result<Vec<Vec<Nearest>>> {
+    check_pairs(sets.len(), pairs)?;
+    match compute {
+        Compute::Cpu => Ok(pairs
+            .iter()
+            .map(|&(q, t)| nearest_reference(sets[q], sets[t]))
+            .collect()),
+        Compute::Gpu(ctx) => nearest_pairs_gpu(ctx, sets, pairs),
     }
-    ctx.check_binding("query descriptors", n * 32)?;
-    ctx.check_binding("train descriptors", m * 32)?;
+}
+
+fn check_pairs(sets: usize, pairs: &[(usize, usize)]) -> Result<()> {
+    if let Some(&(q, t)) = pairs.iter().find(|&&(q, t)| q >= sets || t >= sets) {
+        return Err(crate::Error::InvalidArgument(format!(
+            "descriptor pair ({q}, {t}) names a set past the {sets} given"
+        )));
+    }
+    Ok(())
+}
+
+pub fn nearest_pairs_gpu(
+    ctx: &GpuContext,
+    sets: &[&[Descriptor]],
+    pairs: &[(usize, usize)],
+) -> Result<Vec<Vec<Nearest>>> {
+    check_pairs(sets.len(), pairs)?;
     let kernel = ctx.kernel(
         SHADER,
         SOURCE,
@@ -79,34 +109,60 @@ pub fn nearest_gpu(
             (3, B::StorageReadWrite),
         ],
     )?;
-    let q = ctx.upload_words("match queries", &query.concat())?;
-    let t = ctx.upload_words("match train", &train.concat())?;
-    let out = ctx.storage_buffer("match best", n * 16)?;
+    // Upload each set that a pair uses, once.
+    let mut uploaded: Vec<Option<crate::gpu::TrackedBuffer>> = (0..sets.len()).map(|_| None).collect();
+    for &(q, t) in pairs {
+        for s in [q, t] {
+            if uploaded[s].is_none() && !sets[s].is_empty() {
+                ctx.check_binding("a descriptor set", sets[s].len() as u64 * 32)?;
+                uploaded[s] = Some(ctx.upload_words("match descriptors", &sets[s].concat())?);
+            }
+        }
+    }
     let mut batch = ctx.batch("orb_match");
-    batch.dispatch(
-        &kernel,
-        &Params {
-            queries: n as u32,
-            train: m as u32,
-            _pad0: 0,
-            _pad1: 0,
-        },
-        &[
-            q.as_entire_binding(),
-            t.as_entire_binding(),
-            out.as_entire_binding(),
-        ],
-        fold_workgroups(
-            n.div_ceil(WG),
-            ctx.limits().max_compute_workgroups_per_dimension,
-        )?,
-    )?;
-    let slot = batch.read_words(&out, 0, n * 4);
-    Ok(batch
-        .finish()?
-        .words(slot)
-        .chunks(4)
-        .map(|c| (c[0], c[1], c[2]))
+    let mut reads = Vec::with_capacity(pairs.len());
+    let mut keep = Vec::new();
+    for &(q, t) in pairs {
+        let (n, m) = (sets[q].len() as u64, sets[t].len() as u64);
+        if n == 0 {
+            reads.push(None);
+            continue;
+        }
+        let out = batch.scratch("match best", n * 16)?;
+        // An empty train set still binds something; the kernel reads none of it.
+        let train = uploaded[t].as_ref().unwrap_or(uploaded[q].as_ref().expect("query uploaded"));
+        batch.dispatch(
+            &kernel,
+            &Params {
+                queries: n as u32,
+                train: m as u32,
+                _pad0: 0,
+                _pad1: 0,
+            },
+            &[
+                uploaded[q].as_ref().expect("query uploaded").as_entire_binding(),
+                train.as_entire_binding(),
+                out.as_entire_binding(),
+            ],
+            fold_workgroups(
+                n.div_ceil(WG),
+                ctx.limits().max_compute_workgroups_per_dimension,
+            )?,
+        )?;
+        reads.push(Some(batch.read_words(&out, 0, n * 4)));
+        keep.push(out);
+    }
+    let back = batch.finish()?;
+    Ok(reads
+        .into_iter()
+        .map(|r| match r {
+            None => Vec::new(),
+            Some(slot) => back
+                .words(slot)
+                .chunks(4)
+                .map(|c| (c[0], c[1], c[2]))
+                .collect(),
+        })
         .collect())
 }
 
@@ -118,16 +174,33 @@ pub fn match_descriptors(
     b: &[Descriptor],
     ratio: f32,
 ) -> Result<Vec<(u32, u32, u32)>> {
-    let ab = nearest(compute, a, b)?;
-    let ba = nearest(compute, b, a)?;
-    Ok(ab
-        .iter()
+    Ok(match_pairs(compute, &[a, b], &[(0, 1)], ratio)?.remove(0))
+}
+
+/// [`match_descriptors`] for many pairs of `sets` at once (both directions
+/// of every pair in one batch on the GPU).
+pub fn match_pairs(
+    compute: &Compute,
+    sets: &[&[Descriptor]],
+    pairs: &[(usize, usize)],
+    ratio: f32,
+) -> Result<Vec<Vec<(u32, u32, u32)>>> {
+    let both: Vec<(usize, usize)> = pairs.iter().flat_map(|&(a, b)| [(a, b), (b, a)]).collect();
+    let nearest = nearest_pairs(compute, sets, &both)?;
+    Ok(nearest
+        .chunks(2)
+        .map(|c| mutual_ratio(&c[0], &c[1], ratio))
+        .collect())
+}
+
+fn mutual_ratio(ab: &[Nearest], ba: &[Nearest], ratio: f32) -> Vec<(u32, u32, u32)> {
+    ab.iter()
         .enumerate()
         .filter(|(i, &(j, d, s))| {
             j != NONE && (d as f32) < ratio * s as f32 && ba[j as usize].0 == *i as u32
         })
         .map(|(i, &(j, d, _))| (i as u32, j, d))
-        .collect())
+        .collect()
 }
 
 // ---------- conformance ----------

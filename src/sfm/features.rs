@@ -218,7 +218,7 @@ pub fn extract(
 
     let mut levels: Box<dyn LevelSource> = match compute {
         Compute::Cpu => Box::new(CpuLevels::new(gray, width, height, &plan)?),
-        Compute::Gpu(ctx) => Box::new(GpuLevels::new(ctx, gray, width, height, &sizes)?),
+        Compute::Gpu(ctx) => Box::new(GpuImages::pyramid(ctx, gray, width, height, &sizes)?),
     };
     let detected = levels.detect(params.fast_threshold)?;
     let kept: Vec<Vec<Corner>> = detected
@@ -271,7 +271,7 @@ pub fn extract(
 
 /// The pyramid levels of one image, wherever they live: detection on every
 /// level, then description of the chosen corners on their own level.
-trait LevelSource {
+pub(crate) trait LevelSource {
     /// Corners after NMS, per level, in row-major order.
     fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>>;
     /// Descriptors and angles of `positions[l]` on level l.
@@ -313,19 +313,42 @@ impl LevelSource for CpuLevels {
     }
 }
 
-/// The GPU path: the image goes up once (packed grey) and every level stays
-/// on the device. Three waits per image: the survivor counts of all levels,
-/// the survivors (index and score), then the descriptors; the grid spread
-/// between them runs on the host over the survivors only.
-struct GpuLevels<'a> {
+/// The GPU path: grey images on the device (packed four pixels a word),
+/// detected and described together. Three waits for all of them: the
+/// survivor counts, the survivors (index and score), then the descriptors;
+/// the selection between them (grid spread, strongest first) runs on the
+/// host over the survivors only.
+pub(crate) struct GpuImages<'a> {
     ctx: &'a GpuContext,
     sizes: Vec<(u32, u32)>,
-    /// Level 0 (the upload) and the pyramid levels, packed four pixels a word.
     images: Vec<TrackedBuffer>,
 }
 
-impl<'a> GpuLevels<'a> {
-    fn new(
+impl<'a> GpuImages<'a> {
+    /// Separate images (the keyframe stage's frames), each uploaded once.
+    pub(crate) fn upload(ctx: &'a GpuContext, images: &[(&[u8], u32, u32)]) -> Result<Self> {
+        let mut sizes = Vec::with_capacity(images.len());
+        let mut buffers = Vec::with_capacity(images.len());
+        for &(gray, w, h) in images {
+            if gray.len() as u64 != w as u64 * h as u64 {
+                return Err(Error::InvalidArgument(format!(
+                    "{} pixels for a {w}x{h} grey image",
+                    gray.len()
+                )));
+            }
+            ctx.check_binding(&format!("a {w}x{h} grey image"), gray.len() as u64)?;
+            buffers.push(ctx.upload_bytes("orb gray", gray)?);
+            sizes.push((w, h));
+        }
+        Ok(GpuImages {
+            ctx,
+            sizes,
+            images: buffers,
+        })
+    }
+
+    /// One image and its pyramid levels (`sizes[0]` is the image itself).
+    fn pyramid(
         ctx: &'a GpuContext,
         gray: &[u8],
         width: u32,
@@ -339,7 +362,7 @@ impl<'a> GpuLevels<'a> {
         batch.submit()?;
         let mut images = vec![level0];
         images.extend(levels);
-        Ok(GpuLevels {
+        Ok(GpuImages {
             ctx,
             sizes: sizes.to_vec(),
             images,
@@ -347,30 +370,37 @@ impl<'a> GpuLevels<'a> {
     }
 }
 
-impl LevelSource for GpuLevels<'_> {
+impl LevelSource for GpuImages<'_> {
     fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>> {
         let mut batch = self.ctx.batch("orb detect");
         let mut found = Vec::with_capacity(self.images.len());
         for (img, &(w, h)) in self.images.iter().zip(&self.sizes) {
+            if (w as u64) * (h as u64) == 0 {
+                found.push(None);
+                continue;
+            }
             let (indices, scores, count) = orb_fast::record_detect(&mut batch, img, w, h, threshold)?;
             let slot = batch.read_words(&count, 0, 1);
-            found.push((indices, scores, count, slot));
+            found.push(Some((indices, scores, count, slot)));
         }
         let back = batch.finish()?;
         let mut batch = self.ctx.batch("orb survivors");
         let mut reads = Vec::with_capacity(found.len());
-        for (indices, scores, _count, slot) in &found {
-            let n = back.words(*slot)[0] as u64;
-            reads.push((
-                indices.read_prefix(&mut batch, n),
-                scores.read_prefix(&mut batch, n),
-            ));
+        for f in &found {
+            reads.push(f.as_ref().map(|(indices, scores, _count, slot)| {
+                let n = back.words(*slot)[0] as u64;
+                (
+                    indices.read_prefix(&mut batch, n),
+                    scores.read_prefix(&mut batch, n),
+                )
+            }));
         }
         let back = batch.finish()?;
         Ok(reads
             .iter()
             .zip(&self.sizes)
-            .map(|((i, s), &(w, _))| {
+            .map(|(r, &(w, _))| {
+                let Some((i, s)) = r else { return Vec::new() };
                 i.words(&back)
                     .into_iter()
                     .zip(s.words(&back))

@@ -15,7 +15,7 @@ use crate::error::Result;
 use crate::geometry::pose::Se3;
 use crate::gpu::Compute;
 use crate::kernels::orb_describe::Descriptor;
-use crate::kernels::orb_match::{match_descriptors, nearest, NONE};
+use crate::kernels::orb_match::{match_pairs, nearest_pairs, NONE};
 use crate::sfm::essential::relative_pose_ransac;
 use crate::sfm::ransac::RansacParams;
 use crate::sfm::rig::RigFeatures;
@@ -81,28 +81,41 @@ pub fn select_pairs(
         }
     }
     if params.loop_candidates > 0 {
+        // Every keyframe's sample against every keyframe outside its window,
+        // all in one call (one batch on the GPU).
+        let samples: Vec<Vec<Descriptor>> = features
+            .iter()
+            .map(|f| sample_descriptors(&f.descriptors, params.loop_sample))
+            .collect();
+        let mut sets: Vec<&[Descriptor]> = features.iter().map(|f| &f.descriptors[..]).collect();
+        sets.extend(samples.iter().map(|s| &s[..]));
+        let mut scoring = Vec::new();
         for a in 0..n {
-            let sample = sample_descriptors(&features[a].descriptors, params.loop_sample);
-            if sample.is_empty() {
+            if samples[a].is_empty() {
                 continue;
             }
-            let mut scored = Vec::new();
             for (b, fb) in features.iter().enumerate() {
                 // Under two descriptors there is no second-nearest, so every
                 // sample would pass the ratio test against 257.
                 if b.abs_diff(a) <= params.window || fb.descriptors.len() < 2 {
                     continue;
                 }
-                let hits = nearest(compute, &sample, &fb.descriptors)?
-                    .iter()
-                    .filter(|&&(j, d, s)| {
-                        j != NONE && s <= 256 && (d as f32) < params.ratio * s as f32
-                    })
-                    .count();
-                if hits >= params.loop_min_matches {
-                    scored.push((hits, b));
-                }
+                scoring.push((a, b));
             }
+        }
+        let queries: Vec<(usize, usize)> = scoring.iter().map(|&(a, b)| (n + a, b)).collect();
+        let hits = nearest_pairs(compute, &sets, &queries)?;
+        let mut scored: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
+        for (&(a, b), nearest) in scoring.iter().zip(&hits) {
+            let hits = nearest
+                .iter()
+                .filter(|&&(j, d, s)| j != NONE && s <= 256 && (d as f32) < params.ratio * s as f32)
+                .count();
+            if hits >= params.loop_min_matches {
+                scored[a].push((hits, b));
+            }
+        }
+        for (a, mut scored) in scored.into_iter().enumerate() {
             // Most hits first, then the nearer index: a deterministic order.
             scored.sort_by(|x, y| y.0.cmp(&x.0).then(x.1.cmp(&y.1)));
             for &(_, b) in scored.iter().take(params.loop_candidates) {
@@ -124,15 +137,28 @@ fn sample_descriptors(d: &[Descriptor], k: usize) -> Vec<Descriptor> {
     (0..k).map(|i| d[i * d.len() / k]).collect()
 }
 
-/// Match `a` to `b` (ratio + mutual) and keep the essential-matrix inliers.
-pub fn verify_pair(
+/// Descriptor matches (ratio + mutual) of every pair, in one call (both
+/// directions of all pairs in one batch on the GPU).
+pub fn match_candidates(
     compute: &Compute,
     features: &[RigFeatures],
+    pairs: &[(usize, usize, bool)],
+    params: &MatchParams,
+) -> Result<Vec<Vec<(u32, u32, u32)>>> {
+    let sets: Vec<&[Descriptor]> = features.iter().map(|f| &f.descriptors[..]).collect();
+    let ab: Vec<(usize, usize)> = pairs.iter().map(|&(a, b, _)| (a, b)).collect();
+    match_pairs(compute, &sets, &ab, params.ratio)
+}
+
+/// Keep the essential-matrix inliers of a pair's descriptor matches
+/// (`candidates`, from [`match_candidates`]).
+pub fn verify_pair(
+    features: &[RigFeatures],
     (a, b, loop_pair): (usize, usize, bool),
+    candidates: &[(u32, u32, u32)],
     params: &MatchParams,
 ) -> Result<Option<VerifiedPair>> {
     let (fa, fb) = (&features[a], &features[b]);
-    let candidates = match_descriptors(compute, &fa.descriptors, &fb.descriptors, params.ratio)?;
     if candidates.len() < params.min_inliers.max(8) {
         return Ok(None);
     }

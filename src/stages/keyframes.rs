@@ -18,8 +18,9 @@ use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::image::{load_image, unpack, PackedImage};
 use crate::kernels::orb_describe::{describe, Descriptor};
-use crate::kernels::orb_fast::detect;
+use crate::kernels::orb_fast::{detect, Corner};
 use crate::kernels::orb_match::match_descriptors;
+use crate::sfm::features::{GpuImages, LevelSource};
 use crate::sfm::homography::ransac;
 use crate::stages::ingest::IngestedLog;
 
@@ -86,26 +87,62 @@ struct Features {
     descriptors: Vec<Descriptor>,
 }
 
-fn features(compute: &Compute, path: &Path, p: &KeyframeParams) -> Result<Features> {
-    let img = load_image(path)?;
-    let (gray, w, h) = half_gray(&img);
-    let mut corners = detect(compute, &gray, w, h, p.fast_threshold)?;
-    // Strongest first; ties by position so the choice is deterministic.
-    corners.sort_by(|a, b| {
-        b.score
-            .total_cmp(&a.score)
-            .then((a.y, a.x).cmp(&(b.y, b.x)))
-    });
-    corners.truncate(p.max_features);
-    let kps: Vec<(u32, u32)> = corners.iter().map(|c| (c.x, c.y)).collect();
-    let (descriptors, _) = describe(compute, &gray, w, h, &kps)?;
-    Ok(Features {
-        points: kps
-            .iter()
-            .map(|&(x, y)| DVec2::new(x as f64, y as f64))
-            .collect(),
-        descriptors,
-    })
+/// Frames whose features are computed together: on the GPU their images,
+/// detection and description share three waits; eight half-resolution
+/// 2048 px frames hold about 4 MiB of grey and 33 MiB of survivor buffers.
+const FEATURE_CHUNK: usize = 8;
+
+/// The strongest `max_features` corners (ties by position, so the choice is
+/// deterministic) and their descriptors, for each frame of `paths`.
+fn features(compute: &Compute, paths: &[&Path], p: &KeyframeParams) -> Result<Vec<Features>> {
+    let grays: Vec<(Vec<u8>, u32, u32)> = paths
+        .iter()
+        .map(|path| load_image(path).map(|img| half_gray(&img)))
+        .collect::<Result<_>>()?;
+    let strongest = |mut corners: Vec<Corner>| {
+        corners.sort_by(|a, b| {
+            b.score
+                .total_cmp(&a.score)
+                .then((a.y, a.x).cmp(&(b.y, b.x)))
+        });
+        corners.truncate(p.max_features);
+        corners.iter().map(|c| (c.x, c.y)).collect::<Vec<(u32, u32)>>()
+    };
+    let (positions, described) = match compute {
+        Compute::Cpu => {
+            let mut positions = Vec::new();
+            let mut described = Vec::new();
+            for (gray, w, h) in &grays {
+                let kps = strongest(detect(compute, gray, *w, *h, p.fast_threshold)?);
+                described.push(describe(compute, gray, *w, *h, &kps)?);
+                positions.push(kps);
+            }
+            (positions, described)
+        }
+        Compute::Gpu(ctx) => {
+            let images: Vec<(&[u8], u32, u32)> =
+                grays.iter().map(|(g, w, h)| (&g[..], *w, *h)).collect();
+            let mut on_device = GpuImages::upload(ctx, &images)?;
+            let positions: Vec<_> = on_device
+                .detect(p.fast_threshold)?
+                .into_iter()
+                .map(strongest)
+                .collect();
+            let described = on_device.describe(&positions)?;
+            (positions, described)
+        }
+    };
+    Ok(positions
+        .into_iter()
+        .zip(described)
+        .map(|(kps, (descriptors, _))| Features {
+            points: kps
+                .iter()
+                .map(|&(x, y)| DVec2::new(x as f64, y as f64))
+                .collect(),
+            descriptors,
+        })
+        .collect())
 }
 
 pub fn run(
@@ -132,7 +169,20 @@ pub fn run(
     let bar = crate::progress::bar(frames.len() as u64, "keyframes");
     match params.method {
         KeyframeMethod::Overlap => {
-            let mut last = features(compute, &frames[0].path, params)?;
+            let mut pending: std::collections::VecDeque<Features> = Default::default();
+            let mut next_feature = 0usize;
+            let mut next = |k: usize| -> Result<Features> {
+                if pending.is_empty() {
+                    let end = (next_feature + FEATURE_CHUNK).min(frames.len());
+                    let paths: Vec<&Path> =
+                        frames[next_feature..end].iter().map(|f| f.path.as_path()).collect();
+                    pending.extend(features(compute, &paths, params)?);
+                    next_feature = end;
+                }
+                debug_assert_eq!(next_feature - pending.len(), k);
+                Ok(pending.pop_front().expect("a chunk holds the next frame"))
+            };
+            let mut last = next(0)?;
             if last.points.len() < 8 {
                 writer.warn(format!(
                     "{}: only {} features (blank or overexposed frame?)",
@@ -149,7 +199,7 @@ pub fn run(
                 "1".into(),
             ]);
             for (k, f) in frames.iter().enumerate().skip(1) {
-                let cur = features(compute, &f.path, params)?;
+                let cur = next(k)?;
                 let matches =
                     match_descriptors(compute, &last.descriptors, &cur.descriptors, params.ratio)?;
                 let pairs: Vec<(DVec2, DVec2)> = matches

@@ -42,7 +42,7 @@ use crate::sfm::evaluate::{evaluate, PoseAccuracy};
 use crate::sfm::export::to_colmap;
 use crate::sfm::features::OrbParams;
 use crate::sfm::incremental::{reconstruct, MapperParams, Reconstruction};
-use crate::sfm::matching::{select_pairs, verify_pair, MatchParams, VerifiedPair};
+use crate::sfm::matching::{match_candidates, select_pairs, verify_pair, MatchParams, VerifiedPair};
 use crate::sfm::rig::{extract_rig, RigFeatures};
 use crate::sfm::tracks;
 
@@ -258,8 +258,9 @@ pub fn run(
     let bar = crate::progress::bar(candidates.len() as u64, "sfm matching");
     let mut pairs: Vec<VerifiedPair> = Vec::new();
     let mut pair_rows = Vec::new();
-    for &c in &candidates {
-        let verified = verify_pair(compute, &features, c, &params.matching)?;
+    let matched = match_candidates(compute, &features, &candidates, &params.matching)?;
+    for (&c, matches) in candidates.iter().zip(&matched) {
+        let verified = verify_pair(&features, c, matches, &params.matching)?;
         pair_rows.push(vec![
             c.0.to_string(),
             c.1.to_string(),
