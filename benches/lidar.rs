@@ -56,6 +56,16 @@ fn bench(c: &mut Criterion) {
     }
     group.finish();
     for (name, dev) in &devices {
+        common::report_traffic(&format!("knn8 query {name}"), dev, || {
+            let index = NeighbourIndex::build(dev, &points, 0.5).unwrap();
+            index.knn(&queries, 8, 0.5).unwrap();
+        });
+        common::report_traffic(&format!("odometry 10 sweeps {name}"), dev, || {
+            let mut odo = Odometry::new(OdometryParams::default());
+            for s in &sweeps {
+                odo.register_scan(dev, s, model.sweep_ns).unwrap();
+            }
+        });
         if let Some(g) = dev.gpu() {
             eprintln!("{name}: peak device bytes {}", g.memory().peak_bytes);
         }

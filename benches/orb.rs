@@ -102,6 +102,15 @@ fn bench(c: &mut Criterion) {
     }
     group.finish();
     for (name, dev) in &devices {
+        common::report_traffic(&format!("orb pyramid {name}"), dev, || {
+            pyramid(dev, &img, face, face, &scales).unwrap();
+        });
+        common::report_traffic(&format!("orb extract {name}"), dev, || {
+            extract(dev, &img, face, face, &params).unwrap();
+        });
+        common::report_traffic(&format!("orb match {name}"), dev, || {
+            match_descriptors(dev, &query, &train, 0.8).unwrap();
+        });
         if let Some(g) = dev.gpu() {
             eprintln!("{name}: peak device bytes {}", g.memory().peak_bytes);
         }

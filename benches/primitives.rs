@@ -56,6 +56,15 @@ fn bench(c: &mut Criterion) {
     group.finish();
 
     for (name, dev) in &devices {
+        common::report_traffic(&format!("radix sort {name}"), dev, || {
+            sort_pairs(dev, &keys, &values, SortOptions::default()).unwrap();
+        });
+        common::report_traffic(&format!("scan {name}"), dev, || {
+            exclusive_scan(dev, &keys, ScanMode::Raw).unwrap();
+        });
+        common::report_traffic(&format!("compact {name}"), dev, || {
+            compact(dev, &values, &flags).unwrap();
+        });
         if let Some(g) = dev.gpu() {
             eprintln!("{name}: peak device bytes {}", g.memory().peak_bytes);
         }

@@ -84,6 +84,12 @@ fn bench(c: &mut Criterion) {
                 .1
             })
         });
+        common::report_traffic(&format!("sfm stage {name}"), &dev, || {
+            let writer =
+                StageWriter::begin(&out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
+            sfm::run(&dev, &run.join("cubemap"), &times, None, &SfmParams::default(), writer)
+                .unwrap();
+        });
         if let Some(g) = dev.gpu() {
             eprintln!("{name}: peak device bytes {}", g.memory().peak_bytes);
         }

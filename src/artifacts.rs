@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
-use crate::gpu::{Compute, CostModel, Traffic};
+use crate::gpu::{Compute, CostModel, KernelTime, Traffic};
 use crate::io::atomic::{ensure_writable_dir, write_atomic};
 
 /// Bump when a stage's outputs change meaning, so old runs are recomputed.
@@ -55,6 +55,11 @@ pub struct StageRecord {
     /// measurement (see `omnisplat info --cost-model`).
     #[serde(default)]
     pub modelled_gpu_seconds: Option<f64>,
+    /// Device seconds per kernel, measured with timestamp queries when the
+    /// run was profiled (`OMNISPLAT_PROFILE=1` on an adapter with
+    /// TIMESTAMP_QUERY); empty otherwise.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub kernel_device_seconds: std::collections::BTreeMap<String, KernelTime>,
     pub device: String,
     pub warnings: Vec<String>,
 }
@@ -192,6 +197,7 @@ impl StageWriter {
                 peak_device_bytes: 0,
                 gpu_traffic: Traffic::default(),
                 modelled_gpu_seconds: None,
+                kernel_device_seconds: Default::default(),
                 device: String::new(),
                 warnings: Vec::new(),
             },
@@ -276,6 +282,7 @@ impl StageWriter {
             self.record.gpu_traffic = traffic;
             self.record.modelled_gpu_seconds =
                 Some(CostModel::RTX_4080.estimate(&traffic).total_seconds);
+            self.record.kernel_device_seconds = g.kernel_times();
             // The stage is over: its idle buffers go back to the device.
             g.trim_pool();
         }

@@ -37,6 +37,7 @@ fn context(cap: Option<u64>) -> Option<GpuContext> {
             sentinel: Some(0xDEAD_BEEF),
             adapter_name: None,
             fail_allocations_after: None,
+            profile: false,
         })
         .unwrap(),
     )
@@ -186,4 +187,38 @@ fn readbacks_larger_than_the_staging_chunk_are_complete() {
     let d = ctx.traffic().since(&before);
     assert_eq!((d.submissions, d.host_waits), (1, 1), "{d:?}");
     assert_eq!(d.bytes_read_back, 40 << 20);
+}
+
+#[test]
+fn profiling_times_every_dispatch_by_kernel_when_the_adapter_has_timestamps() {
+    use omnisplat::kernels::prefix_sum::{self, ScanMode};
+    if common::gpu_or_skip("kernel timestamps").is_none() {
+        return;
+    }
+    let ctx = GpuContext::new(GpuOptions {
+        profile: true,
+        ..Default::default()
+    })
+    .unwrap();
+    if !ctx.profiling() {
+        eprintln!("SKIPPED: kernel timestamps: {} has no TIMESTAMP_QUERY", ctx.report().name);
+        return;
+    }
+    ctx.reset_peak_memory();
+    let words: Vec<u32> = (0..300_000u32).collect();
+    let input = SegmentedBuffer::from_words(&ctx, "scan input", &words).unwrap();
+    let before = ctx.traffic();
+    let mut batch = ctx.batch("timed");
+    let (out, _) = prefix_sum::record(&mut batch, &input, ScanMode::Raw).unwrap();
+    let slots = out.read_prefix(&mut batch, 3);
+    let back = batch.finish().unwrap();
+    assert_eq!(slots.words(&back), [0, 0, 1]);
+    let dispatches = ctx.traffic().since(&before).dispatches;
+    let times = ctx.kernel_times();
+    eprintln!("{times:?}");
+    let timed: u64 = times.values().map(|t| t.dispatches).sum();
+    assert_eq!(timed, dispatches);
+    assert!(times.contains_key("prefix_sum::scan_blocks"), "{times:?}");
+    assert!(times.contains_key("prefix_sum::reduce_blocks"), "{times:?}");
+    assert!(times.values().all(|t| t.seconds > 0.0 && t.seconds < 10.0), "{times:?}");
 }

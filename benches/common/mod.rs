@@ -20,3 +20,16 @@ pub fn env_or(name: &str, default: u32) -> u32 {
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
 }
+
+/// Run `call` once on `dev` and print what one call asks of the GPU
+/// (submissions, host waits, bytes each way, dispatches) and what the RTX 4080
+/// cost model makes of it: the number that shows a removed round trip even
+/// where only lavapipe is at hand. Nothing on the CPU path.
+pub fn report_traffic(what: &str, dev: &Compute, mut call: impl FnMut()) {
+    let Some(g) = dev.gpu() else { return };
+    let before = g.traffic();
+    call();
+    let t = g.traffic().since(&before);
+    let model = omnisplat::gpu::CostModel::RTX_4080.estimate(&t);
+    eprintln!("{what}: per call {}; {}", t.summary(), model.summary());
+}

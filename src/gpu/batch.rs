@@ -55,7 +55,17 @@ pub struct Batch<'a> {
     reads: Vec<Read>,
     /// Buffers the recorded commands use that nobody else keeps alive.
     keep: Vec<std::sync::Arc<TrackedBuffer>>,
+    /// Timestamp query sets and the kernel of each timed dispatch (profiling).
+    timed: Option<Timed>,
     open: bool,
+}
+
+/// Dispatches timed per query set: a begin and an end timestamp each.
+const TIMED_PER_SET: u32 = 128;
+
+struct Timed {
+    sets: Vec<wgpu::QuerySet>,
+    kernels: Vec<String>,
 }
 
 /// What a finished batch read back, one byte vector per [`ReadSlot`].
@@ -92,6 +102,10 @@ impl<'a> Batch<'a> {
             chunks: Vec::new(),
             reads: Vec::new(),
             keep: Vec::new(),
+            timed: ctx.profiling().then(|| Timed {
+                sets: Vec::new(),
+                kernels: Vec::new(),
+            }),
             open: true,
         }
     }
@@ -205,10 +219,27 @@ impl<'a> Batch<'a> {
         self.ctx
             .traffic_counters()
             .dispatched(grid.launched(), bytes_bound);
+        let slot = self.timed.as_mut().map(|t| {
+            let q = t.kernels.len() as u32;
+            if q % TIMED_PER_SET == 0 {
+                t.sets.push(self.ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("kernel timestamps"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: 2 * TIMED_PER_SET,
+                }));
+            }
+            t.kernels.push(format!("{}::{}", kernel.shader, kernel.entry));
+            ((q / TIMED_PER_SET) as usize, 2 * (q % TIMED_PER_SET))
+        });
+        let timed = &self.timed;
         let encoder = self.encoder.as_mut().expect("encoder present until submit");
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some(kernel.entry),
-            timestamp_writes: None,
+            timestamp_writes: slot.map(|(set, first)| wgpu::ComputePassTimestampWrites {
+                query_set: &timed.as_ref().expect("timed").sets[set],
+                beginning_of_pass_write_index: Some(first),
+                end_of_pass_write_index: Some(first + 1),
+            }),
         });
         pass.set_pipeline(kernel.pipeline());
         pass.set_bind_group(0, &group, &[]);
@@ -294,8 +325,12 @@ impl<'a> Batch<'a> {
         }
     }
 
-    /// Submit without waiting (no readbacks may be pending).
+    /// Submit without waiting (no readbacks may be pending). When profiling,
+    /// it waits to read the timestamps.
     pub fn submit(mut self) -> Result<()> {
+        if self.timed.as_ref().is_some_and(|t| !t.kernels.is_empty()) {
+            return self.finish().map(|_| ());
+        }
         if !self.reads.is_empty() {
             return Err(Error::Gpu {
                 context: self.label.clone(),
@@ -309,8 +344,30 @@ impl<'a> Batch<'a> {
         self.ctx.check(&self.label)
     }
 
+    /// Resolve the timestamp queries into buffers read with the batch.
+    fn read_timestamps(&mut self) -> Result<Vec<(ReadSlot, TrackedBuffer)>> {
+        let Some(timed) = self.timed.take() else {
+            return Ok(Vec::new());
+        };
+        let mut out = Vec::new();
+        for (s, set) in timed.sets.iter().enumerate() {
+            let used = (timed.kernels.len() as u32 - s as u32 * TIMED_PER_SET).min(TIMED_PER_SET);
+            let resolved = self.ctx.create_buffer(
+                "kernel timestamps",
+                2 * used as u64 * 8,
+                wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            )?;
+            self.encoder().resolve_query_set(set, 0..2 * used, &resolved, 0);
+            let slot = self.read(&resolved, 0, 2 * used as u64 * 8);
+            out.push((slot, resolved));
+        }
+        self.timed = Some(timed);
+        Ok(out)
+    }
+
     /// Submit, wait once, and return what was asked for with [`Batch::read`].
     pub fn finish(mut self) -> Result<Readback> {
+        let stamps = self.read_timestamps()?;
         self.write_uniforms();
         let mut encoder = self.encoder.take().expect("encoder present until submit");
         let reads = std::mem::take(&mut self.reads);
@@ -372,7 +429,21 @@ impl<'a> Batch<'a> {
         })();
         self.close();
         result?;
-        Ok(Readback { data })
+        let back = Readback { data };
+        if let Some(timed) = &self.timed {
+            let period_s = self.ctx.queue.get_timestamp_period() as f64 * 1e-9;
+            let mut kernels = timed.kernels.iter();
+            for (slot, _buffer) in &stamps {
+                let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(back.bytes(*slot));
+                for pair in ticks.chunks(2) {
+                    if let Some(k) = kernels.next() {
+                        let dt = pair[1].saturating_sub(pair[0]) as f64 * period_s;
+                        self.ctx.add_kernel_time(k.clone(), dt);
+                    }
+                }
+            }
+        }
+        Ok(back)
     }
 }
 

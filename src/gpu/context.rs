@@ -52,6 +52,10 @@ pub struct GpuOptions {
     /// [`Error::OutOfMemory`], as a full device would: the fault test of the
     /// stages' bad-input handling. `OMNISPLAT_GPU_OOM_AFTER` sets it.
     pub fail_allocations_after: Option<u64>,
+    /// Time every dispatch with timestamp queries when the adapter has
+    /// `TIMESTAMP_QUERY` (each batch then waits once to read them, so host
+    /// waits grow: a profiling mode, off by default). `OMNISPLAT_PROFILE=1`.
+    pub profile: bool,
 }
 
 /// What `omnisplat info` prints and every `stage.json` records.
@@ -165,6 +169,17 @@ pub struct GpuContext {
     traffic_mark: Mutex<Traffic>,
     /// Constant tables kernels read (uploaded once per device).
     constants: Mutex<HashMap<&'static str, Arc<TrackedBuffer>>>,
+    /// Dispatches are timed (profile option and TIMESTAMP_QUERY).
+    profiling: bool,
+    /// Device seconds per `shader::entry` since the stage mark.
+    kernel_times: Mutex<std::collections::BTreeMap<String, KernelTime>>,
+}
+
+/// Device time of one kernel over the dispatches timed since the stage mark.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct KernelTime {
+    pub dispatches: u64,
+    pub seconds: f64,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -191,6 +206,9 @@ impl GpuContext {
         if options.adapter_name.is_none() {
             options.adapter_name = std::env::var("OMNISPLAT_ADAPTER").ok();
         }
+        if std::env::var("OMNISPLAT_PROFILE").as_deref() == Ok("1") {
+            options.profile = true;
+        }
         if options.fail_allocations_after.is_none() {
             options.fail_allocations_after = std::env::var("OMNISPLAT_GPU_OOM_AFTER")
                 .ok()
@@ -216,9 +234,15 @@ impl GpuContext {
         // Ask for everything the adapter offers: the defaults cap storage
         // bindings at 128 MiB and buffers at 256 MiB even on a 16 GB card.
         let limits = adapter.limits();
+        let profiling =
+            options.profile && adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("omnisplat"),
-            required_features: wgpu::Features::empty(),
+            required_features: if profiling {
+                wgpu::Features::TIMESTAMP_QUERY
+            } else {
+                wgpu::Features::empty()
+            },
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::default(),
             memory_hints: wgpu::MemoryHints::Performance,
@@ -286,6 +310,8 @@ impl GpuContext {
             sentinel_src: Mutex::new(None),
             traffic_mark: Mutex::new(Traffic::default()),
             constants: Mutex::new(HashMap::new()),
+            profiling,
+            kernel_times: Mutex::new(std::collections::BTreeMap::new()),
         })
     }
 
@@ -351,6 +377,30 @@ impl GpuContext {
     pub fn reset_peak_memory(&self) {
         self.tracker.reset_peak();
         *self.traffic_mark.lock().unwrap_or_else(|p| p.into_inner()) = self.counters.snapshot();
+        self.kernel_times
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clear();
+    }
+
+    /// Whether dispatches are being timed (see [`GpuOptions::profile`]).
+    pub fn profiling(&self) -> bool {
+        self.profiling
+    }
+
+    pub(crate) fn add_kernel_time(&self, kernel: String, seconds: f64) {
+        let mut t = self.kernel_times.lock().unwrap_or_else(|p| p.into_inner());
+        let e = t.entry(kernel).or_default();
+        e.dispatches += 1;
+        e.seconds += seconds;
+    }
+
+    /// Device time per kernel since the stage mark (empty unless profiling).
+    pub fn kernel_times(&self) -> std::collections::BTreeMap<String, KernelTime> {
+        self.kernel_times
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Traffic since the last [`GpuContext::reset_peak_memory`].

@@ -15,7 +15,7 @@ mod segmented;
 mod transfer;
 
 pub use batch::{Batch, ReadSlot, Readback};
-pub use context::{AdapterReport, Compute, DeviceChoice, GpuContext, GpuOptions};
+pub use context::{AdapterReport, Compute, DeviceChoice, GpuContext, GpuOptions, KernelTime};
 pub use cost_model::{CostEstimate, CostModel};
 pub use counters::{Traffic, TrafficCounters};
 pub use dispatch::{fold_workgroups, WorkgroupGrid};

@@ -366,6 +366,7 @@ impl Contexts {
             sentinel: Some(SENTINEL),
             adapter_name: None,
             fail_allocations_after: None,
+            profile: false,
         })?);
         self.by_cap.insert(cap, ctx.clone());
         Ok(ctx)
