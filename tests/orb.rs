@@ -608,3 +608,71 @@ fn the_extractor_rejects_bad_input_and_handles_tiny_images() {
     }
     assert!(cells.iter().all(|&n| n <= 30), "{cells:?}");
 }
+
+/// The CPU fast path (compass pre-test, Harris and suppression on candidates
+/// only) finds exactly the reference's corners with the reference's scores.
+#[test]
+fn the_fast_cpu_detector_equals_the_reference() {
+    use omnisplat::kernels::conformance::random_words;
+    use omnisplat::kernels::orb_fast::{detect_cpu, fast_harris_reference, nms_reference};
+    let blocky = |w: u32, h: u32, seed: u64| -> Vec<u8> {
+        // Random 5x5 blocks: many corners, many equal-score ties.
+        let r = random_words((w * h) as u64, seed);
+        (0..h)
+            .flat_map(|y| (0..w).map(move |x| (x / 5 + 97 * (y / 5)) as usize))
+            .map(|b| (r[b % r.len()] & 0xff) as u8)
+            .collect()
+    };
+    let noise = |w: u32, h: u32, seed: u64| -> Vec<u8> {
+        random_words((w * h) as u64, seed).iter().map(|v| (v & 0xff) as u8).collect()
+    };
+    let cases: Vec<(Vec<u8>, u32, u32, u8)> = vec![
+        (blocky(200, 150, 1), 200, 150, 20),
+        (noise(97, 61, 2), 97, 61, 40),
+        (square(80, 60, 20, 15, 30), 80, 60, 40),
+        (vec![128; 50 * 40], 50, 40, 10),
+        (vec![0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(), 13, 13, 5),
+        (vec![7; 12 * 12], 12, 12, 0),
+    ];
+    for (img, w, h, t) in cases {
+        let fast = detect_cpu(&img, w, h, t).unwrap();
+        let kept = nms_reference(&fast_harris_reference(&img, w, h, t).unwrap(), w, h);
+        let want: Vec<(u32, u32, f32)> = kept
+            .iter()
+            .enumerate()
+            .filter(|(_, &s)| s > 0.0)
+            .map(|(i, &s)| (i as u32 % w, i as u32 / w, s))
+            .collect();
+        let got: Vec<(u32, u32, f32)> = fast.iter().map(|c| (c.x, c.y, c.score)).collect();
+        assert_eq!(got, want, "{w}x{h} threshold {t}");
+        if w == 200 {
+            assert!(got.len() > 50, "the blocky image has corners: {}", got.len());
+        }
+    }
+    assert!(detect_cpu(&[0u8; 10], 4, 4, 20).is_err());
+}
+
+/// The separable CPU pyramid equals the reference's integer steps bit for bit.
+#[test]
+fn the_fast_cpu_pyramid_equals_the_reference() {
+    use omnisplat::kernels::conformance::random_words;
+    use omnisplat::kernels::orb_pyramid::{resample_cpu, resample_reference};
+    for &(w, h, ow, oh, seed) in &[
+        (67u32, 45u32, 56u32, 38u32, 1u64),
+        (200, 150, 167, 125, 2),
+        (200, 150, 56, 42, 3),
+        (31, 17, 31, 17, 4),
+        (9, 7, 1, 1, 5),
+        (1, 1, 1, 1, 6),
+        (640, 3, 179, 1, 7),
+    ] {
+        let img: Vec<u8> = random_words((w * h) as u64, seed)
+            .iter()
+            .map(|v| (v & 0xff) as u8)
+            .collect();
+        let fast = resample_cpu(&img, w, h, ow, oh).unwrap();
+        let want = resample_reference(&img, w, h, ow, oh).unwrap();
+        assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}");
+    }
+    assert!(resample_cpu(&[0u8; 6], 3, 2, 4, 2).is_err());
+}

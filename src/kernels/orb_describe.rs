@@ -61,40 +61,64 @@ pub fn describe_reference(
 ) -> Result<Described> {
     check(gray, width, height, keypoints)?;
     let pattern = brief_pattern();
-    let mut descs = Vec::with_capacity(keypoints.len());
-    let mut angles = Vec::with_capacity(keypoints.len());
-    for &(kx, ky) in keypoints {
-        let (kx, ky) = (kx as i32, ky as i32);
-        let (mut m10, mut m01) = (0.0f32, 0.0f32);
-        for dy in -RADIUS..=RADIUS {
-            for dx in -RADIUS..=RADIUS {
-                if dx * dx + dy * dy <= RADIUS * RADIUS {
-                    let v = px(gray, width, height, kx + dx, ky + dy);
-                    m10 += dx as f32 * v;
-                    m01 += dy as f32 * v;
-                }
+    Ok(keypoints
+        .iter()
+        .map(|&k| describe_one(gray, width, height, &pattern, k))
+        .unzip())
+}
+
+/// The reference, keypoints in parallel (each is independent, so the
+/// result is the same): the CPU path.
+pub fn describe_cpu(
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    keypoints: &[(u32, u32)],
+) -> Result<Described> {
+    use rayon::prelude::*;
+    check(gray, width, height, keypoints)?;
+    let pattern = brief_pattern();
+    Ok(keypoints
+        .par_iter()
+        .map(|&k| describe_one(gray, width, height, &pattern, k))
+        .unzip())
+}
+
+/// Orientation by the intensity centroid, then the rotated BRIEF tests.
+fn describe_one(
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    pattern: &[[i32; 4]],
+    (kx, ky): (u32, u32),
+) -> (Descriptor, (f32, f32)) {
+    let (kx, ky) = (kx as i32, ky as i32);
+    let (mut m10, mut m01) = (0.0f32, 0.0f32);
+    for dy in -RADIUS..=RADIUS {
+        for dx in -RADIUS..=RADIUS {
+            if dx * dx + dy * dy <= RADIUS * RADIUS {
+                let v = px(gray, width, height, kx + dx, ky + dy);
+                m10 += dx as f32 * v;
+                m01 += dy as f32 * v;
             }
         }
-        let norm = (m10 * m10 + m01 * m01).sqrt();
-        let (c, s) = if norm > 0.0 {
-            (m10 / norm, m01 / norm)
-        } else {
-            (1.0, 0.0)
-        };
-        let mut d = [0u32; 8];
-        for (i, p) in pattern.iter().enumerate() {
-            let a = rotated((p[0], p[1]), c, s);
-            let b = rotated((p[2], p[3]), c, s);
-            if px(gray, width, height, kx + a.0, ky + a.1)
-                < px(gray, width, height, kx + b.0, ky + b.1)
-            {
-                d[i / 32] |= 1 << (i % 32);
-            }
-        }
-        descs.push(d);
-        angles.push((c, s));
     }
-    Ok((descs, angles))
+    let norm = (m10 * m10 + m01 * m01).sqrt();
+    let (c, s) = if norm > 0.0 {
+        (m10 / norm, m01 / norm)
+    } else {
+        (1.0, 0.0)
+    };
+    let mut d = [0u32; 8];
+    for (i, p) in pattern.iter().enumerate() {
+        let a = rotated((p[0], p[1]), c, s);
+        let b = rotated((p[2], p[3]), c, s);
+        if px(gray, width, height, kx + a.0, ky + a.1) < px(gray, width, height, kx + b.0, ky + b.1)
+        {
+            d[i / 32] |= 1 << (i % 32);
+        }
+    }
+    (d, (c, s))
 }
 
 fn check(gray: &[u8], width: u32, height: u32, keypoints: &[(u32, u32)]) -> Result<()> {
@@ -121,7 +145,7 @@ pub fn describe(
     keypoints: &[(u32, u32)],
 ) -> Result<Described> {
     match compute {
-        Compute::Cpu => describe_reference(gray, width, height, keypoints),
+        Compute::Cpu => describe_cpu(gray, width, height, keypoints),
         Compute::Gpu(ctx) => describe_gpu(ctx, gray, width, height, keypoints),
     }
 }

@@ -157,12 +157,89 @@ pub fn detect(
     threshold: u8,
 ) -> Result<Vec<Corner>> {
     match compute {
-        Compute::Cpu => {
-            let s = fast_harris_reference(gray, width, height, threshold)?;
-            Ok(corners_of(&nms_reference(&s, width, height), width))
-        }
+        Compute::Cpu => detect_cpu(gray, width, height, threshold),
         Compute::Gpu(ctx) => detect_gpu(ctx, gray, width, height, threshold),
     }
+}
+
+// ---------- CPU fast path ----------
+
+/// Any run of 9 contiguous circle pixels holds at least two of the four
+/// compass pixels (0, 4, 8, 12), so a pixel with fewer than two compass
+/// pixels brighter (or darker) than the threshold cannot be a FAST-9
+/// corner: most pixels are rejected after four loads instead of sixteen.
+fn may_be_fast9(gray: &[u8], w: usize, x: usize, y: usize, t: i32) -> bool {
+    let c = gray[y * w + x] as i32;
+    let compass = [
+        gray[(y - 3) * w + x] as i32,
+        gray[y * w + x + 3] as i32,
+        gray[(y + 3) * w + x] as i32,
+        gray[y * w + x - 3] as i32,
+    ];
+    let bright = compass.iter().filter(|&&v| v > c + t).count();
+    let dark = compass.iter().filter(|&&v| v < c - t).count();
+    bright >= 2 || dark >= 2
+}
+
+/// The corners [`fast_harris_reference`] + [`nms_reference`] find, with the
+/// same scores, at a fraction of the cost: the compass test rejects most
+/// pixels early, Harris is computed for candidates only, and suppression
+/// visits candidates only. `--device auto` runs this wherever there is no
+/// hardware GPU, so it is the path most users without one meet.
+pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result<Vec<Corner>> {
+    check(gray, width, height)?;
+    let (w, h) = (width as usize, height as usize);
+    if w <= 2 * BORDER || h <= 2 * BORDER {
+        return Ok(Vec::new());
+    }
+    let t = threshold as i32;
+    // Candidates per row: (x, Harris score), in x order.
+    let rows: Vec<Vec<(usize, f32)>> = (0..h)
+        .into_par_iter()
+        .map(|y| {
+            if y < BORDER || y + BORDER >= h {
+                return Vec::new();
+            }
+            (BORDER..w - BORDER)
+                .filter(|&x| may_be_fast9(gray, w, x, y, t) && is_fast9(gray, w, x, y, t))
+                .map(|x| (x, harris(gray, w, x, y).max(1e-6)))
+                .collect()
+        })
+        .collect();
+    // A dense score image for the neighbour look-ups of the suppression.
+    let mut score = vec![0.0f32; w * h];
+    for (y, row) in rows.iter().enumerate() {
+        for &(x, s) in row {
+            score[y * w + x] = s;
+        }
+    }
+    let kept: Vec<Vec<Corner>> = rows
+        .par_iter()
+        .enumerate()
+        .map(|(y, row)| {
+            row.iter()
+                .filter(|&&(x, s)| {
+                    (-1..=1i64).all(|dy| {
+                        (-1..=1i64).all(|dx| {
+                            let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                            if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                                return true;
+                            }
+                            let o = score[ny as usize * w + nx as usize];
+                            let earlier = dy < 0 || (dy == 0 && dx < 0);
+                            !(o > s || (o == s && earlier))
+                        })
+                    })
+                })
+                .map(|&(x, s)| Corner {
+                    x: x as u32,
+                    y: y as u32,
+                    score: s,
+                })
+                .collect()
+        })
+        .collect();
+    Ok(kept.into_iter().flatten().collect())
 }
 
 /// Record FAST + Harris and NMS of an image already on the device (`image`:

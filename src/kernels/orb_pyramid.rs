@@ -125,6 +125,92 @@ pub fn resample_reference(
     Ok(out)
 }
 
+/// The footprint of each output column (or row) over the input: first
+/// input index and the overlap weight of each input it touches.
+struct Taps {
+    first: Vec<u32>,
+    /// Offsets into `weights` per output, plus one past the end.
+    start: Vec<usize>,
+    weights: Vec<u32>,
+}
+
+impl Taps {
+    fn new(input: u32, output: u32) -> Taps {
+        let mut t = Taps {
+            first: Vec::with_capacity(output as usize),
+            start: vec![0],
+            weights: Vec::new(),
+        };
+        for o in 0..output {
+            let (a, b) = (o * input, o * input + input);
+            t.first.push(a / output);
+            for i in a / output..=(b - 1) / output {
+                t.weights.push(b.min((i + 1) * output) - a.max(i * output));
+            }
+            t.start.push(t.weights.len());
+        }
+        t
+    }
+
+    fn of(&self, o: usize) -> (usize, &[u32]) {
+        (self.first[o] as usize, &self.weights[self.start[o]..self.start[o + 1]])
+    }
+}
+
+/// [`resample_reference`]'s result by the same integer steps, arranged for
+/// speed: a footprint row's mean does not depend on the output row, so each
+/// (input row, output column) mean is computed once (the reference computes
+/// it for every output row that overlaps the input row), with the overlap
+/// weights precomputed per column and per row. The arithmetic is the same
+/// integer arithmetic, so the levels are bit-identical.
+pub fn resample_cpu(
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    out_width: u32,
+    out_height: u32,
+) -> Result<Vec<u8>> {
+    check_input(gray, width, height)?;
+    if out_width > width || out_height > height {
+        return Err(Error::InvalidArgument(format!(
+            "the pyramid only shrinks: {width}x{height} -> {out_width}x{out_height}"
+        )));
+    }
+    let (iw, ih, ow, oh) = (width, height, out_width, out_height);
+    let mut out = vec![0u8; ow as usize * oh as usize];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let (cols, rows) = (Taps::new(iw, ow), Taps::new(ih, oh));
+    // Row means in 1/256 grey levels, rounded, per input row and output column.
+    let mut means = vec![0u32; ih as usize * ow as usize];
+    means
+        .par_chunks_mut(ow as usize)
+        .enumerate()
+        .for_each(|(j, row_means)| {
+            let src = &gray[j * iw as usize..(j + 1) * iw as usize];
+            for (ox, m) in row_means.iter_mut().enumerate() {
+                let (i0, w) = cols.of(ox);
+                let row: u32 = w.iter().zip(&src[i0..]).map(|(&w, &p)| w * p as u32).sum();
+                *m = (row * 256 + iw / 2) / iw;
+            }
+        });
+    out.par_chunks_mut(ow as usize)
+        .enumerate()
+        .for_each(|(oy, row_out)| {
+            let (j0, wy) = rows.of(oy);
+            for (ox, px) in row_out.iter_mut().enumerate() {
+                let acc: u32 = wy
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &w)| w * means[(j0 + k) * ow as usize + ox])
+                    .sum();
+                *px = ((acc + ih * 128) / (ih * 256)) as u8;
+            }
+        });
+    Ok(out)
+}
+
 /// CPU reference: `gray` shrunk by `scale` (see [`level_size`]).
 pub fn downsample_reference(gray: &[u8], width: u32, height: u32, scale: f32) -> Result<GrayImage> {
     let (w, h) = level_size(width, height, scale)?;
@@ -160,7 +246,14 @@ pub fn pyramid(
     match compute {
         Compute::Cpu => scales
             .iter()
-            .map(|&s| downsample_reference(gray, width, height, s))
+            .map(|&s| {
+                let (w, h) = level_size(width, height, s)?;
+                Ok(GrayImage {
+                    width: w,
+                    height: h,
+                    pixels: resample_cpu(gray, width, height, w, h)?,
+                })
+            })
             .collect(),
         Compute::Gpu(ctx) => pyramid_gpu(ctx, gray, width, height, scales),
     }
