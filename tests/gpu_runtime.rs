@@ -222,3 +222,19 @@ fn profiling_times_every_dispatch_by_kernel_when_the_adapter_has_timestamps() {
     assert!(times.contains_key("prefix_sum::reduce_blocks"), "{times:?}");
     assert!(times.values().all(|t| t.seconds > 0.0 && t.seconds < 10.0), "{times:?}");
 }
+
+#[test]
+fn a_lost_device_is_a_device_lost_error_not_a_panic() {
+    use omnisplat::kernels::prefix_sum::{self, ScanMode};
+    let Some(ctx) = context(None) else { return };
+    let words: Vec<u32> = (0..5000u32).collect();
+    let ctx = std::sync::Arc::new(ctx);
+    let compute = Compute::Gpu(ctx.clone());
+    assert!(prefix_sum::exclusive_scan(&compute, &words, ScanMode::Raw).is_ok());
+    ctx.destroy_device();
+    match prefix_sum::exclusive_scan(&compute, &words, ScanMode::Raw) {
+        Err(Error::DeviceLost(why)) => eprintln!("lost: {why}"),
+        Err(e) => panic!("expected DeviceLost, got {e:?}"),
+        Ok(_) => panic!("a scan on a destroyed device succeeded"),
+    }
+}

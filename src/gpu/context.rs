@@ -383,6 +383,12 @@ impl GpuContext {
             .clear();
     }
 
+    /// Destroy the device, as a driver reset would: every later call fails
+    /// with [`Error::DeviceLost`]. For the fault tests of lost-device handling.
+    pub fn destroy_device(&self) {
+        self.device.destroy();
+    }
+
     /// Whether dispatches are being timed (see [`GpuOptions::profile`]).
     pub fn profiling(&self) -> bool {
         self.profiling
