@@ -11,7 +11,7 @@
 
 mod common;
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, Criterion, Throughput};
 use omnisplat::geometry::cubemap::Face;
 use omnisplat::kernels::conformance::random_words;
 use omnisplat::kernels::erp_cubemap::{erp_to_face_reference, Filter};
@@ -23,20 +23,21 @@ use omnisplat::synth::{render, scene::Scene, trajectory};
 
 use common::env_or;
 
+/// The benchmark's face: the right face of the synthetic campus at the
+/// drive's start, rendered at four times the face's side.
+fn face_image(face: u32) -> Vec<u8> {
+    let scene = Scene::campus(1);
+    let pose = trajectory::rig_pose(0) * omnisplat::synth::true_extrinsic().inverse();
+    let (erp, _) = render::render_erp(&scene, &pose, 4 * face);
+    gray(&erp_to_face_reference(&erp, Face::R, face, Filter::Bilinear))
+}
+
 fn bench(c: &mut Criterion) {
     let face = env_or("OMNISPLAT_BENCH_ORB_FACE", 1920);
     let n_desc = env_or("OMNISPLAT_BENCH_ORB_DESCRIPTORS", 5000) as u64;
     let devices = common::devices("cpu reference");
 
-    let scene = Scene::campus(1);
-    let pose = trajectory::rig_pose(0) * omnisplat::synth::true_extrinsic().inverse();
-    let (erp, _) = render::render_erp(&scene, &pose, 4 * face);
-    let img = gray(&erp_to_face_reference(
-        &erp,
-        Face::R,
-        face,
-        Filter::Bilinear,
-    ));
+    let img = face_image(face);
     let params = OrbParams::default();
     let features = extract(&devices[0].1, &img, face, face, &params)
         .unwrap()
@@ -118,4 +119,44 @@ fn bench(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench);
-criterion_main!(benches);
+/// Our CPU extractor on the benchmark's face beside OpenCV's ORB on the same
+/// pixels (`benches/peers/orb_peer.py`), both the median of 10 calls.
+fn compare_with_peer() {
+    let face = env_or("OMNISPLAT_BENCH_ORB_FACE", 1920);
+    let img = face_image(face);
+    let params = OrbParams::default();
+    let mut found = 0;
+    let seconds = common::median_seconds(10, || {
+        found = extract(&omnisplat::gpu::Compute::Cpu, &img, face, face, &params)
+            .unwrap()
+            .len()
+    });
+    println!(
+        "\nOURS omnisplat ORB (cpu, {} threads): {found} features on {face}x{face} in {:.1} ms ({:.1} k features/s)",
+        rayon::current_num_threads(),
+        seconds * 1e3,
+        found as f64 / seconds / 1e3
+    );
+    let path = std::env::temp_dir().join(format!("omnisplat-orb-face-{face}.png"));
+    image::GrayImage::from_raw(face, face, img)
+        .expect("face size")
+        .save(&path)
+        .expect("write the face for the peer");
+    common::run_peer(
+        "benches/peers/orb_peer.py",
+        "cv2",
+        "opencv-python-headless",
+        &[path.to_string_lossy().into_owned(), "10".into()],
+    );
+}
+
+fn main() {
+    benches();
+    criterion::Criterion::default()
+        .configure_from_args()
+        .final_summary();
+    // `cargo test --benches` runs each benchmark once, without `--bench`: no peer there.
+    if std::env::args().any(|a| a == "--bench") {
+        compare_with_peer();
+    }
+}

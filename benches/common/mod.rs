@@ -33,3 +33,40 @@ pub fn report_traffic(what: &str, dev: &Compute, mut call: impl FnMut()) {
     let model = omnisplat::gpu::CostModel::RTX_4080.estimate(&t);
     eprintln!("{what}: per call {}; {}", t.summary(), model.summary());
 }
+
+/// Median seconds per call of `run` over `repeats` calls, after one warm-up.
+pub fn median_seconds(repeats: usize, mut run: impl FnMut()) -> f64 {
+    run();
+    let mut times: Vec<f64> = (0..repeats)
+        .map(|_| {
+            let start = std::time::Instant::now();
+            run();
+            start.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[repeats / 2]
+}
+
+/// Run a peer script (`benches/peers/`) when `python3` imports its packages
+/// and forward its lines; otherwise a visible `SKIPPED: peer ...` line.
+pub fn run_peer(script: &str, imports: &str, install: &str, args: &[String]) {
+    use std::process::Command;
+    let importable = Command::new("python3")
+        .args(["-c", &format!("import {imports}")])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !importable {
+        println!("SKIPPED: peer {script} (pip install {install})");
+        return;
+    }
+    match Command::new("python3").arg(script).args(args).output() {
+        Ok(out) if out.status.success() => print!("{}", String::from_utf8_lossy(&out.stdout)),
+        Ok(out) => println!(
+            "SKIPPED: peer {script} failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        ),
+        Err(e) => println!("SKIPPED: peer {script} ({e})"),
+    }
+}

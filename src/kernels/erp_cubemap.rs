@@ -3,6 +3,10 @@
 //!
 //! Output: six square faces in the order F R B L U D, each a 90° PINHOLE
 //! camera described by [`crate::geometry::cubemap::FaceCamera`].
+//!
+//! CPU: [`erp_to_cubemap`] on `Compute::Cpu` gathers through a precomputed
+//! [`CubemapMap`] (bit for bit the reference); [`erp_to_face_reference`]
+//! stays the plain reference that the conformance cases compare against.
 
 use rayon::prelude::*;
 
@@ -216,7 +220,11 @@ pub fn erp_to_face_reference(
     PackedImage::new(size, size, pixels)
 }
 
-/// All six faces, F R B L U D, on whichever device `compute` holds.
+/// All six faces, F R B L U D, on whichever device `compute` holds. On the
+/// CPU this one-off call runs the reference (building a sampling map costs
+/// about as much as one reference conversion); a caller with many panoramas
+/// of one shape, like the cubemap stage, builds a
+/// [`super::erp_cubemap_cpu::CubemapMap`] once and gathers through it.
 pub fn erp_to_cubemap(
     compute: &Compute,
     erp: &PackedImage,

@@ -17,6 +17,10 @@
 //! recovered from the key by the inverse hash; `compact` (indices mode)
 //! returns the flagged indices in order. A sweep over several `n` repeats
 //! only the last two steps.
+//!
+//! CPU: [`sweep`] on `Compute::Cpu` runs [`sweep_cpu`] (a parallel counting
+//! sort by bin); [`sweep_reference`] stays the plain reference that the
+//! conformance cases and the fast path are checked against.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -24,6 +28,7 @@ use std::sync::Arc;
 use serde::Serialize;
 
 use super::conformance::{random_words, CaseReport, CaseSpec};
+pub use super::prism_cpu::sweep_cpu;
 use super::prefix_sum::ScanMode;
 use super::radix_sort::SortOptions;
 use super::{compact, prefix_sum, radix_sort};
@@ -313,7 +318,7 @@ pub fn sweep(
     ns.iter().try_for_each(|&n| validate_n(n))?;
     validate_points(rgb.len())?;
     match compute {
-        Compute::Cpu => Ok(sweep_reference(rgb, options, ns)),
+        Compute::Cpu => Ok(sweep_cpu(rgb, options, ns)),
         Compute::Gpu(ctx) => {
             let colours = SegmentedBuffer::from_words(ctx, "prism colours", &pack_rgb(rgb))?;
             sweep_gpu(ctx, &colours, options, ns)

@@ -17,6 +17,7 @@ use crate::gpu::Compute;
 
 use crate::io::image::{load_image, save_png};
 use crate::kernels::erp_cubemap::{self, default_face_size, Filter};
+use crate::kernels::erp_cubemap_cpu;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct CubemapParams {
@@ -141,13 +142,19 @@ pub fn convert(
     let bar = crate::progress::bar(files.len() as u64, "cubemap");
     let mut frames = Vec::with_capacity(files.len());
     let mut rows = Vec::new();
+    // The CPU sampling map, built for the first panorama and reused while the
+    // shape stays the same (it is freed with the stage, not kept in a cache).
+    let mut cpu_map = None;
     for (path, &(w, h, size)) in files.iter().zip(&shapes) {
         let erp = load_image(path)?;
         if (erp.width, erp.height) != (w, h) {
             return Err(Error::bad_file(path, "image size changed while reading"));
         }
-        let faces = erp_cubemap::erp_to_cubemap(compute, &erp, size, filter)
-            .map_err(|e| Error::bad_file(path, e.to_string()))?;
+        let faces = match compute {
+            Compute::Cpu => erp_cubemap_cpu::erp_to_cubemap_cpu(&mut cpu_map, &erp, size, filter),
+            Compute::Gpu(_) => erp_cubemap::erp_to_cubemap(compute, &erp, size, filter),
+        }
+        .map_err(|e| Error::bad_file(path, e.to_string()))?;
         let name = frame_name(path);
         let mut cameras = Vec::with_capacity(6);
         for (face, img) in Face::ALL.iter().zip(&faces) {
