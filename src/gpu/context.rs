@@ -506,28 +506,9 @@ impl GpuContext {
     /// A storage buffer kernels read and write, that transfers can reach;
     /// from the pool when one of its size class is idle (see [`super::memory`]).
     pub fn storage_buffer(&self, label: &str, size: u64) -> Result<TrackedBuffer> {
-        let usage = wgpu::BufferUsages::STORAGE
-            | wgpu::BufferUsages::COPY_SRC
-            | wgpu::BufferUsages::COPY_DST;
-        if size > self.limits.max_buffer_size {
-            return Err(Error::OverLimit {
-                what: format!("buffer '{label}'"),
-                requested: size,
-                limit: self.limits.max_buffer_size,
-                limit_name: "max_buffer_size",
-            });
-        }
-        let size = size.max(4).next_multiple_of(4);
-        let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
-        let (buffer, fresh) = match self.pool.take(capacity, usage) {
-            Some(b) => (b, false),
-            None => {
-                self.pool.make_room(capacity, &self.tracker);
-                (self.raw_buffer(label, capacity, usage)?, true)
-            }
-        };
-        let tracked =
-            TrackedBuffer::pooled(buffer, size, self.tracker.clone(), self.pool.clone(), fresh);
+        let tracked = self.pooled_buffer(label, size, |capacity, usage| {
+            self.pool.take(capacity, usage)
+        })?;
         if let Some(word) = self.options.sentinel {
             self.fill_words(&tracked, word);
         }
@@ -535,13 +516,27 @@ impl GpuContext {
     }
 
     /// A storage buffer for a recording batch whose contents only that
-    /// batch's commands produce (see [`super::Batch::scratch`]).
+    /// batch's commands produce (see [`super::Batch::scratch`]); it may be one
+    /// the batch released, unless it is in `exclude` (still to be read back).
     pub(crate) fn scratch_buffer(
         &self,
         label: &str,
         size: u64,
         exclude: &[wgpu::Buffer],
-    ) -> Result<(TrackedBuffer, bool)> {
+    ) -> Result<TrackedBuffer> {
+        self.pooled_buffer(label, size, |capacity, usage| {
+            self.pool.take_scratch(capacity, usage, exclude)
+        })
+    }
+
+    /// A pooled storage buffer: what `take` finds idle in the pool, else a
+    /// new allocation of the size class (after making room under the cap).
+    fn pooled_buffer(
+        &self,
+        label: &str,
+        size: u64,
+        take: impl FnOnce(u64, wgpu::BufferUsages) -> Option<wgpu::Buffer>,
+    ) -> Result<TrackedBuffer> {
         let usage = wgpu::BufferUsages::STORAGE
             | wgpu::BufferUsages::COPY_SRC
             | wgpu::BufferUsages::COPY_DST;
@@ -555,15 +550,18 @@ impl GpuContext {
         }
         let size = size.max(4).next_multiple_of(4);
         let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
-        let (buffer, fresh) = match self.pool.take_scratch(capacity, usage, exclude) {
+        let (buffer, fresh) = match take(capacity, usage) {
             Some(b) => (b, false),
             None => {
                 self.pool.make_room(capacity, &self.tracker);
                 (self.raw_buffer(label, capacity, usage)?, true)
             }
         };
-        Ok((
-            TrackedBuffer::pooled(buffer, size, self.tracker.clone(), self.pool.clone(), fresh),
+        Ok(TrackedBuffer::pooled(
+            buffer,
+            size,
+            self.tracker.clone(),
+            self.pool.clone(),
             fresh,
         ))
     }

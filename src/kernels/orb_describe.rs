@@ -67,8 +67,8 @@ pub fn describe_reference(
         .unzip())
 }
 
-/// The reference, keypoints in parallel (each is independent, so the
-/// result is the same): the CPU path.
+/// The reference with the keypoints in parallel (each is independent, so
+/// the result is the same): the CPU path.
 pub fn describe_cpu(
     gray: &[u8],
     width: u32,

@@ -80,6 +80,16 @@ fn sizes(width: u32, height: u32, scales: &[f32]) -> Result<Vec<(u32, u32)>> {
         .collect()
 }
 
+fn check_resample(gray: &[u8], width: u32, height: u32, out_width: u32, out_height: u32) -> Result<()> {
+    check_input(gray, width, height)?;
+    if out_width > width || out_height > height {
+        return Err(Error::InvalidArgument(format!(
+            "the pyramid only shrinks: {width}x{height} -> {out_width}x{out_height}"
+        )));
+    }
+    Ok(())
+}
+
 /// CPU reference: `gray` (`width` x `height`) area-resampled to
 /// `out_width` x `out_height` (each at most the input's side), with the
 /// shader's integer steps.
@@ -90,12 +100,7 @@ pub fn resample_reference(
     out_width: u32,
     out_height: u32,
 ) -> Result<Vec<u8>> {
-    check_input(gray, width, height)?;
-    if out_width > width || out_height > height {
-        return Err(Error::InvalidArgument(format!(
-            "the pyramid only shrinks: {width}x{height} -> {out_width}x{out_height}"
-        )));
-    }
+    check_resample(gray, width, height, out_width, out_height)?;
     let (iw, ih, ow, oh) = (width, height, out_width, out_height);
     let mut out = vec![0u8; ow as usize * oh as usize];
     if out.is_empty() {
@@ -170,12 +175,7 @@ pub fn resample_cpu(
     out_width: u32,
     out_height: u32,
 ) -> Result<Vec<u8>> {
-    check_input(gray, width, height)?;
-    if out_width > width || out_height > height {
-        return Err(Error::InvalidArgument(format!(
-            "the pyramid only shrinks: {width}x{height} -> {out_width}x{out_height}"
-        )));
-    }
+    check_resample(gray, width, height, out_width, out_height)?;
     let (iw, ih, ow, oh) = (width, height, out_width, out_height);
     let mut out = vec![0u8; ow as usize * oh as usize];
     if out.is_empty() {
