@@ -2,8 +2,11 @@
 //
 //   splat_depth   : every point writes its range into a reduced-resolution
 //                   ERP depth buffer over a small disc (its footprint at that
-//                   range), keeping the minimum (atomicMin on the f32 bits,
-//                   which order like the floats for positive values).
+//                   range), keeping the minimum: atomicMax of the inverted f32
+//                   bits (positive floats order like their bits, so inverted
+//                   they order in reverse). A cleared (zero) word is an empty
+//                   pixel, so the host clears the buffer on the device instead
+//                   of uploading a "far" value per pixel every frame.
 //   sample_colour : a point is visible when its range is within tolerance of
 //                   the depth buffer at its pixel; a visible point takes the
 //                   frame's colour (bilinear, longitude wraps) if this frame
@@ -99,11 +102,11 @@ fn splat_depth(
     let centre = vec2<i32>(floor(px + vec2<f32>(0.5)));
     let px_angle = 2.0 * PI / f32(params.depth_width);
     let radius = min(i32(floor(atan(params.splat_m / r) / px_angle + 0.5)), MAX_SPLAT);
-    let bits = bitcast<u32>(r);
+    let inverted = ~bitcast<u32>(r);
     for (var dy = -radius; dy <= radius; dy = dy + 1) {
         for (var dx = -radius; dx <= radius; dx = dx + 1) {
             if dx * dx + dy * dy <= radius * radius {
-                atomicMin(&depth[depth_index(centre.x + dx, centre.y + dy)], bits);
+                atomicMax(&depth[depth_index(centre.x + dx, centre.y + dy)], inverted);
             }
         }
     }
@@ -140,7 +143,9 @@ fn sample_colour(
         return;
     }
     let pd = pixel(ll, params.depth_width, params.depth_height);
-    let z = bitcast<f32>(depth_in[depth_index(i32(floor(pd.x + 0.5)), i32(floor(pd.y + 0.5)))]);
+    let stored = depth_in[depth_index(i32(floor(pd.x + 0.5)), i32(floor(pd.y + 0.5)))];
+    // Empty (no splat reached it): as far as a float goes, like the reference.
+    let z = select(bitcast<f32>(~stored), 3.4028235e38, stored == 0u);
     if r > z + max(params.tol_abs, params.tol_rel * z) {
         return; // occluded
     }

@@ -315,10 +315,8 @@ pub fn colorize_gpu(
         let (dw, dh) = check(&view, opts)?;
         let (w, h) = (view.image.width, view.image.height);
         ctx.check_binding("one frame", w as u64 * h as u64 * 4)?;
-        let depth = ctx.upload_words(
-            "colorize depth",
-            &vec![f32::MAX.to_bits(); (dw * dh) as usize],
-        )?;
+        // Cleared on the device: zero is an empty pixel (see the shader).
+        let depth = ctx.storage_buffer("colorize depth", dw as u64 * dh as u64 * 4)?;
         let image = ctx.upload_words("colorize frame", &view.image.pixels)?;
         let m = rows(&view.cam_from_world);
         let params = Params {
@@ -345,6 +343,7 @@ pub fn colorize_gpu(
         // One submission per frame and no wait: the frame's buffers go back
         // to the pool and the next frame's writes queue behind this work.
         let mut batch = ctx.batch("colorize frame");
+        batch.clear(&depth, dw as u64 * dh as u64 * 4);
         batch.dispatch(
             &splat,
             &params,
