@@ -96,7 +96,8 @@ impl Compute {
             DeviceChoice::Gpu => Ok(Compute::Gpu(Arc::new(GpuContext::new(options)?))),
             DeviceChoice::Auto => match GpuContext::new(options) {
                 Ok(ctx) if ctx.report().software => {
-                    tracing::warn!(
+                    // Expected on machines without a GPU: a note, not a warning.
+                    tracing::info!(
                         "the only GPU adapter is a software one ({}); running the CPU paths, which are faster (pass --device gpu to use it)",
                         ctx.report().name
                     );
