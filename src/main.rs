@@ -15,7 +15,7 @@ use omnisplat::stages;
     about = "Omnidirectional RGB + LiDAR logs to 3D Gaussian Splatting digital twins"
 )]
 struct Cli {
-    /// Where heavy kernels run: auto (GPU if any, else CPU), gpu (fail without one), cpu (reference paths).
+    /// Where heavy kernels run: auto (a hardware GPU if any, else the CPU paths), gpu (any adapter, lavapipe included; fail without one), cpu.
     #[arg(long, global = true, value_enum, default_value_t = DeviceChoice::Auto)]
     device: DeviceChoice,
 
@@ -335,9 +335,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Compute::Cpu => {
                 if json {
-                    println!("{{\"name\": \"cpu\", \"backend\": \"cpu reference paths\", \"software\": true}}");
+                    println!("{{\"name\": \"cpu\", \"backend\": \"cpu paths\", \"software\": true}}");
                 } else {
-                    println!("device:    cpu (reference paths; no GPU adapter in use)");
+                    println!("device:    cpu (the CPU paths; no GPU adapter in use)");
                 }
             }
         },

@@ -2,7 +2,7 @@
 //!
 //! `--device auto|gpu|cpu` maps to [`DeviceChoice`]. `auto` opens the best
 //! adapter it finds (a real GPU before a software one such as lavapipe) and
-//! falls back to the CPU reference paths, saying so once; `gpu` fails with
+//! falls back to the CPU paths, saying so once; `gpu` fails with
 //! [`Error::NoAdapter`] instead; `cpu` never touches wgpu. When the best
 //! adapter is a software one (lavapipe, WARP), `auto` also runs the CPU paths,
 //! saying so once: a software rasterizer is slower than the CPU reference in
@@ -26,12 +26,12 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
-    /// A GPU adapter when there is one, else the CPU reference paths.
+    /// A hardware GPU adapter when there is one, else the CPU paths.
     #[default]
     Auto,
     /// A GPU adapter (hardware or software Vulkan); an error when none opens.
     Gpu,
-    /// The CPU reference paths only.
+    /// The CPU paths only (fast paths where a stage has one, else the references).
     Cpu,
 }
 
@@ -106,7 +106,7 @@ impl Compute {
                 Ok(ctx) => Ok(Compute::Gpu(Arc::new(ctx))),
                 Err(Error::NoAdapter(why)) => {
                     tracing::warn!(
-                        "no GPU adapter ({why}); running the CPU reference paths (pass --device gpu to make this an error)"
+                        "no GPU adapter ({why}); running the CPU paths (pass --device gpu to make this an error)"
                     );
                     Ok(Compute::Cpu)
                 }
@@ -126,7 +126,7 @@ impl Compute {
     pub fn device_name(&self) -> String {
         match self {
             Compute::Gpu(g) => format!("{} ({})", g.report().name, g.report().backend),
-            Compute::Cpu => "cpu (reference paths)".to_string(),
+            Compute::Cpu => "cpu".to_string(),
         }
     }
 
