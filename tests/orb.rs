@@ -665,14 +665,19 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
         (9, 7, 1, 1, 5),
         (1, 1, 1, 1, 6),
         (640, 3, 179, 1, 7),
+        (1920, 16, 1600, 13, 8),
+        (1000, 997, 279, 278, 9),
     ] {
-        let img: Vec<u8> = random_words((w * h) as u64, seed)
+        let random: Vec<u8> = random_words((w * h) as u64, seed)
             .iter()
             .map(|v| (v & 0xff) as u8)
             .collect();
-        let fast = resample_cpu(&img, w, h, ow, oh).unwrap();
-        let want = resample_reference(&img, w, h, ow, oh).unwrap();
-        assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}");
+        // Random levels, and the extremes where a rounding would show first.
+        for img in [random, vec![255; (w * h) as usize], vec![0; (w * h) as usize]] {
+            let fast = resample_cpu(&img, w, h, ow, oh).unwrap();
+            let want = resample_reference(&img, w, h, ow, oh).unwrap();
+            assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}");
+        }
     }
     assert!(resample_cpu(&[0u8; 6], 3, 2, 4, 2).is_err());
 }
