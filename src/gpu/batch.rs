@@ -30,7 +30,7 @@ use crate::error::{Error, Result};
 pub(crate) const UNIFORM_CHUNK: u64 = 64 << 10;
 /// Bytes copied back per wait at most: more than this is read in rounds, so
 /// reading a 256 MiB result never doubles the device footprint.
-pub(crate) const STAGING_MAX: u64 = 64 << 20;
+pub const STAGING_MAX: u64 = 64 << 20;
 
 /// A readback requested from a batch; redeem it on the [`Readback`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

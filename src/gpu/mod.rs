@@ -14,7 +14,7 @@ mod pipeline;
 mod segmented;
 mod transfer;
 
-pub use batch::{Batch, ReadSlot, Readback};
+pub use batch::{Batch, ReadSlot, Readback, STAGING_MAX};
 pub use context::{AdapterReport, Compute, DeviceChoice, GpuContext, GpuOptions, KernelTime};
 pub use cost_model::{CostEstimate, CostModel};
 pub use counters::{Traffic, TrafficCounters};

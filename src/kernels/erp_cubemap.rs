@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::{Face, FaceIntrinsics};
 use crate::gpu::Binding as B;
-use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer, Vec4f};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer, Vec4f, STAGING_MAX};
 use crate::io::image::PackedImage;
 
 pub const SHADER: &str = "erp_cubemap";
@@ -252,9 +252,9 @@ pub fn erp_to_cubemap_gpu(
     erp_to_faces_gpu(ctx, erp, &Face::ALL, face_size, filter)
 }
 
-/// Some of the faces (in the order given): the panorama goes up once, every
-/// face is launched into its own buffer in one batch, and all of them come
-/// back with one wait.
+/// Some of the faces (in the order given): the panorama goes up once, and
+/// the faces are made and read back in batches of what one staging round
+/// holds (one wait per batch; one batch for faces up to 1,672 px).
 pub fn erp_to_faces_gpu(
     ctx: &GpuContext,
     erp: &PackedImage,
@@ -264,14 +264,25 @@ pub fn erp_to_faces_gpu(
 ) -> Result<Vec<PackedImage>> {
     validate_for_device(ctx, erp.width, erp.height, face_size)?;
     let source = ctx.upload_words("erp", &erp.pixels)?;
-    let mut batch = ctx.batch("erp_cubemap");
-    let faces = record(&mut batch, &source, erp.width, erp.height, which, face_size, filter)?;
-    let slots: Vec<_> = faces.iter().map(|f| batch.read_words(f, 0, f.size() / 4)).collect();
-    let back = batch.finish()?;
-    Ok(slots
-        .into_iter()
-        .map(|s| PackedImage::new(face_size, face_size, back.words(s)))
-        .collect())
+    // As many faces per batch as one staging round holds: a 512 px face set
+    // is one batch and one wait; six 1920 px faces (88 MB) are two, so at
+    // most one group of faces and the staging buffer are resident beside the
+    // panorama, not all six and a second staging round.
+    let face_bytes = face_size as u64 * face_size as u64 * 4;
+    let per_batch = (STAGING_MAX / face_bytes.max(1)).max(1) as usize;
+    let mut out = Vec::with_capacity(which.len());
+    for group in which.chunks(per_batch) {
+        let mut batch = ctx.batch("erp_cubemap");
+        let faces = record(&mut batch, &source, erp.width, erp.height, group, face_size, filter)?;
+        let slots: Vec<_> = faces.iter().map(|f| batch.read_words(f, 0, f.size() / 4)).collect();
+        let back = batch.finish()?;
+        out.extend(
+            slots
+                .into_iter()
+                .map(|s| PackedImage::new(face_size, face_size, back.words(s))),
+        );
+    }
+    Ok(out)
 }
 
 /// Record the faces of a panorama already on the device (`source`: RGBA8
