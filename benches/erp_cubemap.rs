@@ -82,7 +82,6 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-
 /// Our bilinear fast path (median of 5 frames) beside the peers' figures.
 fn compare_with_peers() {
     let width = erp_width();

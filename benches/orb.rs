@@ -29,7 +29,12 @@ fn face_image(face: u32) -> Vec<u8> {
     let scene = Scene::campus(1);
     let pose = trajectory::rig_pose(0) * omnisplat::synth::true_extrinsic().inverse();
     let (erp, _) = render::render_erp(&scene, &pose, 4 * face);
-    gray(&erp_to_face_reference(&erp, Face::R, face, Filter::Bilinear))
+    gray(&erp_to_face_reference(
+        &erp,
+        Face::R,
+        face,
+        Filter::Bilinear,
+    ))
 }
 
 fn bench(c: &mut Criterion) {

@@ -14,7 +14,6 @@
 
 mod common;
 
-
 use criterion::{criterion_group, Criterion, Throughput};
 use omnisplat::kernels::conformance::random_words;
 use omnisplat::kernels::prism::{select, select_reference, ColourSpace, PrismOptions};
@@ -67,7 +66,6 @@ fn bench(c: &mut Criterion) {
         }
     }
 }
-
 
 /// Our fast path (median of 5 runs) beside the numpy peer's figure.
 fn compare_with_peers() {

@@ -87,8 +87,15 @@ fn bench(c: &mut Criterion) {
         common::report_traffic(&format!("sfm stage {name}"), &dev, || {
             let writer =
                 StageWriter::begin(&out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
-            sfm::run(&dev, &run.join("cubemap"), &times, None, &SfmParams::default(), writer)
-                .unwrap();
+            sfm::run(
+                &dev,
+                &run.join("cubemap"),
+                &times,
+                None,
+                &SfmParams::default(),
+                writer,
+            )
+            .unwrap();
         });
         if let Some(g) = dev.gpu() {
             eprintln!("{name}: peak device bytes {}", g.memory().peak_bytes);

@@ -242,7 +242,11 @@ fn print_cost_model(paths: &[PathBuf], json: bool) -> anyhow::Result<()> {
         let bytes = std::fs::read(f).map_err(|e| omnisplat::Error::io(f, e))?;
         let record: omnisplat::artifacts::StageRecord = serde_json::from_slice(&bytes)
             .map_err(|e| omnisplat::Error::bad_file(f, format!("not a stage.json: {e}")))?;
-        rows.push((record.stage.clone(), record.gpu_traffic, model.estimate(&record.gpu_traffic)));
+        rows.push((
+            record.stage.clone(),
+            record.gpu_traffic,
+            model.estimate(&record.gpu_traffic),
+        ));
     }
     if json {
         let stages: Vec<_> = rows
@@ -255,12 +259,24 @@ fn print_cost_model(paths: &[PathBuf], json: bool) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    println!("cost model: {} -- an estimate from counted traffic, not a measurement", model.name);
-    println!("  memory bandwidth   {:.1} GB/s", model.memory_bandwidth / 1e9);
-    println!("  PCIe bandwidth     {:.1} GB/s", model.pcie_bandwidth / 1e9);
+    println!(
+        "cost model: {} -- an estimate from counted traffic, not a measurement",
+        model.name
+    );
+    println!(
+        "  memory bandwidth   {:.1} GB/s",
+        model.memory_bandwidth / 1e9
+    );
+    println!(
+        "  PCIe bandwidth     {:.1} GB/s",
+        model.pcie_bandwidth / 1e9
+    );
     println!("  host wait          {:.0} us", model.sync_latency * 1e6);
     println!("  submission         {:.0} us", model.submit_overhead * 1e6);
-    println!("  dispatch           {:.0} us", model.dispatch_overhead * 1e6);
+    println!(
+        "  dispatch           {:.0} us",
+        model.dispatch_overhead * 1e6
+    );
     println!("  t = waits*wait + submissions*submission + (bytes up + back)/PCIe");
     println!("      + bytes bound/memory bandwidth + dispatches*dispatch");
     if !rows.is_empty() {
@@ -335,7 +351,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Compute::Cpu => {
                 if json {
-                    println!("{{\"name\": \"cpu\", \"backend\": \"cpu paths\", \"software\": true}}");
+                    println!(
+                        "{{\"name\": \"cpu\", \"backend\": \"cpu paths\", \"software\": true}}"
+                    );
                 } else {
                     println!("device:    cpu (the CPU paths; no GPU adapter in use)");
                 }

@@ -132,7 +132,10 @@ fn scratch_reuse_inside_a_batch_keeps_results_that_are_still_to_be_read() {
     }
     let back = batch.finish().unwrap();
     for (mode, s) in slots {
-        assert_eq!(s.words(&back), prefix_sum::exclusive_scan_reference(&words, mode).0);
+        assert_eq!(
+            s.words(&back),
+            prefix_sum::exclusive_scan_reference(&words, mode).0
+        );
     }
 }
 
@@ -201,7 +204,10 @@ fn profiling_times_every_dispatch_by_kernel_when_the_adapter_has_timestamps() {
     })
     .unwrap();
     if !ctx.profiling() {
-        eprintln!("SKIPPED: kernel timestamps: {} has no TIMESTAMP_QUERY", ctx.report().name);
+        eprintln!(
+            "SKIPPED: kernel timestamps: {} has no TIMESTAMP_QUERY",
+            ctx.report().name
+        );
         return;
     }
     ctx.reset_peak_memory();
@@ -220,7 +226,10 @@ fn profiling_times_every_dispatch_by_kernel_when_the_adapter_has_timestamps() {
     assert_eq!(timed, dispatches);
     assert!(times.contains_key("prefix_sum::scan_blocks"), "{times:?}");
     assert!(times.contains_key("prefix_sum::reduce_blocks"), "{times:?}");
-    assert!(times.values().all(|t| t.seconds > 0.0 && t.seconds < 10.0), "{times:?}");
+    assert!(
+        times.values().all(|t| t.seconds > 0.0 && t.seconds < 10.0),
+        "{times:?}"
+    );
 }
 
 #[test]

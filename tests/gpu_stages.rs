@@ -78,11 +78,25 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
     let both = |stage: &str| (record(&cpu_run, stage), record(&gpu_run, stage));
 
     // Every GPU stage that runs kernels reports its traffic; the CPU path none.
-    for stage in ["lidar-map", "keyframes", "cubemap", "sfm", "colorize", "prism"] {
+    for stage in [
+        "lidar-map",
+        "keyframes",
+        "cubemap",
+        "sfm",
+        "colorize",
+        "prism",
+    ] {
         let (c, g) = both(stage);
-        eprintln!("{stage}: gpu {} | cpu {}", g.gpu_traffic.summary(), c.gpu_traffic.summary());
+        eprintln!(
+            "{stage}: gpu {} | cpu {}",
+            g.gpu_traffic.summary(),
+            c.gpu_traffic.summary()
+        );
         assert_eq!(c.gpu_traffic, Default::default(), "{stage}");
-        assert!(g.gpu_traffic.dispatches > 0, "{stage} ran no kernel on the GPU");
+        assert!(
+            g.gpu_traffic.dispatches > 0,
+            "{stage} ran no kernel on the GPU"
+        );
         assert!(g.modelled_gpu_seconds.is_some(), "{stage}");
     }
 
@@ -137,7 +151,10 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
         assert_eq!(count(&c, key), count(&g, key), "sfm {key}");
     }
     let (pc, pg) = (count(&c, "points"), count(&g, "points"));
-    assert!((pc - pg).abs() <= 0.02 * pc, "sfm points: cpu {pc}, gpu {pg}");
+    assert!(
+        (pc - pg).abs() <= 0.02 * pc,
+        "sfm points: cpu {pc}, gpu {pg}"
+    );
     for key in ["median_rotation_error_deg", "centre_error_percent"] {
         let (a, b) = (count(&c, key), count(&g, key));
         eprintln!("sfm {key}: cpu {a}, gpu {b}");
@@ -156,17 +173,36 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
     // level or two where f32 trigonometry moves a sample across a texel.
     let (c, g) = both("colorize");
     let (nc, ng) = (count(&c, "colorized_points"), count(&g, "colorized_points"));
-    assert!((nc - ng).abs() <= 0.005 * nc, "colorized: cpu {nc}, gpu {ng}");
-    let (ec, eg) = (count(&c, "median_colour_error"), count(&g, "median_colour_error"));
-    assert!((ec - eg).abs() <= 1.0, "median colour error: cpu {ec}, gpu {eg}");
-    assert_eq!(g.gpu_traffic.host_waits, 1, "colorize waits once, at the end");
+    assert!(
+        (nc - ng).abs() <= 0.005 * nc,
+        "colorized: cpu {nc}, gpu {ng}"
+    );
+    let (ec, eg) = (
+        count(&c, "median_colour_error"),
+        count(&g, "median_colour_error"),
+    );
+    assert!(
+        (ec - eg).abs() <= 1.0,
+        "median colour error: cpu {ec}, gpu {eg}"
+    );
+    assert_eq!(
+        g.gpu_traffic.host_waits, 1,
+        "colorize waits once, at the end"
+    );
 
     // prism: bit-exact on the same input; the inputs differ by the colorize
     // tolerance, so compare the counts, and the selection on one input.
     let (c, g) = both("prism");
     let (kc, kg) = (count(&c, "kept_points"), count(&g, "kept_points"));
-    assert!((kc - kg).abs() <= 0.01 * kc, "prism kept: cpu {kc}, gpu {kg}");
-    assert!(g.gpu_traffic.host_waits <= 3, "prism waits {}", g.gpu_traffic.host_waits);
+    assert!(
+        (kc - kg).abs() <= 0.01 * kc,
+        "prism kept: cpu {kc}, gpu {kg}"
+    );
+    assert!(
+        g.gpu_traffic.host_waits <= 3,
+        "prism waits {}",
+        g.gpu_traffic.host_waits
+    );
     let cloud = omnisplat::io::pointcloud::read_scan(&cpu_run.join("colorize/coloured_map.ply"))
         .unwrap()
         .cloud;
@@ -200,10 +236,18 @@ fn running_out_of_device_memory_mid_stage_is_a_clear_error_and_the_next_run_reco
     let run = tmp.path().join("run");
     let omnisplat = |oom: Option<&str>| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_omnisplat"));
-        c.args(["--device", "gpu", "run", "--no-sfm", "--face-size", "16", "--log"])
-            .arg(&log)
-            .arg("--out")
-            .arg(&run);
+        c.args([
+            "--device",
+            "gpu",
+            "run",
+            "--no-sfm",
+            "--face-size",
+            "16",
+            "--log",
+        ])
+        .arg(&log)
+        .arg("--out")
+        .arg(&run);
         c.env("XDG_RUNTIME_DIR", std::env::temp_dir());
         if let Some(n) = oom {
             c.env("OMNISPLAT_GPU_OOM_AFTER", n);
@@ -217,15 +261,31 @@ fn running_out_of_device_memory_mid_stage_is_a_clear_error_and_the_next_run_reco
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(stderr.contains("out of memory"), "{stderr}");
     assert!(stderr.contains("stage lidar-map"), "{stderr}");
-    assert!(stderr.contains("buffer '"), "the error names no buffer: {stderr}");
-    assert!(run.join("ingest/stage.json").exists(), "the stage before is kept");
-    assert!(!run.join("lidar-map").exists(), "a failed stage was published");
+    assert!(
+        stderr.contains("buffer '"),
+        "the error names no buffer: {stderr}"
+    );
+    assert!(
+        run.join("ingest/stage.json").exists(),
+        "the stage before is kept"
+    );
+    assert!(
+        !run.join("lidar-map").exists(),
+        "a failed stage was published"
+    );
     let partial = run.join("lidar-map.partial");
-    let entries: Vec<_> = std::fs::read_dir(&partial).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let entries: Vec<_> = std::fs::read_dir(&partial)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(entries, ["error.txt"], "{entries:?}");
     // With room on the device the next run redoes the stage and goes on.
     let out = omnisplat(None);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(run.join("lidar-map/stage.json").exists());
     assert!(!partial.exists());
 }

@@ -624,14 +624,22 @@ fn the_fast_cpu_detector_equals_the_reference() {
             .collect()
     };
     let noise = |w: u32, h: u32, seed: u64| -> Vec<u8> {
-        random_words((w * h) as u64, seed).iter().map(|v| (v & 0xff) as u8).collect()
+        random_words((w * h) as u64, seed)
+            .iter()
+            .map(|v| (v & 0xff) as u8)
+            .collect()
     };
     let cases: Vec<(Vec<u8>, u32, u32, u8)> = vec![
         (blocky(200, 150, 1), 200, 150, 20),
         (noise(97, 61, 2), 97, 61, 40),
         (square(80, 60, 20, 15, 30), 80, 60, 40),
         (vec![128; 50 * 40], 50, 40, 10),
-        (vec![0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(), 13, 13, 5),
+        (
+            vec![0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(),
+            13,
+            13,
+            5,
+        ),
         (vec![7; 12 * 12], 12, 12, 0),
     ];
     for (img, w, h, t) in cases {
@@ -646,7 +654,11 @@ fn the_fast_cpu_detector_equals_the_reference() {
         let got: Vec<(u32, u32, f32)> = fast.iter().map(|c| (c.x, c.y, c.score)).collect();
         assert_eq!(got, want, "{w}x{h} threshold {t}");
         if w == 200 {
-            assert!(got.len() > 50, "the blocky image has corners: {}", got.len());
+            assert!(
+                got.len() > 50,
+                "the blocky image has corners: {}",
+                got.len()
+            );
         }
     }
     assert!(detect_cpu(&[0u8; 10], 4, 4, 20).is_err());
@@ -673,7 +685,11 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
             .map(|v| (v & 0xff) as u8)
             .collect();
         // Random levels, and the extremes where a rounding would show first.
-        for img in [random, vec![255; (w * h) as usize], vec![0; (w * h) as usize]] {
+        for img in [
+            random,
+            vec![255; (w * h) as usize],
+            vec![0; (w * h) as usize],
+        ] {
             let fast = resample_cpu(&img, w, h, ow, oh).unwrap();
             let want = resample_reference(&img, w, h, ow, oh).unwrap();
             assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}");

@@ -130,7 +130,11 @@ impl<'a> Batch<'a> {
             message: e.to_string(),
         })?;
         let bytes = block.into_inner();
-        let align = self.ctx.limits().min_uniform_buffer_offset_alignment.max(16) as u64;
+        let align = self
+            .ctx
+            .limits()
+            .min_uniform_buffer_offset_alignment
+            .max(16) as u64;
         let size = (bytes.len() as u64).next_multiple_of(16);
         if size > UNIFORM_CHUNK {
             return Err(Error::OverLimit {
@@ -140,10 +144,9 @@ impl<'a> Batch<'a> {
                 limit_name: "omnisplat's uniform chunk",
             });
         }
-        let fits = self
-            .chunks
-            .last()
-            .is_some_and(|c| (c.bytes.len() as u64).next_multiple_of(align) + size <= UNIFORM_CHUNK);
+        let fits = self.chunks.last().is_some_and(|c| {
+            (c.bytes.len() as u64).next_multiple_of(align) + size <= UNIFORM_CHUNK
+        });
         if !fits {
             let buffer = self.ctx.take_uniform_chunk()?;
             self.chunks.push(UniformChunk {
@@ -211,24 +214,29 @@ impl<'a> Batch<'a> {
                 ),
             });
         }
-        let group = self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(kernel.entry),
-            layout: kernel.layout(),
-            entries: &entries,
-        });
+        let group = self
+            .ctx
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(kernel.entry),
+                layout: kernel.layout(),
+                entries: &entries,
+            });
         self.ctx
             .traffic_counters()
             .dispatched(grid.launched(), bytes_bound);
         let slot = self.timed.as_mut().map(|t| {
             let q = t.kernels.len() as u32;
             if q % TIMED_PER_SET == 0 {
-                t.sets.push(self.ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
-                    label: Some("kernel timestamps"),
-                    ty: wgpu::QueryType::Timestamp,
-                    count: 2 * TIMED_PER_SET,
-                }));
+                t.sets
+                    .push(self.ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+                        label: Some("kernel timestamps"),
+                        ty: wgpu::QueryType::Timestamp,
+                        count: 2 * TIMED_PER_SET,
+                    }));
             }
-            t.kernels.push(format!("{}::{}", kernel.shader, kernel.entry));
+            t.kernels
+                .push(format!("{}::{}", kernel.shader, kernel.entry));
             ((q / TIMED_PER_SET) as usize, 2 * (q % TIMED_PER_SET))
         });
         let timed = &self.timed;
@@ -285,7 +293,8 @@ impl<'a> Batch<'a> {
     /// Zero the first `bytes` of a buffer, in order with the dispatches.
     pub fn clear(&mut self, buffer: &wgpu::Buffer, bytes: u64) {
         if bytes > 0 {
-            self.encoder().clear_buffer(buffer, 0, Some(bytes.next_multiple_of(4)));
+            self.encoder()
+                .clear_buffer(buffer, 0, Some(bytes.next_multiple_of(4)));
         }
     }
 
@@ -357,7 +366,8 @@ impl<'a> Batch<'a> {
                 2 * used as u64 * 8,
                 wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
             )?;
-            self.encoder().resolve_query_set(set, 0..2 * used, &resolved, 0);
+            self.encoder()
+                .resolve_query_set(set, 0..2 * used, &resolved, 0);
             let slot = self.read(&resolved, 0, 2 * used as u64 * 8);
             out.push((slot, resolved));
         }
@@ -383,7 +393,10 @@ impl<'a> Batch<'a> {
             let mut done = 0;
             while done < r.bytes {
                 let n = (r.bytes - done).min(STAGING_MAX - round_bytes);
-                rounds.last_mut().expect("a round").push((i, r.offset + done, n));
+                rounds
+                    .last_mut()
+                    .expect("a round")
+                    .push((i, r.offset + done, n));
                 round_bytes += n;
                 done += n;
                 if round_bytes == STAGING_MAX {
@@ -455,9 +468,7 @@ impl Drop for Batch<'_> {
 
 fn resource_bytes(r: &wgpu::BindingResource<'_>) -> u64 {
     match r {
-        wgpu::BindingResource::Buffer(b) => b
-            .size
-            .map_or(b.buffer.size() - b.offset, |s| s.get()),
+        wgpu::BindingResource::Buffer(b) => b.size.map_or(b.buffer.size() - b.offset, |s| s.get()),
         _ => 0,
     }
 }

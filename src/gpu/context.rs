@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use super::batch::{Batch, UNIFORM_CHUNK, STAGING_MAX};
+use super::batch::{Batch, STAGING_MAX, UNIFORM_CHUNK};
 use super::counters::{Traffic, TrafficCounters};
 use super::memory::{size_class, BufferPool, MemoryStats, MemoryTracker, TrackedBuffer};
 use super::pipeline::Kernel;
@@ -142,7 +142,8 @@ impl Compute {
 
     /// Traffic of the current stage (since its accounting started).
     pub fn stage_traffic(&self) -> Traffic {
-        self.gpu().map_or(Traffic::default(), |g| g.traffic_since_mark())
+        self.gpu()
+            .map_or(Traffic::default(), |g| g.traffic_since_mark())
     }
 }
 
@@ -474,7 +475,12 @@ impl GpuContext {
     }
 
     /// An untracked wgpu buffer; allocation failures become typed errors.
-    fn raw_buffer(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
+    fn raw_buffer(
+        &self,
+        label: &str,
+        size: u64,
+        usage: wgpu::BufferUsages,
+    ) -> Result<wgpu::Buffer> {
         if let Some(limit) = self.options.fail_allocations_after {
             if self.tracker.stats().allocations >= limit {
                 return Err(Error::OutOfMemory(format!(
@@ -602,7 +608,9 @@ impl GpuContext {
         let b = self.create_buffer(
             name,
             words.len() as u64 * 4,
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
         )?;
         self.write_words(&b, 0, &words);
         let b = Arc::new(b);
@@ -628,7 +636,10 @@ impl GpuContext {
     }
 
     pub(crate) fn return_uniform_chunk(&self, chunk: TrackedBuffer) {
-        let mut chunks = self.uniform_chunks.lock().unwrap_or_else(|p| p.into_inner());
+        let mut chunks = self
+            .uniform_chunks
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
         // A few stay for the next batch; more than that were a burst.
         if chunks.len() < 16 {
             chunks.push(chunk);

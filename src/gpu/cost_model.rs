@@ -48,8 +48,8 @@ impl CostModel {
     };
 
     pub fn estimate(&self, t: &Traffic) -> CostEstimate {
-        let sync = t.host_waits as f64 * self.sync_latency
-            + t.submissions as f64 * self.submit_overhead;
+        let sync =
+            t.host_waits as f64 * self.sync_latency + t.submissions as f64 * self.submit_overhead;
         let transfer = (t.bytes_uploaded + t.bytes_read_back) as f64 / self.pcie_bandwidth;
         let device = t.bytes_bound as f64 / self.memory_bandwidth
             + t.dispatches as f64 * self.dispatch_overhead;

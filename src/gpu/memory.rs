@@ -140,12 +140,9 @@ impl BufferPool {
         if self.recording.load(Ordering::SeqCst) != 1 {
             return None;
         }
-        let i = l
-            .pending
-            .iter()
-            .position(|b| {
-                b.usage == usage && b.buffer.size() == capacity && !exclude.contains(&b.buffer)
-            })?;
+        let i = l.pending.iter().position(|b| {
+            b.usage == usage && b.buffer.size() == capacity && !exclude.contains(&b.buffer)
+        })?;
         let idle = l.pending.remove(i);
         l.idle_bytes -= capacity;
         self.reused.fetch_add(1, Ordering::SeqCst);

@@ -215,5 +215,9 @@ pub fn cubemap_to_erp_gpu(
         )?,
     )?;
     let slot = batch.read_words(&out, 0, pixels);
-    Ok(PackedImage::new(erp_width, erp_height, batch.finish()?.words(slot)))
+    Ok(PackedImage::new(
+        erp_width,
+        erp_height,
+        batch.finish()?.words(slot),
+    ))
 }

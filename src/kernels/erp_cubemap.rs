@@ -273,8 +273,13 @@ pub fn erp_to_faces_gpu(
     let mut out = Vec::with_capacity(which.len());
     for group in which.chunks(per_batch) {
         let mut batch = ctx.batch("erp_cubemap");
-        let faces = record(&mut batch, &source, erp.width, erp.height, group, face_size, filter)?;
-        let slots: Vec<_> = faces.iter().map(|f| batch.read_words(f, 0, f.size() / 4)).collect();
+        let faces = record(
+            &mut batch, &source, erp.width, erp.height, group, face_size, filter,
+        )?;
+        let slots: Vec<_> = faces
+            .iter()
+            .map(|f| batch.read_words(f, 0, f.size() / 4))
+            .collect();
         let back = batch.finish()?;
         out.extend(
             slots

@@ -222,7 +222,12 @@ pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result
                     (-1..=1i64).all(|dy| {
                         (-1..=1i64).all(|dx| {
                             let (nx, ny) = (x as i64 + dx, y as i64 + dy);
-                            if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                            if (dx == 0 && dy == 0)
+                                || nx < 0
+                                || ny < 0
+                                || nx >= w as i64
+                                || ny >= h as i64
+                            {
                                 return true;
                             }
                             let o = score[ny as usize * w + nx as usize];
@@ -303,7 +308,10 @@ pub fn record_scores(
     batch.dispatch(
         &nms,
         &params,
-        &[score.as_entire_binding(), kept.segment(0).as_entire_binding()],
+        &[
+            score.as_entire_binding(),
+            kept.segment(0).as_entire_binding(),
+        ],
         grid,
     )?;
     Ok((score, kept))

@@ -110,7 +110,8 @@ pub fn nearest_pairs_gpu(
         ],
     )?;
     // Upload each set that a pair uses, once.
-    let mut uploaded: Vec<Option<crate::gpu::TrackedBuffer>> = (0..sets.len()).map(|_| None).collect();
+    let mut uploaded: Vec<Option<crate::gpu::TrackedBuffer>> =
+        (0..sets.len()).map(|_| None).collect();
     for &(q, t) in pairs {
         for s in [q, t] {
             if uploaded[s].is_none() && !sets[s].is_empty() {
@@ -130,7 +131,9 @@ pub fn nearest_pairs_gpu(
         }
         let out = batch.scratch("match best", n * 16)?;
         // An empty train set still binds something; the kernel reads none of it.
-        let train = uploaded[t].as_ref().unwrap_or(uploaded[q].as_ref().expect("query uploaded"));
+        let train = uploaded[t]
+            .as_ref()
+            .unwrap_or(uploaded[q].as_ref().expect("query uploaded"));
         batch.dispatch(
             &kernel,
             &Params {
@@ -140,7 +143,10 @@ pub fn nearest_pairs_gpu(
                 _pad1: 0,
             },
             &[
-                uploaded[q].as_ref().expect("query uploaded").as_entire_binding(),
+                uploaded[q]
+                    .as_ref()
+                    .expect("query uploaded")
+                    .as_entire_binding(),
                 train.as_entire_binding(),
                 out.as_entire_binding(),
             ],

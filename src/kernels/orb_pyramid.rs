@@ -80,7 +80,13 @@ fn sizes(width: u32, height: u32, scales: &[f32]) -> Result<Vec<(u32, u32)>> {
         .collect()
 }
 
-fn check_resample(gray: &[u8], width: u32, height: u32, out_width: u32, out_height: u32) -> Result<()> {
+fn check_resample(
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    out_width: u32,
+    out_height: u32,
+) -> Result<()> {
     check_input(gray, width, height)?;
     if out_width > width || out_height > height {
         return Err(Error::InvalidArgument(format!(
@@ -158,7 +164,10 @@ impl Taps {
     }
 
     fn of(&self, o: usize) -> (usize, &[u32]) {
-        (self.first[o] as usize, &self.weights[self.start[o]..self.start[o + 1]])
+        (
+            self.first[o] as usize,
+            &self.weights[self.start[o]..self.start[o + 1]],
+        )
     }
 }
 
@@ -293,19 +302,19 @@ pub fn pyramid_gpu(
     if work.is_empty() {
         return Ok(levels);
     }
-    ctx.check_binding(
-        &format!("a {width}x{height} grey image"),
-        gray.len() as u64,
-    )?;
+    ctx.check_binding(&format!("a {width}x{height} grey image"), gray.len() as u64)?;
 
     // Grey goes up packed, four pixels per word, and levels come back packed.
     let src = ctx.upload_bytes("pyramid source", gray)?;
     let mut batch = ctx.batch("orb_pyramid");
-    let outputs = record(&mut batch, &src, width, height, &work.iter().map(|&l| sizes[l]).collect::<Vec<_>>())?;
-    let slots: Vec<_> = outputs
-        .iter()
-        .map(|b| batch.read(b, 0, b.size()))
-        .collect();
+    let outputs = record(
+        &mut batch,
+        &src,
+        width,
+        height,
+        &work.iter().map(|&l| sizes[l]).collect::<Vec<_>>(),
+    )?;
+    let slots: Vec<_> = outputs.iter().map(|b| batch.read(b, 0, b.size())).collect();
     let back = batch.finish()?;
     for (&l, slot) in work.iter().zip(slots) {
         let n = sizes[l].0 as usize * sizes[l].1 as usize;

@@ -28,8 +28,8 @@ use std::sync::Arc;
 use serde::Serialize;
 
 use super::conformance::{random_words, CaseReport, CaseSpec};
-pub use super::prism_cpu::sweep_cpu;
 use super::prefix_sum::ScanMode;
+pub use super::prism_cpu::sweep_cpu;
 use super::radix_sort::SortOptions;
 use super::{compact, prefix_sum, radix_sort};
 use crate::error::{Error, Result};
@@ -375,9 +375,8 @@ pub fn sweep_gpu(
         });
     }
 
-    let kernel = |entry: &'static str, bindings: &[(u32, B)]| {
-        ctx.kernel(SHADER, SOURCE, entry, bindings)
-    };
+    let kernel =
+        |entry: &'static str, bindings: &[(u32, B)]| ctx.kernel(SHADER, SOURCE, entry, bindings);
     let bin_keys = kernel(
         "bin_keys",
         &[
@@ -417,8 +416,8 @@ pub fn sweep_gpu(
     )?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let seed32 = mix_seed(options.seed);
-    let params = |n: u64, start: u64, dst_start: u64, dst_len: u64, keep: u32, segment: usize| {
-        Params {
+    let params =
+        |n: u64, start: u64, dst_start: u64, dst_len: u64, keep: u32, segment: usize| Params {
             n: n as u32,
             start: start as u32,
             dst_start: dst_start as u32,
@@ -431,8 +430,7 @@ pub fn sweep_gpu(
             _pad0: 0,
             _pad1: 0,
             _pad2: 0,
-        }
-    };
+        };
     let groups = |len: u64| fold_workgroups(len.div_ceil(WG), max_dim);
 
     // Batch 1: bins and keys, the two sorts, the runs and every position's
@@ -467,7 +465,13 @@ pub fn sweep_gpu(
     let boundary = batch.scratch("prism segment boundaries", bins.segment_count() as u64 * 4)?;
     for s in 1..bins.segment_count() {
         let (_, len) = bins.segment_range(s - 1);
-        batch.copy(bins.segment(s - 1), (len - 1) * 4, &boundary, s as u64 * 4, 4);
+        batch.copy(
+            bins.segment(s - 1),
+            (len - 1) * 4,
+            &boundary,
+            s as u64 * 4,
+            4,
+        );
     }
     let heads = SegmentedBuffer::scratch(&mut batch, "prism run heads", points)?;
     for s in 0..bins.segment_count() {

@@ -291,7 +291,13 @@ impl CpuLevels {
             height,
             pixels: gray.to_vec(),
         }];
-        images.extend(orb_pyramid::pyramid(&Compute::Cpu, gray, width, height, &scales)?);
+        images.extend(orb_pyramid::pyramid(
+            &Compute::Cpu,
+            gray,
+            width,
+            height,
+            &scales,
+        )?);
         Ok(CpuLevels { images })
     }
 }
@@ -379,7 +385,8 @@ impl LevelSource for GpuImages<'_> {
                 found.push(None);
                 continue;
             }
-            let (indices, scores, count) = orb_fast::record_detect(&mut batch, img, w, h, threshold)?;
+            let (indices, scores, count) =
+                orb_fast::record_detect(&mut batch, img, w, h, threshold)?;
             let slot = batch.read_words(&count, 0, 1);
             found.push(Some((indices, scores, count, slot)));
         }

@@ -106,7 +106,10 @@ fn features(compute: &Compute, paths: &[&Path], p: &KeyframeParams) -> Result<Ve
                 .then((a.y, a.x).cmp(&(b.y, b.x)))
         });
         corners.truncate(p.max_features);
-        corners.iter().map(|c| (c.x, c.y)).collect::<Vec<(u32, u32)>>()
+        corners
+            .iter()
+            .map(|c| (c.x, c.y))
+            .collect::<Vec<(u32, u32)>>()
     };
     let (positions, described) = match compute {
         Compute::Cpu => {
@@ -174,8 +177,10 @@ pub fn run(
             let mut next = |k: usize| -> Result<Features> {
                 if pending.is_empty() {
                     let end = (next_feature + FEATURE_CHUNK).min(frames.len());
-                    let paths: Vec<&Path> =
-                        frames[next_feature..end].iter().map(|f| f.path.as_path()).collect();
+                    let paths: Vec<&Path> = frames[next_feature..end]
+                        .iter()
+                        .map(|f| f.path.as_path())
+                        .collect();
                     pending.extend(features(compute, &paths, params)?);
                     next_feature = end;
                 }

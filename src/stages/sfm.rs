@@ -42,7 +42,9 @@ use crate::sfm::evaluate::{evaluate, PoseAccuracy};
 use crate::sfm::export::to_colmap;
 use crate::sfm::features::OrbParams;
 use crate::sfm::incremental::{reconstruct, MapperParams, Reconstruction};
-use crate::sfm::matching::{match_candidates, select_pairs, verify_pair, MatchParams, VerifiedPair};
+use crate::sfm::matching::{
+    match_candidates, select_pairs, verify_pair, MatchParams, VerifiedPair,
+};
 use crate::sfm::rig::{extract_rig, RigFeatures};
 use crate::sfm::tracks;
 
