@@ -264,8 +264,10 @@ impl<'a> Batch<'a> {
     /// copy in command order.
     pub fn scratch(&mut self, label: &str, size: u64) -> Result<TrackedBuffer> {
         // A buffer this batch still has to read back is not free yet.
-        let pending_reads: Vec<wgpu::Buffer> = self.reads.iter().map(|r| r.src.clone()).collect();
-        let buffer = self.ctx.scratch_buffer(label, size, &pending_reads)?;
+        let reads = &self.reads;
+        let buffer = self
+            .ctx
+            .scratch_buffer(label, size, &|b| reads.iter().any(|r| &r.src == b))?;
         if let Some(src) = self.ctx.sentinel_source(buffer.size())? {
             let n = buffer.size();
             self.encoder().copy_buffer_to_buffer(&src, 0, &buffer, 0, n);

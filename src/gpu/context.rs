@@ -452,14 +452,7 @@ impl GpuContext {
         size: u64,
         usage: wgpu::BufferUsages,
     ) -> Result<TrackedBuffer> {
-        if size > self.limits.max_buffer_size {
-            return Err(Error::OverLimit {
-                what: format!("buffer '{label}'"),
-                requested: size,
-                limit: self.limits.max_buffer_size,
-                limit_name: "max_buffer_size",
-            });
-        }
+        self.check_buffer_size(label, size)?;
         // wgpu rejects zero-sized bindings; keep at least one word.
         let size = size.max(4).next_multiple_of(4);
         let buffer = self.raw_buffer(label, size, usage)?;
@@ -524,16 +517,29 @@ impl GpuContext {
 
     /// A storage buffer for a recording batch whose contents only that
     /// batch's commands produce (see [`super::Batch::scratch`]); it may be one
-    /// the batch released, unless it is in `exclude` (still to be read back).
+    /// the batch released, unless `exclude` says it is still to be read back.
     pub(crate) fn scratch_buffer(
         &self,
         label: &str,
         size: u64,
-        exclude: &[wgpu::Buffer],
+        exclude: &dyn Fn(&wgpu::Buffer) -> bool,
     ) -> Result<TrackedBuffer> {
         self.pooled_buffer(label, size, |capacity, usage| {
             self.pool.take_scratch(capacity, usage, exclude)
         })
+    }
+
+    /// An error unless one buffer of `size` bytes is within `max_buffer_size`.
+    fn check_buffer_size(&self, label: &str, size: u64) -> Result<()> {
+        if size > self.limits.max_buffer_size {
+            return Err(Error::OverLimit {
+                what: format!("buffer '{label}'"),
+                requested: size,
+                limit: self.limits.max_buffer_size,
+                limit_name: "max_buffer_size",
+            });
+        }
+        Ok(())
     }
 
     /// A pooled storage buffer: what `take` finds idle in the pool, else a
@@ -547,14 +553,7 @@ impl GpuContext {
         let usage = wgpu::BufferUsages::STORAGE
             | wgpu::BufferUsages::COPY_SRC
             | wgpu::BufferUsages::COPY_DST;
-        if size > self.limits.max_buffer_size {
-            return Err(Error::OverLimit {
-                what: format!("buffer '{label}'"),
-                requested: size,
-                limit: self.limits.max_buffer_size,
-                limit_name: "max_buffer_size",
-            });
-        }
+        self.check_buffer_size(label, size)?;
         let size = size.max(4).next_multiple_of(4);
         let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
         let (buffer, fresh) = match take(capacity, usage) {

@@ -131,7 +131,7 @@ impl BufferPool {
         &self,
         capacity: u64,
         usage: wgpu::BufferUsages,
-        exclude: &[wgpu::Buffer],
+        exclude: &dyn Fn(&wgpu::Buffer) -> bool,
     ) -> Option<wgpu::Buffer> {
         if let Some(b) = self.take(capacity, usage) {
             return Some(b);
@@ -140,9 +140,10 @@ impl BufferPool {
         if self.recording.load(Ordering::SeqCst) != 1 {
             return None;
         }
-        let i = l.pending.iter().position(|b| {
-            b.usage == usage && b.buffer.size() == capacity && !exclude.contains(&b.buffer)
-        })?;
+        let i = l
+            .pending
+            .iter()
+            .position(|b| b.usage == usage && b.buffer.size() == capacity && !exclude(&b.buffer))?;
         let idle = l.pending.remove(i);
         l.idle_bytes -= capacity;
         self.reused.fetch_add(1, Ordering::SeqCst);
