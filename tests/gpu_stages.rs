@@ -116,12 +116,19 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
     eprintln!("lidar-map: worst position difference {worst:.2e} m");
     assert!(worst < 1e-4, "lidar-map poses differ by {worst} m");
     assert_eq!(count(&c, "map_points"), count(&g, "map_points"));
-    // One wait per ICP iteration and a few per scan, never per kernel.
+    // The whole ICP loop of a scan runs on the device: one wait per scan
+    // (none for the first, which only seeds the map), and only the final
+    // state of each registration comes back (96 bytes).
     let scans = count(&g, "scans");
     assert!(
-        (g.gpu_traffic.host_waits as f64) < 20.0 * scans,
+        (g.gpu_traffic.host_waits as f64) <= scans,
         "lidar-map waited {} times for {scans} scans",
         g.gpu_traffic.host_waits
+    );
+    assert!(
+        (g.gpu_traffic.bytes_read_back as f64) <= 96.0 * scans,
+        "lidar-map read back {} bytes for {scans} scans",
+        g.gpu_traffic.bytes_read_back
     );
 
     // keyframes: FAST is an integer test and the selection is by score with

@@ -60,6 +60,12 @@ pub struct Batch<'a> {
     open: bool,
 }
 
+#[derive(Clone, Copy)]
+enum Launch<'b> {
+    Direct(WorkgroupGrid),
+    Indirect(&'b wgpu::Buffer, u64),
+}
+
 /// Dispatches timed per query set: a begin and an end timestamp each.
 const TIMED_PER_SET: u32 = 128;
 
@@ -178,6 +184,41 @@ impl<'a> Batch<'a> {
         if grid.launched() == 0 {
             return Ok(());
         }
+        self.record(kernel, params, storage, Launch::Direct(grid))
+    }
+
+    /// Record a dispatch whose workgroup counts an earlier kernel of the
+    /// device writes: three u32 (x, y, z) at `offset` of `args`, a buffer
+    /// from [`GpuContext::storage_buffer`] (pooled buffers allow indirect
+    /// use). A kernel that decides a loop is over writes x = 0, so the rest
+    /// of a recorded loop costs an empty dispatch each instead of a host
+    /// round trip per step. The dispatch is counted now; its workgroups and
+    /// bound bytes are unknown until the device has run, so the caller adds
+    /// them with [`super::TrafficCounters::indirect_work`] once it knows.
+    pub fn dispatch_indirect<T>(
+        &mut self,
+        kernel: &Kernel,
+        params: &T,
+        storage: &[wgpu::BindingResource<'_>],
+        args: &wgpu::Buffer,
+        offset: u64,
+    ) -> Result<()>
+    where
+        T: encase::ShaderType + encase::internal::WriteInto,
+    {
+        self.record(kernel, params, storage, Launch::Indirect(args, offset))
+    }
+
+    fn record<T>(
+        &mut self,
+        kernel: &Kernel,
+        params: &T,
+        storage: &[wgpu::BindingResource<'_>],
+        launch: Launch<'_>,
+    ) -> Result<()>
+    where
+        T: encase::ShaderType + encase::internal::WriteInto,
+    {
         let (chunk, offset, size) = self.push_uniform(params)?;
         let mut storage_iter = storage.iter();
         let mut entries = Vec::with_capacity(kernel.bindings().len());
@@ -222,12 +263,14 @@ impl<'a> Batch<'a> {
                 layout: kernel.layout(),
                 entries: &entries,
             });
-        self.ctx
-            .traffic_counters()
-            .dispatched(grid.launched(), bytes_bound);
+        let counted = match launch {
+            Launch::Direct(grid) => (grid.launched(), bytes_bound),
+            Launch::Indirect(..) => (0, 0),
+        };
+        self.ctx.traffic_counters().dispatched(counted.0, counted.1);
         let slot = self.timed.as_mut().map(|t| {
             let q = t.kernels.len() as u32;
-            if q % TIMED_PER_SET == 0 {
+            if q.is_multiple_of(TIMED_PER_SET) {
                 t.sets
                     .push(self.ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
                         label: Some("kernel timestamps"),
@@ -251,7 +294,10 @@ impl<'a> Batch<'a> {
         });
         pass.set_pipeline(kernel.pipeline());
         pass.set_bind_group(0, &group, &[]);
-        pass.dispatch_workgroups(grid.x, grid.y, 1);
+        match launch {
+            Launch::Direct(grid) => pass.dispatch_workgroups(grid.x, grid.y, 1),
+            Launch::Indirect(args, at) => pass.dispatch_workgroups_indirect(args, at),
+        }
         Ok(())
     }
 

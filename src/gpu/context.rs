@@ -550,9 +550,12 @@ impl GpuContext {
         size: u64,
         take: impl FnOnce(u64, wgpu::BufferUsages) -> Option<wgpu::Buffer>,
     ) -> Result<TrackedBuffer> {
+        // INDIRECT: a kernel may write the workgroup counts of a later
+        // dispatch (see `Batch::dispatch_indirect`).
         let usage = wgpu::BufferUsages::STORAGE
             | wgpu::BufferUsages::COPY_SRC
-            | wgpu::BufferUsages::COPY_DST;
+            | wgpu::BufferUsages::COPY_DST
+            | wgpu::BufferUsages::INDIRECT;
         self.check_buffer_size(label, size)?;
         let size = size.max(4).next_multiple_of(4);
         let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
@@ -667,6 +670,23 @@ impl GpuContext {
     /// Map the first `bytes` of the staging buffer once the queue is idle
     /// (one host wait), copy them out, unmap.
     pub(crate) fn map_staging(
+        &self,
+        slot: &mut std::sync::MutexGuard<'_, Option<TrackedBuffer>>,
+        bytes: u64,
+        context: &str,
+    ) -> Result<Vec<u8>> {
+        let result = self.map_staging_once(slot, bytes, context);
+        if result.is_err() {
+            // A failed wait leaves the map pending: drop the buffer, so the
+            // next readback makes a fresh one instead of failing on it.
+            if let Some(b) = slot.take() {
+                b.unmap();
+            }
+        }
+        result
+    }
+
+    fn map_staging_once(
         &self,
         slot: &mut std::sync::MutexGuard<'_, Option<TrackedBuffer>>,
         bytes: u64,

@@ -108,6 +108,19 @@ impl TrafficCounters {
         self.bytes_read_back.fetch_add(bytes, Ordering::SeqCst);
     }
 
+    /// The work of indirect dispatches, once the host knows what ran (see
+    /// [`super::Batch::dispatch_indirect`]): `runs` of them launched `groups`
+    /// workgroups binding `bytes_bound` each. The dispatches themselves were
+    /// counted when recorded.
+    pub fn indirect_work(&self, runs: u64, groups: u64, bytes_bound: u64) {
+        self.workgroups.fetch_add(runs * groups, Ordering::SeqCst);
+        self.bytes_bound
+            .fetch_add(runs * bytes_bound, Ordering::SeqCst);
+        if runs > 0 {
+            self.max_groups.fetch_max(groups, Ordering::SeqCst);
+        }
+    }
+
     pub(crate) fn dispatched(&self, groups: u64, bytes_bound: u64) {
         self.dispatches.fetch_add(1, Ordering::SeqCst);
         self.workgroups.fetch_add(groups, Ordering::SeqCst);

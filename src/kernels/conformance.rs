@@ -17,8 +17,8 @@ use std::sync::Arc;
 use serde::Deserialize;
 
 use super::{
-    colorize, compact, cubemap_erp, erp_cubemap, orb_describe, orb_fast, orb_match, orb_pyramid,
-    prefix_sum, prism, radix_sort, voxel_grid,
+    colorize, compact, cubemap_erp, erp_cubemap, icp, orb_describe, orb_fast, orb_match,
+    orb_pyramid, prefix_sum, prism, radix_sort, voxel_grid,
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
@@ -391,6 +391,7 @@ pub fn run_case(
         "cubemap_erp" => case_cubemap_erp(&ctx, spec, case),
         "prism" => prism::conformance_case(&ctx, case),
         "voxel_grid" => voxel_grid::conformance_case(&ctx, case),
+        "icp" => icp::conformance_case(&ctx, case),
         "colorize" => colorize::conformance_case(&ctx, case),
         "orb_fast" => orb_fast::conformance_case(&ctx, case),
         "orb_describe" => orb_describe::conformance_case(&ctx, case),

@@ -7,6 +7,7 @@ pub mod conformance;
 pub mod cubemap_erp;
 pub mod erp_cubemap;
 pub mod erp_cubemap_cpu;
+pub mod icp;
 pub mod orb_describe;
 pub mod orb_fast;
 pub mod orb_match;

@@ -305,6 +305,33 @@ impl GpuVoxelGrid {
         self.n as usize
     }
 
+    pub fn voxel(&self) -> f32 {
+        self.voxel
+    }
+
+    pub(crate) fn ctx(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    pub(crate) fn table_mask(&self) -> u32 {
+        self.table_mask
+    }
+
+    /// What another kernel searching the grid binds, in this order: points
+    /// in slot order, their indices in the map, each slot's [start, end).
+    pub(crate) fn search_bindings(&self) -> [wgpu::BindingResource<'_>; 3] {
+        [
+            self.sorted_points.as_entire_binding(),
+            self.sorted_index.segment(0).as_entire_binding(),
+            self.cells.as_entire_binding(),
+        ]
+    }
+
+    /// Validate a query radius against the grid's voxel.
+    pub(crate) fn check_radius(&self, radius: f32) -> Result<()> {
+        check_query(1, radius, self.voxel)
+    }
+
     pub fn is_empty(&self) -> bool {
         self.n == 0
     }

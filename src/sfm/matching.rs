@@ -90,8 +90,8 @@ pub fn select_pairs(
         let mut sets: Vec<&[Descriptor]> = features.iter().map(|f| &f.descriptors[..]).collect();
         sets.extend(samples.iter().map(|s| &s[..]));
         let mut scoring = Vec::new();
-        for a in 0..n {
-            if samples[a].is_empty() {
+        for (a, sample) in samples.iter().enumerate() {
+            if sample.is_empty() {
                 continue;
             }
             for (b, fb) in features.iter().enumerate() {
