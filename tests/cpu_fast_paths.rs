@@ -78,7 +78,11 @@ fn one_map_serves_every_frame_of_its_shape() {
         let erp = case_image(96, 48, "random", seed).unwrap();
         assert_reference_faces(&map.faces(&erp).unwrap(), &erp, 21, Filter::Bilinear);
     }
-    assert_eq!(map.bytes(), 6 * 21 * 21 * 13);
+    assert_eq!(
+        map.bytes(),
+        6 * 21 * 21 * 8,
+        "8 bytes (u, v) per face pixel"
+    );
 }
 
 /// The slot keeps its map while the shape stays and rebuilds it when the

@@ -40,60 +40,41 @@ struct BilinearTap {
     fy: f32,
 }
 
-/// The bilinear taps of many pixels, one array per field (13 bytes a
-/// pixel), so that eight pixels' indices or fractions are one vector load.
+/// The ERP coordinates (u, v) of many face pixels, one array each (8 bytes
+/// a pixel, as OpenCV's float maps), so that eight pixels' coordinates are
+/// one vector load. The tap (texels and fractions) is derived from them per
+/// frame: a floor, a subtract and an index multiply are far cheaper than
+/// streaming a 13-byte precomputed tap per pixel, since the gather is bound
+/// by memory traffic, not arithmetic.
 #[derive(Debug, Default)]
-struct BilinearTaps {
-    top_left: Vec<u32>,
-    edges: Vec<u8>,
-    fx: Vec<f32>,
-    fy: Vec<f32>,
+struct Coordinates {
+    u: Vec<f32>,
+    v: Vec<f32>,
 }
 
-impl BilinearTaps {
-    fn push_all(&mut self, taps: &[BilinearTap]) {
-        self.top_left.extend(taps.iter().map(|t| t.top_left));
-        self.edges.extend(taps.iter().map(|t| t.edges));
-        self.fx.extend(taps.iter().map(|t| t.fx));
-        self.fy.extend(taps.iter().map(|t| t.fy));
-    }
-
-    /// The taps of pixels `start .. start + len`.
-    fn run(&self, start: usize, len: usize) -> TapRun<'_> {
-        TapRun {
-            top_left: &self.top_left[start..start + len],
-            edges: &self.edges[start..start + len],
-            fx: &self.fx[start..start + len],
-            fy: &self.fy[start..start + len],
+impl Coordinates {
+    /// The coordinates of pixels `start .. start + len`.
+    fn run(&self, start: usize, len: usize) -> CoordinateRun<'_> {
+        CoordinateRun {
+            u: &self.u[start..start + len],
+            v: &self.v[start..start + len],
         }
     }
 }
 
-/// A run of consecutive pixels' taps (one face row).
+/// A run of consecutive pixels' coordinates (one face row).
 #[derive(Clone, Copy)]
-struct TapRun<'a> {
-    top_left: &'a [u32],
-    edges: &'a [u8],
-    fx: &'a [f32],
-    fy: &'a [f32],
+struct CoordinateRun<'a> {
+    u: &'a [f32],
+    v: &'a [f32],
 }
 
-impl TapRun<'_> {
-    fn get(&self, k: usize) -> BilinearTap {
-        BilinearTap {
-            top_left: self.top_left[k],
-            edges: self.edges[k],
-            fx: self.fx[k],
-            fy: self.fy[k],
-        }
-    }
-}
-
-/// Per face pixel, what it reads: one texel index (nearest) or a tap.
+/// Per face pixel, what it reads: one texel index (nearest) or the ERP
+/// coordinates the bilinear tap is derived from.
 #[derive(Debug)]
 enum Taps {
     Nearest(Vec<u32>),
-    Bilinear(BilinearTaps),
+    Bilinear(Coordinates),
 }
 
 /// The sampling map of one (ERP size, face size, filter): for every pixel of
@@ -101,8 +82,8 @@ enum Taps {
 /// are blended. Build it once per shape ([`CubemapMap::new`]) and convert
 /// every frame of that shape with [`CubemapMap::faces`].
 ///
-/// Size: 13 bytes per face pixel bilinear, 4 nearest (7680x3840 -> 6 x 1920²
-/// bilinear: 288 MB).
+/// Size: 8 bytes per face pixel bilinear, 4 nearest (7680x3840 -> 6 x 1920²
+/// bilinear: 177 MB).
 #[derive(Debug)]
 pub struct CubemapMap {
     erp_width: u32,
@@ -146,14 +127,13 @@ impl CubemapMap {
                 Taps::Nearest(indices)
             }
             Filter::Bilinear => {
-                let mut taps = BilinearTaps::default();
+                let mut uv = Coordinates::default();
                 for face in Face::ALL {
-                    taps.push_all(&map_face(face_size, |i, j| {
-                        let (u, v) = source(face, i, j);
-                        bilinear_tap(w, h, u, v)
-                    }));
+                    let pixels = map_face(face_size, |i, j| source(face, i, j));
+                    uv.u.extend(pixels.iter().map(|p| p.0));
+                    uv.v.extend(pixels.iter().map(|p| p.1));
                 }
-                Taps::Bilinear(taps)
+                Taps::Bilinear(uv)
             }
         };
         Ok(CubemapMap {
@@ -183,7 +163,7 @@ impl CubemapMap {
     pub fn bytes(&self) -> usize {
         match &self.taps {
             Taps::Nearest(t) => t.len() * 4,
-            Taps::Bilinear(t) => t.top_left.len() * 13,
+            Taps::Bilinear(t) => t.u.len() * 8,
         }
     }
 
@@ -209,9 +189,9 @@ impl CubemapMap {
                         *o = erp.pixels[i as usize];
                     }
                 }),
-                Taps::Bilinear(taps) => rows.for_each(|(j, out)| {
-                    let run = taps.run(k * per_face + j * row, row);
-                    blend_run(&erp.pixels, self.erp_width, run, out);
+                Taps::Bilinear(uv) => rows.for_each(|(j, out)| {
+                    let run = uv.run(k * per_face + j * row, row);
+                    blend_run(erp, run, out);
                 }),
             }
             PackedImage::new(self.face_size, self.face_size, pixels)
@@ -251,19 +231,12 @@ fn bilinear_tap(w: i64, h: i64, u: f32, v: f32) -> BilinearTap {
     if texel_index(w, h, xi, yi + 1) == top_left {
         edges |= SAME_ROW_BELOW;
     }
-    let tap = BilinearTap {
+    BilinearTap {
         top_left,
         edges,
         fx,
         fy,
-    };
-    // The AVX2 gather reads the four texels of an edge-free tap unchecked.
-    let texels = [(xi, yi), (xi + 1, yi), (xi, yi + 1), (xi + 1, yi + 1)];
-    assert_eq!(
-        neighbours(tap, w as u32),
-        texels.map(|(x, y)| texel_index(w, h, x, y) as usize)
-    );
-    tap
+    }
 }
 
 /// The four texels of a tap: top-left, top-right, bottom-left, bottom-right.
@@ -295,17 +268,22 @@ fn blend(erp: &[u32], erp_width: u32, tap: BilinearTap) -> u32 {
 /// where the CPU has it ([`avx2`]), else [`blend`] per pixel (which LLVM
 /// vectorizes poorly: at best one pixel per instruction, with a saturating
 /// conversion and a lane shuffle per channel).
-fn blend_run(erp: &[u32], erp_width: u32, taps: TapRun<'_>, out: &mut [u32]) {
+fn blend_run(erp: &PackedImage, uv: CoordinateRun<'_>, out: &mut [u32]) {
     #[cfg(target_arch = "x86_64")]
-    if avx2::usable(erp) {
+    if avx2::usable(&erp.pixels) {
         // SAFETY: `usable` checked that the CPU has AVX2 and that `erp`'s
-        // texel indices fit the gather's i32; the taps were made for a
-        // panorama of `erp`'s size (`CubemapMap::faces` checks it).
-        unsafe { avx2::blend_run(erp, erp_width, taps, out) };
+        // texel indices fit the gather's i32.
+        unsafe { avx2::blend_run(erp, uv, out) };
         return;
     }
-    for (k, o) in out.iter_mut().enumerate() {
-        *o = blend(erp, erp_width, taps.get(k));
+    blend_scalar(erp, uv, out);
+}
+
+/// [`blend_run`] one pixel at a time.
+fn blend_scalar(erp: &PackedImage, uv: CoordinateRun<'_>, out: &mut [u32]) {
+    let (w, h) = (erp.width as i64, erp.height as i64);
+    for ((o, &u), &v) in out.iter_mut().zip(uv.u).zip(uv.v) {
+        *o = blend(&erp.pixels, erp.width, bilinear_tap(w, h, u, v));
     }
 }
 
@@ -325,14 +303,15 @@ fn blend_run(erp: &[u32], erp_width: u32, taps: TapRun<'_>, out: &mut [u32]) {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::{
-        __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_and_si256, _mm256_cvtepi32_ps,
-        _mm256_cvttps_epi32, _mm256_i32gather_epi32, _mm256_loadu_ps, _mm256_loadu_si256,
-        _mm256_max_epi32, _mm256_min_epi32, _mm256_mul_ps, _mm256_or_si256, _mm256_set1_epi32,
-        _mm256_set1_ps, _mm256_setzero_si256, _mm256_slli_epi32, _mm256_srli_epi32,
-        _mm256_storeu_si256, _mm256_sub_ps,
+        __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_and_si256, _mm256_cmpgt_epi32,
+        _mm256_cvtepi32_ps, _mm256_cvttps_epi32, _mm256_floor_ps, _mm256_i32gather_epi32,
+        _mm256_loadu_ps, _mm256_max_epi32, _mm256_min_epi32, _mm256_movemask_epi8, _mm256_mul_ps,
+        _mm256_mullo_epi32, _mm256_or_si256, _mm256_set1_epi32, _mm256_set1_ps,
+        _mm256_setzero_si256, _mm256_slli_epi32, _mm256_srli_epi32, _mm256_storeu_si256,
+        _mm256_sub_ps,
     };
 
-    use super::{blend, TapRun};
+    use super::{blend_scalar, CoordinateRun, PackedImage};
 
     /// Whether the CPU has AVX2 and `erp`'s texel indices fit an i32 (the
     /// gather's index type): at most 2^31 - 1 texels.
@@ -343,53 +322,76 @@ mod avx2 {
     /// [`super::blend_run`] with AVX2.
     ///
     /// # Safety
-    /// The CPU has AVX2 and `erp` holds at most `i32::MAX` texels
-    /// ([`usable`]); the taps come from a map built for this panorama's size.
+    /// The CPU has AVX2 and `erp` holds at most `i32::MAX` texels ([`usable`]).
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn blend_run(erp: &[u32], erp_width: u32, taps: TapRun<'_>, out: &mut [u32]) {
-        let blocks = out.len() / 8;
+    pub(super) unsafe fn blend_run(erp: &PackedImage, uv: CoordinateRun<'_>, out: &mut [u32]) {
+        let (w, h) = (erp.width as i32, erp.height as i32);
+        let blocks = out.len().min(uv.u.len()).min(uv.v.len()) / 8;
         for b in 0..blocks {
             let at = b * 8;
-            let edge_free = taps.edges[at..at + 8] == [0; 8];
-            let block = &mut out[at..at + 8];
-            if edge_free {
-                let block: &mut [u32; 8] = block.try_into().expect("eight pixels");
-                // SAFETY: an edge-free tap's four texels are top_left, +1,
-                // +width and +width+1, all inside the panorama the map was
-                // built for (asserted when the tap was made), and `erp` is
-                // that panorama (`CubemapMap::faces` checks its size).
-                unsafe { blend8(erp, erp_width, taps, at, block) };
-            } else {
-                for (k, o) in block.iter_mut().enumerate() {
-                    *o = blend(erp, erp_width, taps.get(at + k));
-                }
+            let run = CoordinateRun {
+                u: &uv.u[at..at + 8],
+                v: &uv.v[at..at + 8],
+            };
+            let block: &mut [u32; 8] = (&mut out[at..at + 8]).try_into().expect("eight pixels");
+            // SAFETY: AVX2 is present (the caller's contract); `run` holds
+            // eight coordinates; blend8 gathers only after checking that
+            // every texel it reads is inside the `w` x `h` panorama `erp`.
+            if !unsafe { blend8(&erp.pixels, w, h, run, block) } {
+                blend_scalar(erp, run, block);
             }
         }
-        for (k, o) in out.iter_mut().enumerate().skip(blocks * 8) {
-            *o = blend(erp, erp_width, taps.get(k));
-        }
+        let tail = blocks * 8;
+        let run = CoordinateRun {
+            u: &uv.u[tail..],
+            v: &uv.v[tail..],
+        };
+        blend_scalar(erp, run, &mut out[tail..]);
     }
 
-    /// Pixels `at .. at + 8` of `taps`, none of them at an edge, into `out`.
+    /// Eight pixels into `out`, or `false` (nothing written) when any of
+    /// them reads across the seam or a pole, or lies off the panorama.
     #[target_feature(enable = "avx2")]
-    unsafe fn blend8(erp: &[u32], erp_width: u32, taps: TapRun<'_>, at: usize, out: &mut [u32; 8]) {
-        let top_left = &taps.top_left[at..at + 8];
-        let (fx, fy) = (&taps.fx[at..at + 8], &taps.fy[at..at + 8]);
-        // SAFETY: the slices above hold eight elements each (unaligned
-        // loads), and the gathered indices are valid texels (see the caller).
+    unsafe fn blend8(
+        erp: &[u32],
+        w: i32,
+        h: i32,
+        uv: CoordinateRun<'_>,
+        out: &mut [u32; 8],
+    ) -> bool {
+        assert!(uv.u.len() == 8 && uv.v.len() == 8 && erp.len() >= (w as usize) * (h as usize));
+        // SAFETY: eight-element loads from eight-element slices (unaligned
+        // loads); the gathers run only once every lane's four texels are
+        // known to be inside the panorama (the edge test below).
         unsafe {
-            let i00 = _mm256_loadu_si256(top_left.as_ptr().cast::<__m256i>());
+            let u = _mm256_loadu_ps(uv.u.as_ptr());
+            let v = _mm256_loadu_ps(uv.v.as_ptr());
+            // `sample`'s bilinear floor and fractions, the same IEEE ops.
+            let x0 = _mm256_floor_ps(u);
+            let y0 = _mm256_floor_ps(v);
+            let fx = _mm256_sub_ps(u, x0);
+            let fy = _mm256_sub_ps(v, y0);
+            // Integral values convert exactly; NaN and anything past i32
+            // become i32::MIN, which the edge test rejects.
+            let xi = _mm256_cvttps_epi32(x0);
+            let yi = _mm256_cvttps_epi32(y0);
+            // Edge-free: 0 <= x <= w - 2 and 0 <= y <= h - 2, so the four
+            // texels are (x, y), (x + 1, y), (x, y + 1), (x + 1, y + 1)
+            // with no wrap or clamp, exactly as the reference reads them.
+            let zero = _mm256_setzero_si256();
+            let bad = _mm256_or_si256(outside(xi, w - 2), outside(yi, h - 2));
+            if _mm256_movemask_epi8(bad) != 0 {
+                return false;
+            }
+            let i00 = _mm256_add_epi32(_mm256_mullo_epi32(yi, _mm256_set1_epi32(w)), xi);
             let one = _mm256_set1_epi32(1);
-            let i01 = _mm256_add_epi32(i00, _mm256_set1_epi32(erp_width as i32));
+            let i01 = _mm256_add_epi32(i00, _mm256_set1_epi32(w));
             let base = erp.as_ptr().cast::<i32>();
             let t00 = _mm256_i32gather_epi32::<4>(base, i00);
             let t10 = _mm256_i32gather_epi32::<4>(base, _mm256_add_epi32(i00, one));
             let t01 = _mm256_i32gather_epi32::<4>(base, i01);
             let t11 = _mm256_i32gather_epi32::<4>(base, _mm256_add_epi32(i01, one));
-            let fx = _mm256_loadu_ps(fx.as_ptr());
-            let fy = _mm256_loadu_ps(fy.as_ptr());
-            // No closures here: they would not inherit the AVX2 target feature.
-            let mut packed = _mm256_setzero_si256();
+            let mut packed = zero;
             macro_rules! channel {
                 ($shift:literal) => {{
                     let top = lerp(
@@ -412,11 +414,22 @@ mod avx2 {
             channel!(24);
             _mm256_storeu_si256(out.as_mut_ptr().cast::<__m256i>(), packed);
         }
+        true
     }
 
     // The helpers below touch no memory; they are `unsafe fn` so that they
     // build whether or not the compiler treats register-only intrinsics as
     // safe to call (that changed around this crate's rust-version, 1.87).
+
+    /// Lanes of `i` outside 0..=max (all bits set there).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn outside(i: __m256i, max: i32) -> __m256i {
+        _mm256_or_si256(
+            _mm256_cmpgt_epi32(_mm256_setzero_si256(), i),
+            _mm256_cmpgt_epi32(i, _mm256_set1_epi32(max)),
+        )
+    }
 
     /// The channel at bit `SHIFT` of eight texels, as exact f32.
     #[inline]
@@ -480,12 +493,17 @@ mod tests {
     use super::*;
 
     /// The AVX2 blend (eight pixels at a time, scalar at the edges and in
-    /// the tail) equals the scalar blend on random texels and fractions,
-    /// including 0 and the largest fraction below 1.
+    /// the tail) equals the scalar blend on random texels and coordinates:
+    /// fractions of 0 and just below 1, the seam, both poles, off-panorama
+    /// and non-finite coordinates.
     #[test]
     fn vector_blend_equals_scalar_blend() {
         let (w, h) = (64u32, 32u32);
-        let erp = crate::kernels::conformance::random_words(w as u64 * h as u64, 11);
+        let erp = PackedImage::new(
+            w,
+            h,
+            crate::kernels::conformance::random_words(w as u64 * h as u64, 11),
+        );
         let words = crate::kernels::conformance::random_words(3 * 100_003, 12);
         let below_one = 1.0f32 - f32::EPSILON / 2.0;
         let fraction = |x: u32| match x % 64 {
@@ -493,20 +511,25 @@ mod tests {
             1 => below_one,
             _ => (x >> 8) as f32 / (1u32 << 24) as f32,
         };
-        let taps: Vec<BilinearTap> = words
-            .chunks_exact(3)
-            .map(|t| {
-                let (u, v) = (t[0] % w, t[0] / w % h);
-                let (u, v) = (u as f32 + fraction(t[1]), v as f32 - 0.5 + fraction(t[2]));
-                bilinear_tap(w as i64, h as i64, u, v)
-            })
-            .collect();
-        let mut soa = BilinearTaps::default();
-        soa.push_all(&taps);
-        let mut out = vec![0u32; taps.len()];
-        blend_run(&erp, w, soa.run(0, taps.len()), &mut out);
-        for (k, tap) in taps.iter().enumerate() {
-            assert_eq!(out[k], blend(&erp, w, *tap), "pixel {k}: {tap:?}");
+        let mut uv = Coordinates::default();
+        for (k, t) in words.chunks_exact(3).enumerate() {
+            let (x, y) = (t[0] % w, t[0] / w % h);
+            let (u, v) = match k % 997 {
+                0 => (f32::NAN, 3.0),
+                1 => (-3.25, 1e9),
+                2 => (w as f32 + 0.5, -0.5),
+                _ => (x as f32 + fraction(t[1]), y as f32 - 0.5 + fraction(t[2])),
+            };
+            uv.u.push(u);
+            uv.v.push(v);
+        }
+        let n = uv.u.len();
+        let mut got = vec![0u32; n];
+        blend_run(&erp, uv.run(0, n), &mut got);
+        let mut want = vec![0u32; n];
+        blend_scalar(&erp, uv.run(0, n), &mut want);
+        for k in 0..n {
+            assert_eq!(got[k], want[k], "pixel {k}: ({}, {})", uv.u[k], uv.v[k]);
         }
     }
 }
