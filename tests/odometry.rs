@@ -38,11 +38,33 @@ fn icp_recovers_a_known_transform_of_a_sweep() {
         DQuat::from_rotation_z(1.5f64.to_radians()) * DQuat::from_rotation_x(0.01),
         DVec3::new(0.6, -0.3, 0.05),
     );
-    // source = truth^-1 * target, so registering source onto target must give truth.
-    let source: Vec<DVec3> = target
+    // The source is another sweep of the same scene (a different azimuth
+    // sampling, so no source point is a target point), with 2 cm of
+    // deterministic noise, cut to the half-space x > -5 m (partial overlap:
+    // the target sees all around), then moved by truth^-1, so registering
+    // it onto the target must give truth.
+    let other = static_sweep(700);
+    let noise = omnisplat::kernels::conformance::random_words(3 * other.len() as u64, 5);
+    let jitter = |w: u32| 0.02 * ((w >> 8) as f64 / (1u32 << 24) as f64 - 0.5) * 2.0;
+    let source: Vec<DVec3> = other
         .iter()
-        .map(|&p| truth.inverse().transform_point(p))
+        .enumerate()
+        .filter(|(_, p)| p.x > -5.0)
+        .map(|(i, &p)| {
+            let n = DVec3::new(
+                jitter(noise[3 * i]),
+                jitter(noise[3 * i + 1]),
+                jitter(noise[3 * i + 2]),
+            );
+            truth.inverse().transform_point(p + n)
+        })
         .collect();
+    assert!(
+        source.len() < other.len() * 9 / 10,
+        "the crop keeps {} of {}",
+        source.len(),
+        other.len()
+    );
     let source = voxel_downsample(&source, 1.5);
     for compute in common::all_devices("icp") {
         let index = NeighbourIndex::build(&compute, &to_f32(&target), 2.0).unwrap();
@@ -71,8 +93,10 @@ fn icp_recovers_a_known_transform_of_a_sweep() {
             r.correspondences
         );
         assert!(r.converged);
+        // Measured: 9.4 mm and 0.033 deg on both paths (the noise and the
+        // different sampling leave a small bias); about twice that fails.
         assert!(
-            t_err < 0.01 && r_err < 0.02,
+            t_err < 0.02 && r_err < 0.07,
             "{}: ICP off by {t_err} m, {r_err} deg",
             compute.device_name()
         );
@@ -161,7 +185,8 @@ fn odometry_follows_the_synthetic_drive() {
     );
     assert!(travelled > 4.0);
     assert!(
-        ate < 0.15 && worst < 0.25,
+        // Measured: ATE 0.099 m, worst 0.121 m.
+        ate < 0.15 && worst < 0.24,
         "odometry off: ATE {ate} m, worst {worst} m over {travelled} m"
     );
 }
@@ -257,8 +282,9 @@ fn real_scan_pair_registers_close_to_its_ground_truth() {
         r.pose.translation.length(),
         r.pose.rotation.angle_between(DQuat::IDENTITY).to_degrees()
     );
+    // Measured: 2.7 mm and 0.24 deg; about twice that fails.
     assert!(
-        t_err < 0.05 && r_err < 0.5,
+        t_err < 0.006 && r_err < 0.5,
         "real pair off by {t_err} m, {r_err} deg"
     );
 }

@@ -397,10 +397,13 @@ fn the_colorized_synthetic_map_matches_ground_truth_colours() {
     let colour = run.stages.iter().find(|s| s.stage == "colorize").unwrap();
     let count = |k: &str| colour.counts[k].as_f64().unwrap();
     eprintln!("{:?}", colour.counts);
-    assert!(count("colorized_fraction") > 0.2, "{:?}", colour.counts);
-    assert!(count("gt_matched_points") > 1000.0);
-    assert!(count("median_colour_error") < 6.0, "{:?}", colour.counts);
-    assert!(count("mean_colour_error") < 15.0, "{:?}", colour.counts);
+    // Measured: 41.6 % coloured, 12,920 points matched to ground truth,
+    // colour error median 2.7 and mean 8.0 levels; each bound is within
+    // about twice that.
+    assert!(count("colorized_fraction") > 0.3, "{:?}", colour.counts);
+    assert!(count("gt_matched_points") > 6000.0);
+    assert!(count("median_colour_error") < 5.0, "{:?}", colour.counts);
+    assert!(count("mean_colour_error") < 14.0, "{:?}", colour.counts);
     let cloud = read_scan(&run_dir.join("colorize/coloured_map.ply"))
         .unwrap()
         .cloud;

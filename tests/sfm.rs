@@ -77,19 +77,22 @@ fn synthetic_drive_reconstructs_and_exports_a_colmap_dataset() {
         "{:?}",
         r.counts
     );
-    // 256 px faces here (the default log's 512 px faces do better; see README).
+    // 256 px faces here (the default log's 512 px faces do better; see
+    // README). Measured: median rotation error 0.0225 deg, centre error
+    // 0.082 % of the trajectory, median reprojection 0.233 px, 1,710 points;
+    // each bound is about twice that.
     assert!(
-        count(&r, "median_rotation_error_deg") < 0.3,
+        count(&r, "median_rotation_error_deg") < 0.05,
         "{:?}",
         r.counts
     );
-    assert!(count(&r, "centre_error_percent") < 1.0, "{:?}", r.counts);
+    assert!(count(&r, "centre_error_percent") < 0.17, "{:?}", r.counts);
     assert!(
-        count(&r, "reprojection_error_median_px") < 1.0,
+        count(&r, "reprojection_error_median_px") < 0.5,
         "{:?}",
         r.counts
     );
-    assert!(count(&r, "points") > 1000.0, "{:?}", r.counts);
+    assert!(count(&r, "points") > 900.0, "{:?}", r.counts);
 
     // The dataset: binary and text agree, every image file is there.
     let sparse = sfm_dir.join("sparse/0");
@@ -395,12 +398,13 @@ fn real_panoramas_register() {
     let r = record(&out);
     eprintln!("real sfm counts: {:?}", r.counts);
     assert_eq!(count(&r, "registered_keyframes"), 4.0, "{:?}", r.counts);
+    // Measured: median reprojection 0.28 px, 1,569 points.
     assert!(
-        count(&r, "reprojection_error_median_px") < 1.0,
+        count(&r, "reprojection_error_median_px") < 0.6,
         "{:?}",
         r.counts
     );
-    assert!(count(&r, "points") > 300.0, "{:?}", r.counts);
+    assert!(count(&r, "points") > 800.0, "{:?}", r.counts);
 }
 
 /// Cubemap folders SfM cannot use fail before any work, naming the problem.
