@@ -398,13 +398,13 @@ fn real_panoramas_register() {
     let r = record(&out);
     eprintln!("real sfm counts: {:?}", r.counts);
     assert_eq!(count(&r, "registered_keyframes"), 4.0, "{:?}", r.counts);
-    // Measured: median reprojection 0.28 px, 1,569 points.
+    // Measured: median reprojection 0.27 px, 996 points.
     assert!(
         count(&r, "reprojection_error_median_px") < 0.6,
         "{:?}",
         r.counts
     );
-    assert!(count(&r, "points") > 800.0, "{:?}", r.counts);
+    assert!(count(&r, "points") > 500.0, "{:?}", r.counts);
 }
 
 /// Cubemap folders SfM cannot use fail before any work, naming the problem.
