@@ -53,8 +53,8 @@ struct State {
     done: u32,
     rmse: f32,
     step: f32,
+    degenerate_axes: u32, // bit k: a dropped eigenvector dominated by unknown k (OR over iterations)
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -296,6 +296,14 @@ fn step(total: array<f32, 29>) {
         let value = m[k][k];
         if value <= params.degeneracy_ratio * largest {
             dropped = dropped + 1u;
+            // The dominant unknown of this eigenvector (lowest on ties).
+            var axis = 0u;
+            for (var r = 1u; r < 6u; r = r + 1u) {
+                if abs(e[r][k]) > abs(e[axis][k]) {
+                    axis = r;
+                }
+            }
+            state.degenerate_axes = state.degenerate_axes | (1u << axis);
             continue;
         }
         var proj = 0.0;

@@ -132,6 +132,13 @@ fn a_flat_plane_keeps_the_prior_in_the_directions_it_cannot_see() {
     )
     .unwrap();
     assert!(r.degenerate_directions >= 3, "{r:?}");
+    // Exactly the in-plane ones: x, y and yaw (rz); roll, pitch and height
+    // are seen.
+    assert_eq!(
+        omnisplat::lidar::icp::axis_names(r.degenerate_axes),
+        "rz+tx+ty",
+        "{r:?}"
+    );
     // Height is observable and recovered; the in-plane motion does not jump.
     assert!(
         (r.pose.translation.z + 0.2).abs() < 0.01,

@@ -59,7 +59,8 @@ struct State {
     done: u32,
     rmse: f32,
     step: f32,
-    _pad: [u32; 2],
+    degenerate_axes: u32,
+    _pad: u32,
 }
 
 const CONVERGED: u32 = 1;
@@ -160,7 +161,8 @@ pub fn register_gpu(
         done: 0,
         rmse: 0.0,
         step: 0.0,
-        _pad: [0; 2],
+        degenerate_axes: 0,
+        _pad: 0,
     };
     ctx.write_bytes(&state, 0, bytemuck::bytes_of(&start));
     let next_groups = ctx.storage_buffer("icp next groups", 12)?;
@@ -238,6 +240,7 @@ pub fn register_gpu(
             end.rmse as f64
         },
         degenerate_directions: end.degenerate as usize,
+        degenerate_axes: end.degenerate_axes as u8,
         converged: end.done == CONVERGED,
     })
 }
@@ -448,10 +451,15 @@ pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result
         Some(format!(
             "pose differs by {dt:.2e} m, {dr:.2e} rad (gpu {got:?}, reference {want:?})"
         ))
-    } else if got.degenerate_directions != want.degenerate_directions {
+    } else if (got.degenerate_directions, got.degenerate_axes)
+        != (want.degenerate_directions, want.degenerate_axes)
+    {
         Some(format!(
-            "gpu dropped {} directions, reference {}",
-            got.degenerate_directions, want.degenerate_directions
+            "gpu dropped {} directions ({}), reference {} ({})",
+            got.degenerate_directions,
+            crate::lidar::icp::axis_names(got.degenerate_axes),
+            want.degenerate_directions,
+            crate::lidar::icp::axis_names(want.degenerate_axes)
         ))
     } else if got.converged != want.converged || got.iterations.abs_diff(want.iterations) > 1 {
         Some(format!(

@@ -55,7 +55,21 @@ pub struct IcpResult {
     pub rmse: f64,
     /// The most directions left to the prior in any iteration.
     pub degenerate_directions: usize,
+    /// Which unknowns those directions were dominated by, over all
+    /// iterations: bit k for unknown k of [rx, ry, rz, tx, ty, tz] (world
+    /// axes, rotations about the sensor). See [`axis_names`].
+    pub degenerate_axes: u8,
     pub converged: bool,
+}
+
+/// The unknowns a [`IcpResult::degenerate_axes`] mask names, e.g. "tx+ty".
+pub fn axis_names(mask: u8) -> String {
+    const NAMES: [&str; 6] = ["rx", "ry", "rz", "tx", "ty", "tz"];
+    let names: Vec<&str> = (0..6)
+        .filter(|k| mask & (1 << k) != 0)
+        .map(|k| NAMES[k])
+        .collect();
+    names.join("+")
 }
 
 /// Fewer correspondences than this end the registration (the prior holds).
@@ -199,6 +213,7 @@ pub fn register_cpu(
         correspondences: 0,
         rmse: f64::INFINITY,
         degenerate_directions: 0,
+        degenerate_axes: 0,
         converged: false,
     };
     for it in 0..options.max_iterations {
@@ -217,8 +232,9 @@ pub fn register_cpu(
             break; // too few matches: keep the prior
         }
         let neg: Vec6 = eq.jtr.map(|v| -v);
-        let (dx, dropped) = solve_well_conditioned(&eq.jtj, &neg, options.degeneracy_ratio);
+        let (dx, dropped, axes) = solve_well_conditioned(&eq.jtj, &neg, options.degeneracy_ratio);
         result.degenerate_directions = result.degenerate_directions.max(dropped);
+        result.degenerate_axes |= axes;
         pose = apply_increment(&pose, &dx);
         result.pose = pose;
         let step: f64 = dx.iter().map(|v| v * v).sum::<f64>().sqrt();

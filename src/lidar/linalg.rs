@@ -59,15 +59,18 @@ pub fn symmetric_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N
 
 /// Solve `a x = b` in the eigen basis, dropping directions whose eigenvalue
 /// is below `ratio` times the largest (those stay at 0: the prior holds).
-/// Returns the solution and how many directions were dropped.
-pub fn solve_well_conditioned(a: &Mat6, b: &Vec6, ratio: f64) -> (Vec6, usize) {
+/// Returns the solution, how many directions were dropped, and a bit mask
+/// of the axis each dropped eigenvector is dominated by (bit k: unknown k).
+pub fn solve_well_conditioned(a: &Mat6, b: &Vec6, ratio: f64) -> (Vec6, usize, u8) {
     let (values, vectors) = symmetric_eigen(a);
     let max = values[5].max(1e-300);
     let mut x = [0.0; 6];
     let mut dropped = 0;
+    let mut axes = 0u8;
     for k in 0..6 {
         if values[k] <= ratio * max {
             dropped += 1;
+            axes |= 1 << dominant_axis(&vectors, k);
             continue;
         }
         let proj: f64 = (0..6).map(|r| vectors[r][k] * b[r]).sum();
@@ -75,7 +78,18 @@ pub fn solve_well_conditioned(a: &Mat6, b: &Vec6, ratio: f64) -> (Vec6, usize) {
             x[r] += vectors[r][k] * proj / values[k];
         }
     }
-    (x, dropped)
+    (x, dropped, axes)
+}
+
+/// The row of the largest magnitude in column `k` (lowest row on ties).
+pub fn dominant_axis(vectors: &Mat6, k: usize) -> usize {
+    (0..6).fold(0, |best, r| {
+        if vectors[r][k].abs() > vectors[best][k].abs() {
+            r
+        } else {
+            best
+        }
+    })
 }
 
 #[cfg(test)]
@@ -99,8 +113,8 @@ mod tests {
         }
         assert!(l.windows(2).all(|w| w[0] <= w[1]));
         let b = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
-        let (x, dropped) = solve_well_conditioned(&a, &b, 1e-12);
-        assert_eq!(dropped, 0);
+        let (x, dropped, axes) = solve_well_conditioned(&a, &b, 1e-12);
+        assert_eq!((dropped, axes), (0, 0));
         for i in 0..6 {
             let ax: f64 = (0..6).map(|j| a[i][j] * x[j]).sum();
             assert!((ax - b[i]).abs() < 1e-9);
@@ -113,8 +127,8 @@ mod tests {
         for (i, row) in a.iter_mut().enumerate().take(5) {
             row[i] = 1.0;
         }
-        let (x, dropped) = solve_well_conditioned(&a, &[1.0; 6], 1e-6);
-        assert_eq!(dropped, 1);
+        let (x, dropped, axes) = solve_well_conditioned(&a, &[1.0; 6], 1e-6);
+        assert_eq!((dropped, axes), (1, 1 << 5));
         assert_eq!(x[5], 0.0);
         assert!((x[0] - 1.0).abs() < 1e-12);
     }

@@ -65,6 +65,8 @@ pub struct ScanResult {
     pub rmse_m: f64,
     pub threshold_m: f64,
     pub degenerate_directions: usize,
+    /// Which unknowns they were, as [`super::icp::axis_names`] spells them.
+    pub degenerate_axes: String,
     /// Why the motion prior was used instead of ICP, if it was.
     pub used_prior: Option<String>,
     /// Mid-sweep pose in the internal frame (see [`Odometry::trajectory`]).
@@ -196,6 +198,7 @@ impl Odometry {
             rmse_m: 0.0,
             threshold_m: max_distance,
             degenerate_directions: 0,
+            degenerate_axes: String::new(),
             used_prior: None,
             pose: prediction,
         };
@@ -228,6 +231,7 @@ impl Odometry {
             result.correspondences = icp.correspondences;
             result.rmse_m = icp.rmse;
             result.degenerate_directions = icp.degenerate_directions;
+            result.degenerate_axes = super::icp::axis_names(icp.degenerate_axes);
             if icp.correspondences < p.min_source_points / 2 {
                 result.used_prior = Some(format!("only {} correspondences", icp.correspondences));
             } else {

@@ -72,9 +72,10 @@ pub fn run(
         if r.degenerate_directions > 0 {
             degenerate += 1;
             writer.warn(format!(
-                "{}: {} direction(s) unconstrained by the geometry, kept from the prior",
+                "{}: {} direction(s) unconstrained by the geometry ({}), kept from the prior",
                 scan.path.display(),
-                r.degenerate_directions
+                r.degenerate_directions,
+                r.degenerate_axes
             ));
         }
         rows.push(vec![
@@ -87,6 +88,7 @@ pub fn run(
             format!("{:.5}", r.rmse_m),
             format!("{:.4}", r.threshold_m),
             r.degenerate_directions.to_string(),
+            r.degenerate_axes.clone(),
             r.used_prior.is_some().to_string(),
         ]);
         bar.inc(1);
@@ -124,6 +126,7 @@ pub fn run(
             "rmse_m",
             "threshold_m",
             "degenerate_directions",
+            "degenerate_axes",
             "used_prior",
         ],
         rows,
