@@ -50,41 +50,60 @@ pub fn sweep(
     scan_index: u64,
     start_ns: i64,
 ) -> PointCloud {
-    let mut cloud = PointCloud {
-        intensity: Some(Vec::new()),
-        time_offset_ns: Some(Vec::new()),
-        ..Default::default()
-    };
+    use rayon::prelude::*;
     let steps = model.azimuth_steps as i64;
-    for step in 0..steps {
-        let offset_ns = step * model.sweep_ns / steps;
-        let pose = rig_pose(start_ns + offset_ns);
-        // Clockwise seen from above, starting behind the sensor.
-        let azimuth = std::f64::consts::PI - std::f64::consts::TAU * step as f64 / steps as f64;
-        for (beam, el_deg) in VLP32C_ELEVATIONS_DEG.iter().enumerate() {
-            let el = el_deg.to_radians();
-            let dir_lidar =
-                DVec3::new(el.cos() * azimuth.cos(), el.cos() * azimuth.sin(), el.sin());
-            let dir_world = pose.transform_vector(dir_lidar);
-            let Some(hit) = scene.intersect(pose.translation, dir_world, model.max_range_m) else {
-                continue;
-            };
-            let h = hash3(seed, scan_index, (step as u64) << 8 | beam as u64);
-            let range = hit.t;
-            let lost = unit(h) < model.dropout + 0.04 * (range / model.max_range_m).powi(2);
-            if lost || range < model.min_range_m {
-                continue;
+    // Firings are independent (each has its own hash), so the azimuth steps
+    // run in parallel and are concatenated in order: the same cloud as a
+    // sequential sweep, bit for bit.
+    let firings: Vec<Vec<([f32; 3], f32, i64)>> = (0..steps)
+        .into_par_iter()
+        .map(|step| {
+            let offset_ns = step * model.sweep_ns / steps;
+            let pose = rig_pose(start_ns + offset_ns);
+            // Clockwise seen from above, starting behind the sensor.
+            let azimuth = std::f64::consts::PI - std::f64::consts::TAU * step as f64 / steps as f64;
+            let mut returns = Vec::with_capacity(VLP32C_ELEVATIONS_DEG.len());
+            for (beam, el_deg) in VLP32C_ELEVATIONS_DEG.iter().enumerate() {
+                let el = el_deg.to_radians();
+                let dir_lidar =
+                    DVec3::new(el.cos() * azimuth.cos(), el.cos() * azimuth.sin(), el.sin());
+                let dir_world = pose.transform_vector(dir_lidar);
+                let Some(hit) = scene.intersect(pose.translation, dir_world, model.max_range_m)
+                else {
+                    continue;
+                };
+                let h = hash3(seed, scan_index, (step as u64) << 8 | beam as u64);
+                let range = hit.t;
+                let lost = unit(h) < model.dropout + 0.04 * (range / model.max_range_m).powi(2);
+                if lost || range < model.min_range_m {
+                    continue;
+                }
+                let noisy = range + model.range_sigma_m * normal(h ^ 0x1234);
+                let p = dir_lidar * noisy;
+                let incidence = hit.normal.dot(-dir_world).abs();
+                let intensity = (255.0 * scene.reflectivity(&hit) * (0.3 + 0.7 * incidence)
+                    + 3.0 * normal(h ^ 0x99))
+                .clamp(0.0, 255.0);
+                returns.push((
+                    [p.x as f32, p.y as f32, p.z as f32],
+                    intensity as f32,
+                    offset_ns,
+                ));
             }
-            let noisy = range + model.range_sigma_m * normal(h ^ 0x1234);
-            let p = dir_lidar * noisy;
-            let incidence = hit.normal.dot(-dir_world).abs();
-            let intensity = (255.0 * scene.reflectivity(&hit) * (0.3 + 0.7 * incidence)
-                + 3.0 * normal(h ^ 0x99))
-            .clamp(0.0, 255.0);
-            cloud.points.push([p.x as f32, p.y as f32, p.z as f32]);
-            cloud.intensity.as_mut().unwrap().push(intensity as f32);
-            cloud.time_offset_ns.as_mut().unwrap().push(offset_ns);
-        }
+            returns
+        })
+        .collect();
+    let all = firings.into_iter().flatten();
+    let (mut points, mut intensity, mut time) = (Vec::new(), Vec::new(), Vec::new());
+    for (p, i, t) in all {
+        points.push(p);
+        intensity.push(i);
+        time.push(t);
     }
-    cloud
+    PointCloud {
+        points,
+        intensity: Some(intensity),
+        time_offset_ns: Some(time),
+        ..Default::default()
+    }
 }
