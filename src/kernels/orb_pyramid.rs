@@ -169,14 +169,147 @@ impl Taps {
             &self.weights[self.start[o]..self.start[o + 1]],
         )
     }
+
+    /// The most inputs any one output touches.
+    fn widest(&self) -> usize {
+        self.start
+            .windows(2)
+            .map(|s| s[1] - s[0])
+            .max()
+            .unwrap_or(0)
+    }
 }
+
+/// [`Taps`] with the same number of weights (`taps`) for every output,
+/// zeros padding the narrower footprints, and each window moved left where
+/// it would run past the input's end. A fixed count lets the column loop be
+/// compiled for it (unrolled, no inner loop bound); the zeros add nothing.
+struct FixedTaps {
+    taps: usize,
+    first: Vec<u32>,
+    /// `taps` weights per output.
+    weights: Vec<u32>,
+}
+
+impl FixedTaps {
+    fn new(input: u32, output: u32) -> FixedTaps {
+        let exact = Taps::new(input, output);
+        let taps = exact.widest();
+        let mut fixed = FixedTaps {
+            taps,
+            first: Vec::with_capacity(output as usize),
+            weights: vec![0; taps * output as usize],
+        };
+        for o in 0..output as usize {
+            let (i0, w) = exact.of(o);
+            // No footprint is wider than the input, so `input - taps` >= 0.
+            let start = i0.min(input as usize - taps);
+            fixed.first.push(start as u32);
+            let pad = i0 - start;
+            fixed.weights[o * taps + pad..o * taps + pad + w.len()].copy_from_slice(w);
+        }
+        fixed
+    }
+}
+
+/// floor(n / d) for every n up to a bound, as a multiply and a shift: a
+/// division costs some 25 cycles and does not vectorise; this is two
+/// instructions and does. With m = ceil(2^k / d) = (2^k + e) / d,
+/// n m / 2^k = n / d + n e / (d 2^k); where n_max e < 2^k the second term
+/// stays below 1 / d, too little to carry n / d past the next integer.
+/// m < 2^32 keeps n m a single u32 x u32 -> u64 product.
+#[derive(Debug, Clone, Copy)]
+struct Reciprocal {
+    m: u64,
+    shift: u32,
+}
+
+impl Reciprocal {
+    /// The smallest such (m, k) for dividing by `d` (> 0) any n <= `n_max`
+    /// (< 2^32), or None where m would not fit 32 bits (for the pyramid's
+    /// numerators that is a divisor above about 46,000).
+    fn new(d: u32, n_max: u64) -> Option<Reciprocal> {
+        (0..64u32)
+            .find_map(|shift| {
+                let p = 1u128 << shift;
+                let m = p.div_ceil(d as u128);
+                let e = m * d as u128 - p;
+                (n_max as u128 * e < p).then_some((m, shift))
+            })
+            .and_then(|(m, shift)| (m < 1 << 32).then_some(Reciprocal { m: m as u64, shift }))
+    }
+
+    #[inline(always)]
+    fn divide(self, n: u32) -> u32 {
+        ((n as u64 * self.m) >> self.shift) as u32
+    }
+}
+
+/// One input row's footprint means, `(Σ w p * 256 + iw / 2) / iw` per output
+/// column as in the reference, with a fixed tap count `T`.
+#[inline(always)]
+fn row_means_fixed<const T: usize>(
+    src: &[u8],
+    cols: &FixedTaps,
+    half: u32,
+    q: Reciprocal,
+    out: &mut [u32],
+) {
+    for ((m, &i0), w) in out
+        .iter_mut()
+        .zip(&cols.first)
+        .zip(cols.weights.chunks_exact(T))
+    {
+        let p: &[u8; T] = src[i0 as usize..i0 as usize + T].try_into().unwrap();
+        let mut row = 0u32;
+        for t in 0..T {
+            row += w[t] * p[t] as u32;
+        }
+        *m = q.divide(row * 256 + half);
+    }
+}
+
+/// [`row_means_fixed`] for any tap count (very large shrink factors).
+fn row_means_any(src: &[u8], cols: &FixedTaps, half: u32, q: Reciprocal, out: &mut [u32]) {
+    let taps = cols.taps;
+    for ((m, &i0), w) in out
+        .iter_mut()
+        .zip(&cols.first)
+        .zip(cols.weights.chunks_exact(taps))
+    {
+        let p = &src[i0 as usize..i0 as usize + taps];
+        let row: u32 = w.iter().zip(p).map(|(&w, &p)| w * p as u32).sum();
+        *m = q.divide(row * 256 + half);
+    }
+}
+
+fn row_means(src: &[u8], cols: &FixedTaps, half: u32, q: Reciprocal, out: &mut [u32]) {
+    match cols.taps {
+        1 => row_means_fixed::<1>(src, cols, half, q, out),
+        2 => row_means_fixed::<2>(src, cols, half, q, out),
+        3 => row_means_fixed::<3>(src, cols, half, q, out),
+        4 => row_means_fixed::<4>(src, cols, half, q, out),
+        5 => row_means_fixed::<5>(src, cols, half, q, out),
+        6 => row_means_fixed::<6>(src, cols, half, q, out),
+        _ => row_means_any(src, cols, half, q, out),
+    }
+}
+
+/// Output rows per parallel task: each task recomputes at most one input
+/// row's means that the previous band also needed.
+const BAND: usize = 32;
 
 /// [`resample_reference`]'s result by the same integer steps, arranged for
 /// speed: a footprint row's mean does not depend on the output row, so each
-/// (input row, output column) mean is computed once (the reference computes
-/// it for every output row that overlaps the input row), with the overlap
-/// weights precomputed per column and per row. The arithmetic is the same
-/// integer arithmetic, so the levels are bit-identical.
+/// (input row, output column) mean is computed once per band of output rows
+/// (the reference computes it for every output row that overlaps the input
+/// row) and kept in a ring of the last few input rows; the overlap weights
+/// are precomputed per column (padded to one count) and per row; the
+/// divisions by the constant iw and ih are multiplications by their exact
+/// reciprocals, and the vertical sums run along whole rows, so both loops
+/// vectorise. Division by ih * 256 is division by ih, then by 256 (floor
+/// of a floor). The quotients are the reference's, so the levels are
+/// bit-identical.
 pub fn resample_cpu(
     gray: &[u8],
     width: u32,
@@ -190,31 +323,48 @@ pub fn resample_cpu(
     if out.is_empty() {
         return Ok(out);
     }
-    let (cols, rows) = (Taps::new(iw, ow), Taps::new(ih, oh));
-    // Row means in 1/256 grey levels, rounded, per input row and output column.
-    let mut means = vec![0u32; ih as usize * ow as usize];
-    means
-        .par_chunks_mut(ow as usize)
+    // Largest numerators: a row sum of 255 * iw, times 256, plus iw / 2; a
+    // column sum of means (<= 65,280 each) weighted to ih, plus 128 ih.
+    let by_iw = Reciprocal::new(iw, 65_280 * iw as u64 + iw as u64 / 2);
+    let by_ih = Reciprocal::new(ih, 65_408 * ih as u64);
+    let (Some(by_iw), Some(by_ih)) = (by_iw, by_ih) else {
+        return resample_reference(gray, width, height, out_width, out_height);
+    };
+    let (cols, rows) = (FixedTaps::new(iw, ow), Taps::new(ih, oh));
+    let ring_rows = rows.widest();
+    let ow = ow as usize;
+    out.par_chunks_mut(BAND * ow)
         .enumerate()
-        .for_each(|(j, row_means)| {
-            let src = &gray[j * iw as usize..(j + 1) * iw as usize];
-            for (ox, m) in row_means.iter_mut().enumerate() {
-                let (i0, w) = cols.of(ox);
-                let row: u32 = w.iter().zip(&src[i0..]).map(|(&w, &p)| w * p as u32).sum();
-                *m = (row * 256 + iw / 2) / iw;
-            }
-        });
-    out.par_chunks_mut(ow as usize)
-        .enumerate()
-        .for_each(|(oy, row_out)| {
-            let (j0, wy) = rows.of(oy);
-            for (ox, px) in row_out.iter_mut().enumerate() {
-                let acc: u32 = wy
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &w)| w * means[(j0 + k) * ow as usize + ox])
-                    .sum();
-                *px = ((acc + ih * 128) / (ih * 256)) as u8;
+        .for_each(|(band, out_rows)| {
+            // Means of input row j live in ring slot j % ring_rows: the rows
+            // an output row needs are consecutive and at most ring_rows.
+            let mut ring = vec![0u32; ring_rows * ow];
+            let mut acc = vec![0u32; ow];
+            let mut next = rows.of(band * BAND).0;
+            for (r, row_out) in out_rows.chunks_exact_mut(ow).enumerate() {
+                let (j0, wy) = rows.of(band * BAND + r);
+                for j in next.max(j0)..j0 + wy.len() {
+                    let src = &gray[j * iw as usize..(j + 1) * iw as usize];
+                    let slot = j % ring_rows;
+                    row_means(
+                        src,
+                        &cols,
+                        iw / 2,
+                        by_iw,
+                        &mut ring[slot * ow..(slot + 1) * ow],
+                    );
+                }
+                next = j0 + wy.len();
+                acc.fill(ih * 128);
+                for (k, &w) in wy.iter().enumerate() {
+                    let slot = (j0 + k) % ring_rows;
+                    for (a, &m) in acc.iter_mut().zip(&ring[slot * ow..(slot + 1) * ow]) {
+                        *a += w * m;
+                    }
+                }
+                for (px, &a) in row_out.iter_mut().zip(&acc) {
+                    *px = (by_ih.divide(a) >> 8) as u8;
+                }
             }
         });
     Ok(out)
@@ -253,8 +403,9 @@ pub fn pyramid(
     scales: &[f32],
 ) -> Result<Vec<GrayImage>> {
     match compute {
+        // Levels in parallel too: the small ones have few bands each.
         Compute::Cpu => scales
-            .iter()
+            .par_iter()
             .map(|&s| {
                 let (w, h) = level_size(width, height, s)?;
                 Ok(GrayImage {
@@ -369,6 +520,32 @@ pub fn record(
         outputs.push(dst);
     }
     Ok(outputs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every divisor the pyramid meets up to 46,000 has a 32-bit reciprocal,
+    /// and the quotients are exact around every multiple of it.
+    #[test]
+    fn reciprocals_divide_exactly() {
+        let n_max = |d: u32| 65_408 * d as u64 + d as u64 / 2;
+        for d in 1..=46_000u32 {
+            assert!(Reciprocal::new(d, n_max(d)).is_some(), "{d}");
+        }
+        for d in [
+            1u32, 2, 3, 7, 255, 256, 1000, 1600, 1920, 4095, 33_333, 46_000,
+        ] {
+            let q = Reciprocal::new(d, n_max(d)).unwrap();
+            for k in 0..=n_max(d) / d as u64 {
+                for n in [k * d as u64, k * d as u64 + d as u64 - 1] {
+                    let n = n.min(n_max(d)) as u32;
+                    assert_eq!(q.divide(n), n / d, "{n} / {d}");
+                }
+            }
+        }
+    }
 }
 
 // ---------- conformance ----------
