@@ -641,6 +641,16 @@ fn the_fast_cpu_detector_equals_the_reference() {
             5,
         ),
         (vec![7; 12 * 12], 12, 12, 0),
+        // Rows of exactly one, and of one more than, a 16-pixel group of
+        // the vector pre-test, and a row too short for any group.
+        (blocky(28, 30, 7), 28, 30, 10),
+        (blocky(29, 31, 8), 29, 31, 10),
+        (noise(27, 20, 9), 27, 20, 30),
+        // Thresholds where c + t and c - t saturate a byte; t = 0.
+        (noise(61, 40, 10), 61, 40, 200),
+        (noise(61, 40, 11), 61, 40, 255),
+        (noise(45, 33, 12), 45, 33, 0),
+        (blocky(120, 90, 13), 120, 90, 0),
     ];
     for (img, w, h, t) in cases {
         let fast = detect_cpu(&img, w, h, t).unwrap();
@@ -679,6 +689,11 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
         (640, 3, 179, 1, 7),
         (1920, 16, 1600, 13, 8),
         (1000, 997, 279, 278, 9),
+        // Footprints wider than the unrolled tap counts.
+        (200, 150, 20, 15, 10),
+        (121, 50, 20, 9, 11),
+        // A width whose divisor has no 32-bit reciprocal (the reference runs).
+        (50_000, 2, 7, 1, 12),
     ] {
         let random: Vec<u8> = random_words((w * h) as u64, seed)
             .iter()

@@ -181,10 +181,91 @@ fn may_be_fast9(gray: &[u8], w: usize, x: usize, y: usize, t: i32) -> bool {
     bright >= 2 || dark >= 2
 }
 
+/// Pixels the compass test ([`may_be_fast9`]) examines together.
+const LANES: usize = 16;
+
+/// [`may_be_fast9`] for the `LANES` pixels from (x0, y), as one byte per
+/// pixel (nonzero: may be a corner) packed into an integer. Written as
+/// byte arithmetic over whole arrays so that it compiles to a few vector
+/// instructions (SSE2 on every x86-64): v > c + t is v - min(c + t, 255) > 0
+/// and v < c - t is max(c - t, 0) - v > 0, both in saturating u8
+/// arithmetic, exactly the i32 tests of [`may_be_fast9`].
+#[inline(always)]
+fn may_be_fast9_lanes(gray: &[u8], w: usize, x0: usize, y: usize, t: u8) -> u128 {
+    let at = |o: usize| -> &[u8; LANES] { gray[o..o + LANES].try_into().unwrap() };
+    let i = y * w + x0;
+    let c = at(i);
+    let compass = [at(i - 3 * w), at(i + 3), at(i + 3 * w), at(i - 3)];
+    let mut lanes = [0u8; LANES];
+    for (k, lane) in lanes.iter_mut().enumerate() {
+        let (hi, lo) = (c[k].saturating_add(t), c[k].saturating_sub(t));
+        let (mut bright, mut dark) = (0u8, 0u8);
+        for v in compass {
+            bright += (v[k].saturating_sub(hi) != 0) as u8;
+            dark += (lo.saturating_sub(v[k]) != 0) as u8;
+        }
+        *lane = (bright >= 2) as u8 | (dark >= 2) as u8;
+    }
+    u128::from_le_bytes(lanes)
+}
+
+/// The FAST-9 corners of row `y` (inside the border) with their Harris
+/// scores, in x order: the compass test `LANES` pixels at a time, the full
+/// test and Harris for the few pixels that pass it.
+fn row_corners(gray: &[u8], w: usize, y: usize, t: u8) -> Vec<(u32, f32)> {
+    let mut found = Vec::new();
+    let mut keep = |x: usize| {
+        if is_fast9(gray, w, x, y, t as i32) {
+            found.push((x as u32, harris(gray, w, x, y).max(1e-6)));
+        }
+    };
+    let (start, end) = (BORDER, w - BORDER);
+    let mut x0 = start;
+    while x0 + LANES <= end {
+        let mut lanes = may_be_fast9_lanes(gray, w, x0, y, t);
+        while lanes != 0 {
+            let k = lanes.trailing_zeros() as usize / 8;
+            lanes &= !(0xff << (8 * k));
+            keep(x0 + k);
+        }
+        x0 += LANES;
+    }
+    for x in x0..end {
+        if may_be_fast9(gray, w, x, y, t as i32) {
+            keep(x);
+        }
+    }
+    found
+}
+
+/// Whether corner (x, s) of row `y` survives [`nms_reference`]'s 3x3
+/// suppression, given the corners of rows y - 1, y and y + 1 (each in x
+/// order; a row outside the image is empty): no neighbour scores higher,
+/// and no earlier neighbour (above, or left) ties.
+fn survives(
+    above: &[(u32, f32)],
+    row: &[(u32, f32)],
+    below: &[(u32, f32)],
+    x: u32,
+    s: f32,
+) -> bool {
+    fn near(r: &[(u32, f32)], x: u32) -> impl Iterator<Item = (u32, f32)> + '_ {
+        let from = r.partition_point(|&(nx, _)| nx + 1 < x);
+        r[from..]
+            .iter()
+            .take_while(move |&&(nx, _)| nx <= x + 1)
+            .copied()
+    }
+    near(above, x).all(|(_, o)| o < s)
+        && near(row, x).all(|(nx, o)| nx == x || o < s || (o == s && nx > x))
+        && near(below, x).all(|(_, o)| o <= s)
+}
+
 /// The corners [`fast_harris_reference`] + [`nms_reference`] find, with the
 /// same scores, at a fraction of the cost: the compass test rejects most
-/// pixels early, Harris is computed for candidates only, and suppression
-/// visits candidates only. `--device auto` runs this wherever there is no
+/// pixels, many at a time; the full test and Harris run for the rest only;
+/// and suppression compares each corner with the corners of its own and
+/// the adjacent rows only. `--device auto` runs this wherever there is no
 /// hardware GPU, so it is the path most users without one meet.
 pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result<Vec<Corner>> {
     check(gray, width, height)?;
@@ -192,52 +273,26 @@ pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result
     if w <= 2 * BORDER || h <= 2 * BORDER {
         return Ok(Vec::new());
     }
-    let t = threshold as i32;
-    // Candidates per row: (x, Harris score), in x order.
-    let rows: Vec<Vec<(usize, f32)>> = (0..h)
+    // Corners per row, (x, Harris score) in x order; none in the border rows.
+    let rows: Vec<Vec<(u32, f32)>> = (0..h)
         .into_par_iter()
+        .with_min_len(8)
         .map(|y| {
             if y < BORDER || y + BORDER >= h {
                 return Vec::new();
             }
-            (BORDER..w - BORDER)
-                .filter(|&x| may_be_fast9(gray, w, x, y, t) && is_fast9(gray, w, x, y, t))
-                .map(|x| (x, harris(gray, w, x, y).max(1e-6)))
-                .collect()
+            row_corners(gray, w, y, threshold)
         })
         .collect();
-    // A dense score image for the neighbour look-ups of the suppression.
-    let mut score = vec![0.0f32; w * h];
-    for (y, row) in rows.iter().enumerate() {
-        for &(x, s) in row {
-            score[y * w + x] = s;
-        }
-    }
-    let kept: Vec<Vec<Corner>> = rows
-        .par_iter()
-        .enumerate()
-        .map(|(y, row)| {
+    let kept: Vec<Vec<Corner>> = (BORDER..h - BORDER)
+        .into_par_iter()
+        .with_min_len(8)
+        .map(|y| {
+            let (above, row, below) = (&rows[y - 1], &rows[y], &rows[y + 1]);
             row.iter()
-                .filter(|&&(x, s)| {
-                    (-1..=1i64).all(|dy| {
-                        (-1..=1i64).all(|dx| {
-                            let (nx, ny) = (x as i64 + dx, y as i64 + dy);
-                            if (dx == 0 && dy == 0)
-                                || nx < 0
-                                || ny < 0
-                                || nx >= w as i64
-                                || ny >= h as i64
-                            {
-                                return true;
-                            }
-                            let o = score[ny as usize * w + nx as usize];
-                            let earlier = dy < 0 || (dy == 0 && dx < 0);
-                            !(o > s || (o == s && earlier))
-                        })
-                    })
-                })
+                .filter(|&&(x, s)| survives(above, row, below, x, s))
                 .map(|&(x, s)| Corner {
-                    x: x as u32,
+                    x,
                     y: y as u32,
                     score: s,
                 })
