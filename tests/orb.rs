@@ -614,7 +614,10 @@ fn the_extractor_rejects_bad_input_and_handles_tiny_images() {
 #[test]
 fn the_fast_cpu_detector_equals_the_reference() {
     use omnisplat::kernels::conformance::random_words;
-    use omnisplat::kernels::orb_fast::{detect_cpu, fast_harris_reference, nms_reference};
+    use omnisplat::kernels::cpu_simd::Simd;
+    use omnisplat::kernels::orb_fast::{
+        detect_cpu, detect_cpu_with, fast_harris_reference, nms_reference,
+    };
     let blocky = |w: u32, h: u32, seed: u64| -> Vec<u8> {
         // Random 5x5 blocks: many corners, many equal-score ties.
         let r = random_words((w * h) as u64, seed);
@@ -653,7 +656,6 @@ fn the_fast_cpu_detector_equals_the_reference() {
         (blocky(120, 90, 13), 120, 90, 0),
     ];
     for (img, w, h, t) in cases {
-        let fast = detect_cpu(&img, w, h, t).unwrap();
         let kept = nms_reference(&fast_harris_reference(&img, w, h, t).unwrap(), w, h);
         let want: Vec<(u32, u32, f32)> = kept
             .iter()
@@ -661,7 +663,15 @@ fn the_fast_cpu_detector_equals_the_reference() {
             .filter(|(_, &s)| s > 0.0)
             .map(|(i, &s)| (i as u32 % w, i as u32 / w, s))
             .collect();
-        let got: Vec<(u32, u32, f32)> = fast.iter().map(|c| (c.x, c.y, c.score)).collect();
+        let corners = |c: Vec<omnisplat::kernels::orb_fast::Corner>| -> Vec<(u32, u32, f32)> {
+            c.iter().map(|c| (c.x, c.y, c.score)).collect()
+        };
+        // Every instruction set this CPU has (the baseline included).
+        for simd in Simd::available_here() {
+            let fast = detect_cpu_with(simd, &img, w, h, t).unwrap();
+            assert_eq!(corners(fast), want, "{w}x{h} threshold {t}, {simd:?}");
+        }
+        let got = corners(detect_cpu(&img, w, h, t).unwrap());
         assert_eq!(got, want, "{w}x{h} threshold {t}");
         if w == 200 {
             assert!(
@@ -678,7 +688,8 @@ fn the_fast_cpu_detector_equals_the_reference() {
 #[test]
 fn the_fast_cpu_pyramid_equals_the_reference() {
     use omnisplat::kernels::conformance::random_words;
-    use omnisplat::kernels::orb_pyramid::{resample_cpu, resample_reference};
+    use omnisplat::kernels::cpu_simd::Simd;
+    use omnisplat::kernels::orb_pyramid::{resample_cpu, resample_cpu_with, resample_reference};
     for &(w, h, ow, oh, seed) in &[
         (67u32, 45u32, 56u32, 38u32, 1u64),
         (200, 150, 167, 125, 2),
@@ -705,9 +716,12 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
             vec![255; (w * h) as usize],
             vec![0; (w * h) as usize],
         ] {
-            let fast = resample_cpu(&img, w, h, ow, oh).unwrap();
             let want = resample_reference(&img, w, h, ow, oh).unwrap();
-            assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}");
+            for simd in Simd::available_here() {
+                let fast = resample_cpu_with(simd, &img, w, h, ow, oh).unwrap();
+                assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}, {simd:?}");
+            }
+            assert_eq!(resample_cpu(&img, w, h, ow, oh).unwrap(), want);
         }
     }
     assert!(resample_cpu(&[0u8; 6], 3, 2, 4, 2).is_err());

@@ -4,6 +4,7 @@
 pub mod colorize;
 pub mod compact;
 pub mod conformance;
+pub mod cpu_simd;
 pub mod cubemap_erp;
 pub mod erp_cubemap;
 pub mod erp_cubemap_cpu;

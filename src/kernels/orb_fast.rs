@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 use crate::kernels::compact;
+use crate::kernels::cpu_simd::{Kernel, Simd};
 use crate::kernels::prefix_sum::{self, ScanMode};
 
 pub const SHADER: &str = "orb_fast";
@@ -181,17 +182,18 @@ fn may_be_fast9(gray: &[u8], w: usize, x: usize, y: usize, t: i32) -> bool {
     bright >= 2 || dark >= 2
 }
 
-/// Pixels the compass test ([`may_be_fast9`]) examines together.
-const LANES: usize = 16;
+/// Pixels the compass test ([`may_be_fast9`]) examines together: two SSE2
+/// vectors, or one AVX2 vector.
+const LANES: usize = 32;
 
 /// [`may_be_fast9`] for the `LANES` pixels from (x0, y), as one byte per
-/// pixel (nonzero: may be a corner) packed into an integer. Written as
-/// byte arithmetic over whole arrays so that it compiles to a few vector
-/// instructions (SSE2 on every x86-64): v > c + t is v - min(c + t, 255) > 0
-/// and v < c - t is max(c - t, 0) - v > 0, both in saturating u8
-/// arithmetic, exactly the i32 tests of [`may_be_fast9`].
+/// pixel (nonzero: may be a corner) packed eight to a word. Written as byte
+/// arithmetic over whole arrays so that it compiles to a few vector
+/// instructions: v > c + t is v - min(c + t, 255) > 0 and v < c - t is
+/// max(c - t, 0) - v > 0, both in saturating u8 arithmetic, exactly the
+/// i32 tests of [`may_be_fast9`].
 #[inline(always)]
-fn may_be_fast9_lanes(gray: &[u8], w: usize, x0: usize, y: usize, t: u8) -> u128 {
+fn may_be_fast9_lanes(gray: &[u8], w: usize, x0: usize, y: usize, t: u8) -> [u64; LANES / 8] {
     let at = |o: usize| -> &[u8; LANES] { gray[o..o + LANES].try_into().unwrap() };
     let i = y * w + x0;
     let c = at(i);
@@ -206,36 +208,101 @@ fn may_be_fast9_lanes(gray: &[u8], w: usize, x0: usize, y: usize, t: u8) -> u128
         }
         *lane = (bright >= 2) as u8 | (dark >= 2) as u8;
     }
-    u128::from_le_bytes(lanes)
+    std::array::from_fn(|k| u64::from_le_bytes(lanes[8 * k..8 * k + 8].try_into().unwrap()))
 }
 
-/// The FAST-9 corners of row `y` (inside the border) with their Harris
+/// The circle's pixels as offsets from the corner (x - 3, y - 3) of its
+/// 7x7 box, for an image `w` wide.
+fn circle_offsets(w: usize) -> [usize; 16] {
+    std::array::from_fn(|k| (CY[k] + 3) as usize * w + (CX[k] + 3) as usize)
+}
+
+/// [`is_fast9`] for pixel `i` = y w + x (inside the border), whose circle's
+/// box starts at `i - 3 w - 3` = `corner`: the sixteen tests as bit masks
+/// (the saturating thresholds of [`may_be_fast9_lanes`]) and the arc search
+/// as shifts ([`nine_in_a_row`]).
+#[inline(always)]
+fn is_fast9_at(gray: &[u8], circle: &[usize; 16], i: usize, corner: usize, t: u8) -> bool {
+    let c = gray[i];
+    let (hi, lo) = (c.saturating_add(t), c.saturating_sub(t));
+    let (mut bright, mut dark) = (0u32, 0u32);
+    for (k, &o) in circle.iter().enumerate() {
+        let v = gray[corner + o];
+        bright |= ((v > hi) as u32) << k;
+        dark |= ((v < lo) as u32) << k;
+    }
+    nine_in_a_row(bright) || nine_in_a_row(dark)
+}
+
+/// Whether the 16-bit circular mask has 9 contiguous set bits: a run
+/// starts at bit s of the doubled mask b2 where b2 & b2 >> 1 & ... & b2 >> 8
+/// has bit s, built up as runs of 2, 4, 8, then 9 bits. A run that starts
+/// at bits 16..23 of b2 repeats one that starts at bits 0..7, so this is
+/// [`is_fast9`]'s test of the 16 starts.
+#[inline(always)]
+fn nine_in_a_row(mask: u32) -> bool {
+    let b2 = mask | mask << 16;
+    let mut runs = b2 & b2 >> 1;
+    runs &= runs >> 2;
+    runs &= runs >> 4;
+    runs & b2 >> 8 != 0
+}
+
+/// The FAST-9 corners of one row inside the border, with their Harris
 /// scores, in x order: the compass test `LANES` pixels at a time, the full
 /// test and Harris for the few pixels that pass it.
-fn row_corners(gray: &[u8], w: usize, y: usize, t: u8) -> Vec<(u32, f32)> {
-    let mut found = Vec::new();
-    let mut keep = |x: usize| {
-        if is_fast9(gray, w, x, y, t as i32) {
-            found.push((x as u32, harris(gray, w, x, y).max(1e-6)));
+struct RowCorners<'a> {
+    gray: &'a [u8],
+    w: usize,
+    y: usize,
+    t: u8,
+}
+
+impl Kernel for RowCorners<'_> {
+    type Output = Vec<(u32, f32)>;
+
+    #[inline(always)]
+    fn run(self) -> Vec<(u32, f32)> {
+        let RowCorners { gray, w, y, t } = self;
+        let mut found = Vec::new();
+        let circle = circle_offsets(w);
+        let mut keep = |x: usize| {
+            let i = y * w + x;
+            if is_fast9_at(gray, &circle, i, i - 3 * w - 3, t) {
+                found.push((x as u32, harris(gray, w, x, y).max(1e-6)));
+            }
+        };
+        let (start, end) = (BORDER, w - BORDER);
+        if end - start < LANES {
+            for x in start..end {
+                if may_be_fast9(gray, w, x, y, t as i32) {
+                    keep(x);
+                }
+            }
+            return found;
         }
-    };
-    let (start, end) = (BORDER, w - BORDER);
-    let mut x0 = start;
-    while x0 + LANES <= end {
-        let mut lanes = may_be_fast9_lanes(gray, w, x0, y, t);
-        while lanes != 0 {
-            let k = lanes.trailing_zeros() as usize / 8;
-            lanes &= !(0xff << (8 * k));
-            keep(x0 + k);
+        // Groups of LANES from the start, then one that ends at the end and
+        // skips the pixels the previous group covered.
+        let mut x0 = start;
+        loop {
+            let from = x0.min(end - LANES);
+            let words = may_be_fast9_lanes(gray, w, from, y, t);
+            for (k, mut word) in words.into_iter().enumerate() {
+                while word != 0 {
+                    let lane = word.trailing_zeros() as usize / 8;
+                    word &= !(0xff << (8 * lane));
+                    let x = from + 8 * k + lane;
+                    if x >= x0 {
+                        keep(x);
+                    }
+                }
+            }
+            x0 += LANES;
+            if x0 >= end {
+                return found;
+            }
         }
-        x0 += LANES;
     }
-    for x in x0..end {
-        if may_be_fast9(gray, w, x, y, t as i32) {
-            keep(x);
-        }
-    }
-    found
 }
 
 /// Whether corner (x, s) of row `y` survives [`nms_reference`]'s 3x3
@@ -268,6 +335,18 @@ fn survives(
 /// the adjacent rows only. `--device auto` runs this wherever there is no
 /// hardware GPU, so it is the path most users without one meet.
 pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result<Vec<Corner>> {
+    detect_cpu_with(Simd::best(), gray, width, height, threshold)
+}
+
+/// [`detect_cpu`] with its loops compiled for `simd` (the same corners on
+/// every choice; tests compare them).
+pub fn detect_cpu_with(
+    simd: Simd,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    threshold: u8,
+) -> Result<Vec<Corner>> {
     check(gray, width, height)?;
     let (w, h) = (width as usize, height as usize);
     if w <= 2 * BORDER || h <= 2 * BORDER {
@@ -281,7 +360,12 @@ pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result
             if y < BORDER || y + BORDER >= h {
                 return Vec::new();
             }
-            row_corners(gray, w, y, threshold)
+            simd.run(RowCorners {
+                gray,
+                w,
+                y,
+                t: threshold,
+            })
         })
         .collect();
     let kept: Vec<Vec<Corner>> = (BORDER..h - BORDER)

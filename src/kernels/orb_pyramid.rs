@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
+use crate::kernels::cpu_simd::{Kernel, Simd};
 
 pub const SHADER: &str = "orb_pyramid";
 const SOURCE: &str = include_str!("../../shaders/orb_pyramid.wgsl");
@@ -270,6 +271,7 @@ fn row_means_fixed<const T: usize>(
 }
 
 /// [`row_means_fixed`] for any tap count (very large shrink factors).
+#[inline(always)]
 fn row_means_any(src: &[u8], cols: &FixedTaps, half: u32, q: Reciprocal, out: &mut [u32]) {
     let taps = cols.taps;
     for ((m, &i0), w) in out
@@ -283,6 +285,7 @@ fn row_means_any(src: &[u8], cols: &FixedTaps, half: u32, q: Reciprocal, out: &m
     }
 }
 
+#[inline(always)]
 fn row_means(src: &[u8], cols: &FixedTaps, half: u32, q: Reciprocal, out: &mut [u32]) {
     match cols.taps {
         1 => row_means_fixed::<1>(src, cols, half, q, out),
@@ -298,6 +301,73 @@ fn row_means(src: &[u8], cols: &FixedTaps, half: u32, q: Reciprocal, out: &mut [
 /// Output rows per parallel task: each task recomputes at most one input
 /// row's means that the previous band also needed.
 const BAND: usize = 32;
+
+/// What every band of one level shares.
+struct Level<'a> {
+    gray: &'a [u8],
+    iw: usize,
+    ih: u32,
+    ow: usize,
+    cols: FixedTaps,
+    rows: Taps,
+    by_iw: Reciprocal,
+    by_ih: Reciprocal,
+}
+
+/// Output rows `first ..` (as many as `out_rows` holds) of a level.
+struct Band<'a, 'b> {
+    level: &'a Level<'b>,
+    first: usize,
+    out_rows: &'a mut [u8],
+}
+
+impl Kernel for Band<'_, '_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run(self) {
+        band(self.level, self.first, self.out_rows)
+    }
+}
+
+/// [`Band`]'s work. The means of input row j live in ring slot
+/// j % ring_rows: the rows one output row needs are consecutive and at most
+/// `rows.widest()`, and the next output row starts at or after the last of
+/// them.
+#[inline(always)]
+fn band(level: &Level<'_>, first: usize, out_rows: &mut [u8]) {
+    let Level {
+        gray, iw, ih, ow, ..
+    } = *level;
+    let ring_rows = level.rows.widest();
+    let mut ring = vec![0u32; ring_rows * ow];
+    let mut acc = vec![0u32; ow];
+    let mut next = level.rows.of(first).0;
+    for (r, row_out) in out_rows.chunks_exact_mut(ow).enumerate() {
+        let (j0, wy) = level.rows.of(first + r);
+        for j in next.max(j0)..j0 + wy.len() {
+            let slot = j % ring_rows;
+            row_means(
+                &gray[j * iw..(j + 1) * iw],
+                &level.cols,
+                iw as u32 / 2,
+                level.by_iw,
+                &mut ring[slot * ow..(slot + 1) * ow],
+            );
+        }
+        next = j0 + wy.len();
+        acc.fill(ih * 128);
+        for (k, &w) in wy.iter().enumerate() {
+            let slot = (j0 + k) % ring_rows;
+            for (a, &m) in acc.iter_mut().zip(&ring[slot * ow..(slot + 1) * ow]) {
+                *a += w * m;
+            }
+        }
+        for (px, &a) in row_out.iter_mut().zip(&acc) {
+            *px = (level.by_ih.divide(a) >> 8) as u8;
+        }
+    }
+}
 
 /// [`resample_reference`]'s result by the same integer steps, arranged for
 /// speed: a footprint row's mean does not depend on the output row, so each
@@ -317,6 +387,19 @@ pub fn resample_cpu(
     out_width: u32,
     out_height: u32,
 ) -> Result<Vec<u8>> {
+    resample_cpu_with(Simd::best(), gray, width, height, out_width, out_height)
+}
+
+/// [`resample_cpu`] with its loops compiled for `simd` (the same bytes on
+/// every choice; tests compare them).
+pub fn resample_cpu_with(
+    simd: Simd,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    out_width: u32,
+    out_height: u32,
+) -> Result<Vec<u8>> {
     check_resample(gray, width, height, out_width, out_height)?;
     let (iw, ih, ow, oh) = (width, height, out_width, out_height);
     let mut out = vec![0u8; ow as usize * oh as usize];
@@ -330,42 +413,24 @@ pub fn resample_cpu(
     let (Some(by_iw), Some(by_ih)) = (by_iw, by_ih) else {
         return resample_reference(gray, width, height, out_width, out_height);
     };
-    let (cols, rows) = (FixedTaps::new(iw, ow), Taps::new(ih, oh));
-    let ring_rows = rows.widest();
-    let ow = ow as usize;
-    out.par_chunks_mut(BAND * ow)
+    let level = Level {
+        gray,
+        iw: iw as usize,
+        ih,
+        ow: ow as usize,
+        cols: FixedTaps::new(iw, ow),
+        rows: Taps::new(ih, oh),
+        by_iw,
+        by_ih,
+    };
+    out.par_chunks_mut(BAND * level.ow)
         .enumerate()
-        .for_each(|(band, out_rows)| {
-            // Means of input row j live in ring slot j % ring_rows: the rows
-            // an output row needs are consecutive and at most ring_rows.
-            let mut ring = vec![0u32; ring_rows * ow];
-            let mut acc = vec![0u32; ow];
-            let mut next = rows.of(band * BAND).0;
-            for (r, row_out) in out_rows.chunks_exact_mut(ow).enumerate() {
-                let (j0, wy) = rows.of(band * BAND + r);
-                for j in next.max(j0)..j0 + wy.len() {
-                    let src = &gray[j * iw as usize..(j + 1) * iw as usize];
-                    let slot = j % ring_rows;
-                    row_means(
-                        src,
-                        &cols,
-                        iw / 2,
-                        by_iw,
-                        &mut ring[slot * ow..(slot + 1) * ow],
-                    );
-                }
-                next = j0 + wy.len();
-                acc.fill(ih * 128);
-                for (k, &w) in wy.iter().enumerate() {
-                    let slot = (j0 + k) % ring_rows;
-                    for (a, &m) in acc.iter_mut().zip(&ring[slot * ow..(slot + 1) * ow]) {
-                        *a += w * m;
-                    }
-                }
-                for (px, &a) in row_out.iter_mut().zip(&acc) {
-                    *px = (by_ih.divide(a) >> 8) as u8;
-                }
-            }
+        .for_each(|(b, out_rows)| {
+            simd.run(Band {
+                level: &level,
+                first: b * BAND,
+                out_rows,
+            })
         });
     Ok(out)
 }
