@@ -726,3 +726,47 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
     }
     assert!(resample_cpu(&[0u8; 6], 3, 2, 4, 2).is_err());
 }
+
+/// The CPU describer (integer moments and no clamping inside the image, the
+/// reference's steps near the border) equals the reference bit for bit.
+#[test]
+fn the_fast_cpu_describer_equals_the_reference() {
+    use omnisplat::kernels::conformance::random_words;
+    use omnisplat::kernels::cpu_simd::Simd;
+    use omnisplat::kernels::orb_describe::{describe_cpu, describe_cpu_with, describe_reference};
+    let (w, h) = (97u32, 70u32);
+    let noise: Vec<u8> = random_words((w * h) as u64, 3)
+        .iter()
+        .map(|v| (v & 0xff) as u8)
+        .collect();
+    let images = [
+        ("noise", noise),
+        ("texture", texture(w, h)),
+        ("square", square(w, h, 30, 20, 25)),
+        ("flat", vec![200; (w * h) as usize]),
+        ("zeros", vec![0; (w * h) as usize]),
+    ];
+    // Every pixel of a few rows and columns: the border, either side of the
+    // 19-pixel reach of the unclamped path, and the interior.
+    let mut keypoints = Vec::new();
+    for y in [0, 1, 15, 18, 19, 20, 35, h - 21, h - 20, h - 19, h - 1] {
+        keypoints.extend((0..w).map(|x| (x, y)));
+    }
+    for x in [0, 18, 19, 20, 48, w - 20, w - 19, w - 1] {
+        keypoints.extend((0..h).map(|y| (x, y)));
+    }
+    // Orientations compared as bits (so that 0.0 and -0.0 would differ).
+    let bits = |(d, a): omnisplat::kernels::orb_describe::Described| {
+        let a: Vec<(u32, u32)> = a.iter().map(|c| (c.0.to_bits(), c.1.to_bits())).collect();
+        (d, a)
+    };
+    for (name, img) in &images {
+        let want = bits(describe_reference(img, w, h, &keypoints).unwrap());
+        for simd in Simd::available_here() {
+            let got = bits(describe_cpu_with(simd, img, w, h, &keypoints).unwrap());
+            assert!(got == want, "{name}, {simd:?}: descriptors differ");
+        }
+        let got = bits(describe_cpu(img, w, h, &keypoints).unwrap());
+        assert!(got == want, "{name}");
+    }
+}

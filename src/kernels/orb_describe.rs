@@ -5,6 +5,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
+use crate::kernels::cpu_simd::{Kernel, Simd};
 use crate::synth::rng::{hash3, normal};
 
 pub const SHADER: &str = "orb_describe";
@@ -67,9 +68,24 @@ pub fn describe_reference(
         .unzip())
 }
 
-/// The reference with the keypoints in parallel (each is independent, so
-/// the result is the same): the CPU path.
+/// [`describe_reference`]'s descriptors and orientations, bit for bit, with
+/// the keypoints in parallel (each is independent) and, for keypoints whose
+/// patch lies inside the image, [`Inside`] (no clamping, integer
+/// moments, vectorisable rotations); the others take the reference's steps.
+/// The CPU path.
 pub fn describe_cpu(
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    keypoints: &[(u32, u32)],
+) -> Result<Described> {
+    describe_cpu_with(Simd::best(), gray, width, height, keypoints)
+}
+
+/// [`describe_cpu`] with its loops compiled for `simd` (the same bits on
+/// every choice; tests compare them).
+pub fn describe_cpu_with(
+    simd: Simd,
     gray: &[u8],
     width: u32,
     height: u32,
@@ -78,10 +94,139 @@ pub fn describe_cpu(
     use rayon::prelude::*;
     check(gray, width, height, keypoints)?;
     let pattern = brief_pattern();
+    let tests = PatternLanes::new(&pattern);
+    let inside = |x: u32, n: u32| x >= REACH && x + REACH < n;
     Ok(keypoints
         .par_iter()
-        .map(|&k| describe_one(gray, width, height, &pattern, k))
+        .with_min_len(16)
+        .map(|&(kx, ky)| {
+            if inside(kx, width) && inside(ky, height) {
+                simd.run(Inside {
+                    gray,
+                    w: width as usize,
+                    tests: &tests,
+                    at: (kx, ky),
+                })
+            } else {
+                describe_one(gray, width, height, &pattern, (kx, ky))
+            }
+        })
         .unzip())
+}
+
+/// How far from its keypoint [`describe_one`] reads: the radius-15 disc,
+/// and rotated test points, at most 13 sqrt 2 + 0.5 < 19 pixels away.
+const REACH: u32 = 19;
+
+/// Half-widths of the orientation disc, per row dy = -RADIUS ..= RADIUS:
+/// the largest dx with dx^2 + dy^2 <= RADIUS^2.
+const DISC: [i32; 2 * RADIUS as usize + 1] = {
+    let mut half = [0; 2 * RADIUS as usize + 1];
+    let mut dy = -RADIUS;
+    while dy <= RADIUS {
+        let mut dx = RADIUS;
+        while dx * dx + dy * dy > RADIUS * RADIUS {
+            dx -= 1;
+        }
+        half[(dy + RADIUS) as usize] = dx;
+        dy += 1;
+    }
+    half
+};
+
+/// The test points as f32 coordinates, one array each, so that the 256
+/// rotations are lane-wise arithmetic.
+struct PatternLanes {
+    ax: [f32; 256],
+    ay: [f32; 256],
+    bx: [f32; 256],
+    by: [f32; 256],
+}
+
+impl PatternLanes {
+    fn new(pattern: &[[i32; 4]]) -> PatternLanes {
+        let lane = |c: usize| std::array::from_fn(|i| pattern[i][c] as f32);
+        PatternLanes {
+            ax: lane(0),
+            ay: lane(1),
+            bx: lane(2),
+            by: lane(3),
+        }
+    }
+}
+
+/// `v.floor() as i32` for |v| < 2^22, in lane-wise operations that
+/// vectorise (`floor` is a libm call where SSE4.1 is not assumed, and a
+/// saturating `as i32` does not vectorise): adding 1.5 * 2^23 rounds v to
+/// an integer n (floor(v) or floor(v) + 1) held in the low mantissa bits;
+/// one less where n > v.
+#[inline(always)]
+fn floor_i32(v: f32) -> i32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23
+    let n = ((v + MAGIC).to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    n - ((n as f32) > v) as i32
+}
+
+/// [`describe_one`] for a keypoint at least [`REACH`] pixels inside the
+/// image, so no read needs clamping, compiled for a [`Simd`]. The moments
+/// are summed in integers: every term and partial sum of the reference's
+/// f32 sums is an integer below 255 * Σ|dx| = 1,154,640 < 2^24, so those
+/// sums are exact and equal these in any order. The rotations are the
+/// reference's f32 expressions, lane by lane.
+struct Inside<'a> {
+    gray: &'a [u8],
+    w: usize,
+    tests: &'a PatternLanes,
+    at: (u32, u32),
+}
+
+impl Kernel for Inside<'_> {
+    type Output = (Descriptor, (f32, f32));
+
+    #[inline(always)]
+    fn run(self) -> (Descriptor, (f32, f32)) {
+        let Inside { gray, w, tests, at } = self;
+        let centre = at.1 as usize * w + at.0 as usize;
+        let (mut m10, mut m01) = (0i32, 0i32);
+        for (dy, &half) in (-RADIUS..=RADIUS).zip(&DISC) {
+            let mid = centre + (dy + RADIUS) as usize * w - RADIUS as usize * w;
+            let row = &gray[mid - half as usize..=mid + half as usize];
+            // Σ dx v with dx = i - half, from Σ v and Σ i v (plain sums).
+            let (mut sum, mut first) = (0i32, 0i32);
+            for (i, &v) in row.iter().enumerate() {
+                sum += v as i32;
+                first += i as i32 * v as i32;
+            }
+            m10 += first - half * sum;
+            m01 += dy * sum;
+        }
+        let (m10, m01) = (m10 as f32, m01 as f32);
+        let norm = (m10 * m10 + m01 * m01).sqrt();
+        let (c, s) = if norm > 0.0 {
+            (m10 / norm, m01 / norm)
+        } else {
+            (1.0, 0.0)
+        };
+        let wi = w as isize;
+        // The reference's `rotated`, as offsets from the keypoint.
+        let offset = |x: f32, y: f32| {
+            let rx = floor_i32(c * x - s * y + 0.5);
+            let ry = floor_i32(s * x + c * y + 0.5);
+            ry as isize * wi + rx as isize
+        };
+        let mut a = [0isize; 256];
+        let mut b = [0isize; 256];
+        for i in 0..256 {
+            a[i] = offset(tests.ax[i], tests.ay[i]);
+            b[i] = offset(tests.bx[i], tests.by[i]);
+        }
+        let px = |o: isize| gray[(centre as isize + o) as usize];
+        let mut d = [0u32; 8];
+        for (i, (&a, &b)) in a.iter().zip(&b).enumerate() {
+            d[i / 32] |= ((px(a) < px(b)) as u32) << (i % 32);
+        }
+        (d, (c, s))
+    }
 }
 
 /// Orientation by the intensity centroid, then the rotated BRIEF tests.
