@@ -638,7 +638,7 @@ fn the_fast_cpu_detector_equals_the_reference() {
         (square(80, 60, 20, 15, 30), 80, 60, 40),
         (vec![128; 50 * 40], 50, 40, 10),
         (
-            vec![0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(),
+            [0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(),
             13,
             13,
             5,

@@ -587,32 +587,6 @@ pub fn record(
     Ok(outputs)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Every divisor the pyramid meets up to 46,000 has a 32-bit reciprocal,
-    /// and the quotients are exact around every multiple of it.
-    #[test]
-    fn reciprocals_divide_exactly() {
-        let n_max = |d: u32| 65_408 * d as u64 + d as u64 / 2;
-        for d in 1..=46_000u32 {
-            assert!(Reciprocal::new(d, n_max(d)).is_some(), "{d}");
-        }
-        for d in [
-            1u32, 2, 3, 7, 255, 256, 1000, 1600, 1920, 4095, 33_333, 46_000,
-        ] {
-            let q = Reciprocal::new(d, n_max(d)).unwrap();
-            for k in 0..=n_max(d) / d as u64 {
-                for n in [k * d as u64, k * d as u64 + d as u64 - 1] {
-                    let n = n.min(n_max(d)) as u32;
-                    assert_eq!(q.divide(n), n / d, "{n} / {d}");
-                }
-            }
-        }
-    }
-}
-
 // ---------- conformance ----------
 
 use crate::kernels::conformance::{random_words, CaseReport, CaseSpec, KernelSpec};
@@ -713,4 +687,30 @@ pub(crate) fn conformance_case(
         }
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every divisor the pyramid meets up to 46,000 has a 32-bit reciprocal,
+    /// and the quotients are exact around every multiple of it.
+    #[test]
+    fn reciprocals_divide_exactly() {
+        let n_max = |d: u32| 65_408 * d as u64 + d as u64 / 2;
+        for d in 1..=46_000u32 {
+            assert!(Reciprocal::new(d, n_max(d)).is_some(), "{d}");
+        }
+        for d in [
+            1u32, 2, 3, 7, 255, 256, 1000, 1600, 1920, 4095, 33_333, 46_000,
+        ] {
+            let q = Reciprocal::new(d, n_max(d)).unwrap();
+            for k in 0..=n_max(d) / d as u64 {
+                for n in [k * d as u64, k * d as u64 + d as u64 - 1] {
+                    let n = n.min(n_max(d)) as u32;
+                    assert_eq!(q.divide(n), n / d, "{n} / {d}");
+                }
+            }
+        }
+    }
 }

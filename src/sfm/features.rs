@@ -15,6 +15,8 @@
 //! find the same keypoints (Harris scores agree to f32 rounding, which could
 //! only reorder two corners whose scores tie to within it).
 
+use rayon::prelude::*;
+
 use crate::error::{Error, Result};
 use crate::gpu::{Compute, GpuContext, TrackedBuffer};
 use crate::io::image::{unpack, PackedImage};
@@ -278,7 +280,8 @@ pub(crate) trait LevelSource {
     fn describe(&mut self, positions: &[Vec<(u32, u32)>]) -> Result<Vec<Described>>;
 }
 
-/// The CPU path: levels as host images, the kernels' references.
+/// The CPU path: levels as host images, and the kernels' CPU fast paths
+/// (each bit-identical to its reference).
 struct CpuLevels {
     images: Vec<GrayImage>,
 }
@@ -303,16 +306,18 @@ impl CpuLevels {
 }
 
 impl LevelSource for CpuLevels {
+    // Levels in parallel as well as within each: the small levels have too
+    // few rows (or keypoints) to keep every thread busy on their own.
     fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>> {
         self.images
-            .iter()
+            .par_iter()
             .map(|img| detect(&Compute::Cpu, &img.pixels, img.width, img.height, threshold))
             .collect()
     }
 
     fn describe(&mut self, positions: &[Vec<(u32, u32)>]) -> Result<Vec<Described>> {
         self.images
-            .iter()
+            .par_iter()
             .zip(positions)
             .map(|(img, p)| describe(&Compute::Cpu, &img.pixels, img.width, img.height, p))
             .collect()
