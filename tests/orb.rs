@@ -614,7 +614,10 @@ fn the_extractor_rejects_bad_input_and_handles_tiny_images() {
 #[test]
 fn the_fast_cpu_detector_equals_the_reference() {
     use omnisplat::kernels::conformance::random_words;
-    use omnisplat::kernels::orb_fast::{detect_cpu, fast_harris_reference, nms_reference};
+    use omnisplat::kernels::cpu_simd::Simd;
+    use omnisplat::kernels::orb_fast::{
+        detect_cpu, detect_cpu_with, fast_harris_reference, nms_reference,
+    };
     let blocky = |w: u32, h: u32, seed: u64| -> Vec<u8> {
         // Random 5x5 blocks: many corners, many equal-score ties.
         let r = random_words((w * h) as u64, seed);
@@ -635,15 +638,24 @@ fn the_fast_cpu_detector_equals_the_reference() {
         (square(80, 60, 20, 15, 30), 80, 60, 40),
         (vec![128; 50 * 40], 50, 40, 10),
         (
-            vec![0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(),
+            [0, 255].repeat(13 * 13 / 2 + 1)[..13 * 13].to_vec(),
             13,
             13,
             5,
         ),
         (vec![7; 12 * 12], 12, 12, 0),
+        // Rows of exactly one, and of one more than, a 16-pixel group of
+        // the vector pre-test, and a row too short for any group.
+        (blocky(28, 30, 7), 28, 30, 10),
+        (blocky(29, 31, 8), 29, 31, 10),
+        (noise(27, 20, 9), 27, 20, 30),
+        // Thresholds where c + t and c - t saturate a byte; t = 0.
+        (noise(61, 40, 10), 61, 40, 200),
+        (noise(61, 40, 11), 61, 40, 255),
+        (noise(45, 33, 12), 45, 33, 0),
+        (blocky(120, 90, 13), 120, 90, 0),
     ];
     for (img, w, h, t) in cases {
-        let fast = detect_cpu(&img, w, h, t).unwrap();
         let kept = nms_reference(&fast_harris_reference(&img, w, h, t).unwrap(), w, h);
         let want: Vec<(u32, u32, f32)> = kept
             .iter()
@@ -651,7 +663,15 @@ fn the_fast_cpu_detector_equals_the_reference() {
             .filter(|(_, &s)| s > 0.0)
             .map(|(i, &s)| (i as u32 % w, i as u32 / w, s))
             .collect();
-        let got: Vec<(u32, u32, f32)> = fast.iter().map(|c| (c.x, c.y, c.score)).collect();
+        let corners = |c: Vec<omnisplat::kernels::orb_fast::Corner>| -> Vec<(u32, u32, f32)> {
+            c.iter().map(|c| (c.x, c.y, c.score)).collect()
+        };
+        // Every instruction set this CPU has (the baseline included).
+        for simd in Simd::available_here() {
+            let fast = detect_cpu_with(simd, &img, w, h, t).unwrap();
+            assert_eq!(corners(fast), want, "{w}x{h} threshold {t}, {simd:?}");
+        }
+        let got = corners(detect_cpu(&img, w, h, t).unwrap());
         assert_eq!(got, want, "{w}x{h} threshold {t}");
         if w == 200 {
             assert!(
@@ -668,7 +688,8 @@ fn the_fast_cpu_detector_equals_the_reference() {
 #[test]
 fn the_fast_cpu_pyramid_equals_the_reference() {
     use omnisplat::kernels::conformance::random_words;
-    use omnisplat::kernels::orb_pyramid::{resample_cpu, resample_reference};
+    use omnisplat::kernels::cpu_simd::Simd;
+    use omnisplat::kernels::orb_pyramid::{resample_cpu, resample_cpu_with, resample_reference};
     for &(w, h, ow, oh, seed) in &[
         (67u32, 45u32, 56u32, 38u32, 1u64),
         (200, 150, 167, 125, 2),
@@ -679,6 +700,11 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
         (640, 3, 179, 1, 7),
         (1920, 16, 1600, 13, 8),
         (1000, 997, 279, 278, 9),
+        // Footprints wider than the unrolled tap counts.
+        (200, 150, 20, 15, 10),
+        (121, 50, 20, 9, 11),
+        // A width whose divisor has no 32-bit reciprocal (the reference runs).
+        (50_000, 2, 7, 1, 12),
     ] {
         let random: Vec<u8> = random_words((w * h) as u64, seed)
             .iter()
@@ -690,10 +716,57 @@ fn the_fast_cpu_pyramid_equals_the_reference() {
             vec![255; (w * h) as usize],
             vec![0; (w * h) as usize],
         ] {
-            let fast = resample_cpu(&img, w, h, ow, oh).unwrap();
             let want = resample_reference(&img, w, h, ow, oh).unwrap();
-            assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}");
+            for simd in Simd::available_here() {
+                let fast = resample_cpu_with(simd, &img, w, h, ow, oh).unwrap();
+                assert_eq!(fast, want, "{w}x{h} -> {ow}x{oh}, {simd:?}");
+            }
+            assert_eq!(resample_cpu(&img, w, h, ow, oh).unwrap(), want);
         }
     }
     assert!(resample_cpu(&[0u8; 6], 3, 2, 4, 2).is_err());
+}
+
+/// The CPU describer (integer moments and no clamping inside the image, the
+/// reference's steps near the border) equals the reference bit for bit.
+#[test]
+fn the_fast_cpu_describer_equals_the_reference() {
+    use omnisplat::kernels::conformance::random_words;
+    use omnisplat::kernels::cpu_simd::Simd;
+    use omnisplat::kernels::orb_describe::{describe_cpu, describe_cpu_with, describe_reference};
+    let (w, h) = (97u32, 70u32);
+    let noise: Vec<u8> = random_words((w * h) as u64, 3)
+        .iter()
+        .map(|v| (v & 0xff) as u8)
+        .collect();
+    let images = [
+        ("noise", noise),
+        ("texture", texture(w, h)),
+        ("square", square(w, h, 30, 20, 25)),
+        ("flat", vec![200; (w * h) as usize]),
+        ("zeros", vec![0; (w * h) as usize]),
+    ];
+    // Every pixel of a few rows and columns: the border, either side of the
+    // 19-pixel reach of the unclamped path, and the interior.
+    let mut keypoints = Vec::new();
+    for y in [0, 1, 15, 18, 19, 20, 35, h - 21, h - 20, h - 19, h - 1] {
+        keypoints.extend((0..w).map(|x| (x, y)));
+    }
+    for x in [0, 18, 19, 20, 48, w - 20, w - 19, w - 1] {
+        keypoints.extend((0..h).map(|y| (x, y)));
+    }
+    // Orientations compared as bits (so that 0.0 and -0.0 would differ).
+    let bits = |(d, a): omnisplat::kernels::orb_describe::Described| {
+        let a: Vec<(u32, u32)> = a.iter().map(|c| (c.0.to_bits(), c.1.to_bits())).collect();
+        (d, a)
+    };
+    for (name, img) in &images {
+        let want = bits(describe_reference(img, w, h, &keypoints).unwrap());
+        for simd in Simd::available_here() {
+            let got = bits(describe_cpu_with(simd, img, w, h, &keypoints).unwrap());
+            assert!(got == want, "{name}, {simd:?}: descriptors differ");
+        }
+        let got = bits(describe_cpu(img, w, h, &keypoints).unwrap());
+        assert!(got == want, "{name}");
+    }
 }

@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 use crate::kernels::compact;
+use crate::kernels::cpu_simd::{Kernel, Simd};
 use crate::kernels::prefix_sum::{self, ScanMode};
 
 pub const SHADER: &str = "orb_fast";
@@ -181,63 +182,201 @@ fn may_be_fast9(gray: &[u8], w: usize, x: usize, y: usize, t: i32) -> bool {
     bright >= 2 || dark >= 2
 }
 
+/// Pixels the compass test ([`may_be_fast9`]) examines together: two SSE2
+/// vectors, or one AVX2 vector.
+const LANES: usize = 32;
+
+/// [`may_be_fast9`] for the `LANES` pixels from (x0, y), as one byte per
+/// pixel (nonzero: may be a corner) packed eight to a word. Written as byte
+/// arithmetic over whole arrays so that it compiles to a few vector
+/// instructions: v > c + t is v - min(c + t, 255) > 0 and v < c - t is
+/// max(c - t, 0) - v > 0, both in saturating u8 arithmetic, exactly the
+/// i32 tests of [`may_be_fast9`].
+#[inline(always)]
+fn may_be_fast9_lanes(gray: &[u8], w: usize, x0: usize, y: usize, t: u8) -> [u64; LANES / 8] {
+    let at = |o: usize| -> &[u8; LANES] { gray[o..o + LANES].try_into().unwrap() };
+    let i = y * w + x0;
+    let c = at(i);
+    let compass = [at(i - 3 * w), at(i + 3), at(i + 3 * w), at(i - 3)];
+    let mut lanes = [0u8; LANES];
+    for (k, lane) in lanes.iter_mut().enumerate() {
+        let (hi, lo) = (c[k].saturating_add(t), c[k].saturating_sub(t));
+        let (mut bright, mut dark) = (0u8, 0u8);
+        for v in compass {
+            bright += (v[k].saturating_sub(hi) != 0) as u8;
+            dark += (lo.saturating_sub(v[k]) != 0) as u8;
+        }
+        *lane = (bright >= 2) as u8 | (dark >= 2) as u8;
+    }
+    std::array::from_fn(|k| u64::from_le_bytes(lanes[8 * k..8 * k + 8].try_into().unwrap()))
+}
+
+/// The circle's pixels as offsets from the corner (x - 3, y - 3) of its
+/// 7x7 box, for an image `w` wide.
+fn circle_offsets(w: usize) -> [usize; 16] {
+    std::array::from_fn(|k| (CY[k] + 3) as usize * w + (CX[k] + 3) as usize)
+}
+
+/// [`is_fast9`] for pixel `i` = y w + x (inside the border), whose circle's
+/// box starts at `i - 3 w - 3` = `corner`: the sixteen tests as bit masks
+/// (the saturating thresholds of [`may_be_fast9_lanes`]) and the arc search
+/// as shifts ([`nine_in_a_row`]).
+#[inline(always)]
+fn is_fast9_at(gray: &[u8], circle: &[usize; 16], i: usize, corner: usize, t: u8) -> bool {
+    let c = gray[i];
+    let (hi, lo) = (c.saturating_add(t), c.saturating_sub(t));
+    let (mut bright, mut dark) = (0u32, 0u32);
+    for (k, &o) in circle.iter().enumerate() {
+        let v = gray[corner + o];
+        bright |= ((v > hi) as u32) << k;
+        dark |= ((v < lo) as u32) << k;
+    }
+    nine_in_a_row(bright) || nine_in_a_row(dark)
+}
+
+/// Whether the 16-bit circular mask has 9 contiguous set bits: a run
+/// starts at bit s of the doubled mask b2 where b2 & b2 >> 1 & ... & b2 >> 8
+/// has bit s, built up as runs of 2, 4, 8, then 9 bits. A run that starts
+/// at bits 16..23 of b2 repeats one that starts at bits 0..7, so this is
+/// [`is_fast9`]'s test of the 16 starts.
+#[inline(always)]
+fn nine_in_a_row(mask: u32) -> bool {
+    let b2 = mask | mask << 16;
+    let mut runs = b2 & b2 >> 1;
+    runs &= runs >> 2;
+    runs &= runs >> 4;
+    runs & b2 >> 8 != 0
+}
+
+/// The FAST-9 corners of one row inside the border, with their Harris
+/// scores, in x order: the compass test `LANES` pixels at a time, the full
+/// test and Harris for the few pixels that pass it.
+struct RowCorners<'a> {
+    gray: &'a [u8],
+    w: usize,
+    y: usize,
+    t: u8,
+}
+
+impl Kernel for RowCorners<'_> {
+    type Output = Vec<(u32, f32)>;
+
+    #[inline(always)]
+    fn run(self) -> Vec<(u32, f32)> {
+        let RowCorners { gray, w, y, t } = self;
+        let mut found = Vec::new();
+        let circle = circle_offsets(w);
+        let mut keep = |x: usize| {
+            let i = y * w + x;
+            if is_fast9_at(gray, &circle, i, i - 3 * w - 3, t) {
+                found.push((x as u32, harris(gray, w, x, y).max(1e-6)));
+            }
+        };
+        let (start, end) = (BORDER, w - BORDER);
+        if end - start < LANES {
+            for x in start..end {
+                if may_be_fast9(gray, w, x, y, t as i32) {
+                    keep(x);
+                }
+            }
+            return found;
+        }
+        // Groups of LANES from the start, then one that ends at the end and
+        // skips the pixels the previous group covered.
+        let mut x0 = start;
+        loop {
+            let from = x0.min(end - LANES);
+            let words = may_be_fast9_lanes(gray, w, from, y, t);
+            for (k, mut word) in words.into_iter().enumerate() {
+                while word != 0 {
+                    let lane = word.trailing_zeros() as usize / 8;
+                    word &= !(0xff << (8 * lane));
+                    let x = from + 8 * k + lane;
+                    if x >= x0 {
+                        keep(x);
+                    }
+                }
+            }
+            x0 += LANES;
+            if x0 >= end {
+                return found;
+            }
+        }
+    }
+}
+
+/// Whether corner (x, s) of row `y` survives [`nms_reference`]'s 3x3
+/// suppression, given the corners of rows y - 1, y and y + 1 (each in x
+/// order; a row outside the image is empty): no neighbour scores higher,
+/// and no earlier neighbour (above, or left) ties.
+fn survives(
+    above: &[(u32, f32)],
+    row: &[(u32, f32)],
+    below: &[(u32, f32)],
+    x: u32,
+    s: f32,
+) -> bool {
+    fn near(r: &[(u32, f32)], x: u32) -> impl Iterator<Item = (u32, f32)> + '_ {
+        let from = r.partition_point(|&(nx, _)| nx + 1 < x);
+        r[from..]
+            .iter()
+            .take_while(move |&&(nx, _)| nx <= x + 1)
+            .copied()
+    }
+    near(above, x).all(|(_, o)| o < s)
+        && near(row, x).all(|(nx, o)| nx == x || o < s || (o == s && nx > x))
+        && near(below, x).all(|(_, o)| o <= s)
+}
+
 /// The corners [`fast_harris_reference`] + [`nms_reference`] find, with the
 /// same scores, at a fraction of the cost: the compass test rejects most
-/// pixels early, Harris is computed for candidates only, and suppression
-/// visits candidates only. `--device auto` runs this wherever there is no
+/// pixels, many at a time; the full test and Harris run for the rest only;
+/// and suppression compares each corner with the corners of its own and
+/// the adjacent rows only. `--device auto` runs this wherever there is no
 /// hardware GPU, so it is the path most users without one meet.
 pub fn detect_cpu(gray: &[u8], width: u32, height: u32, threshold: u8) -> Result<Vec<Corner>> {
+    detect_cpu_with(Simd::best(), gray, width, height, threshold)
+}
+
+/// [`detect_cpu`] with its loops compiled for `simd` (the same corners on
+/// every choice; tests compare them).
+pub fn detect_cpu_with(
+    simd: Simd,
+    gray: &[u8],
+    width: u32,
+    height: u32,
+    threshold: u8,
+) -> Result<Vec<Corner>> {
     check(gray, width, height)?;
     let (w, h) = (width as usize, height as usize);
     if w <= 2 * BORDER || h <= 2 * BORDER {
         return Ok(Vec::new());
     }
-    let t = threshold as i32;
-    // Candidates per row: (x, Harris score), in x order.
-    let rows: Vec<Vec<(usize, f32)>> = (0..h)
+    // Corners per row, (x, Harris score) in x order; none in the border rows.
+    let rows: Vec<Vec<(u32, f32)>> = (0..h)
         .into_par_iter()
+        .with_min_len(8)
         .map(|y| {
             if y < BORDER || y + BORDER >= h {
                 return Vec::new();
             }
-            (BORDER..w - BORDER)
-                .filter(|&x| may_be_fast9(gray, w, x, y, t) && is_fast9(gray, w, x, y, t))
-                .map(|x| (x, harris(gray, w, x, y).max(1e-6)))
-                .collect()
+            simd.run(RowCorners {
+                gray,
+                w,
+                y,
+                t: threshold,
+            })
         })
         .collect();
-    // A dense score image for the neighbour look-ups of the suppression.
-    let mut score = vec![0.0f32; w * h];
-    for (y, row) in rows.iter().enumerate() {
-        for &(x, s) in row {
-            score[y * w + x] = s;
-        }
-    }
-    let kept: Vec<Vec<Corner>> = rows
-        .par_iter()
-        .enumerate()
-        .map(|(y, row)| {
+    let kept: Vec<Vec<Corner>> = (BORDER..h - BORDER)
+        .into_par_iter()
+        .with_min_len(8)
+        .map(|y| {
+            let (above, row, below) = (&rows[y - 1], &rows[y], &rows[y + 1]);
             row.iter()
-                .filter(|&&(x, s)| {
-                    (-1..=1i64).all(|dy| {
-                        (-1..=1i64).all(|dx| {
-                            let (nx, ny) = (x as i64 + dx, y as i64 + dy);
-                            if (dx == 0 && dy == 0)
-                                || nx < 0
-                                || ny < 0
-                                || nx >= w as i64
-                                || ny >= h as i64
-                            {
-                                return true;
-                            }
-                            let o = score[ny as usize * w + nx as usize];
-                            let earlier = dy < 0 || (dy == 0 && dx < 0);
-                            !(o > s || (o == s && earlier))
-                        })
-                    })
-                })
+                .filter(|&&(x, s)| survives(above, row, below, x, s))
                 .map(|&(x, s)| Corner {
-                    x: x as u32,
+                    x,
                     y: y as u32,
                     score: s,
                 })
