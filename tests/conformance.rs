@@ -148,3 +148,41 @@ fn every_case_matches_the_cpu_reference_on_the_gpu() {
         failures.join("\n")
     );
 }
+
+/// A case cannot claim coverage its run did not show: each claim is checked
+/// from the data and the dispatches (random words are not extreme values, a
+/// small array is one binding, a workgroup-multiple size is not a
+/// non-multiple, a scan has no ties to keep stable).
+#[test]
+fn claims_the_run_did_not_show_are_refused() {
+    let mut contexts = Contexts::default();
+    match contexts.get(None) {
+        Ok(_) => {}
+        Err(Error::NoAdapter(why)) if !gpu_required() => {
+            eprintln!("SKIPPED: coverage claims, no adapter ({why}); set OMNISPLAT_REQUIRE_GPU=1 to fail instead");
+            return;
+        }
+        Err(e) => panic!("GPU adapter required (OMNISPLAT_REQUIRE_GPU=1) but: {e}"),
+    }
+    let spec = conformance::load_spec(&root().join("kernels-spec/prefix_sum.toml")).unwrap();
+    let mut case = spec.cases[0].clone();
+    case.data = "random".into();
+    case.n = 1000;
+    for (claim, n) in [
+        ("extreme_values", 1000),
+        ("over_one_binding", 1000),
+        ("non_multiple_of_workgroup", 1024),
+        ("stability", 1000),
+        ("seams", 1000),
+    ] {
+        case.n = n;
+        case.covers = vec![claim.into()];
+        let err = conformance::run_case(&mut contexts, &spec, &case)
+            .expect_err(&format!("a random scan of {n} must not pass as '{claim}'"));
+        assert!(err.contains(claim), "{err}");
+    }
+    // The same case with honest claims passes.
+    case.n = 1000;
+    case.covers = vec!["non_multiple_of_workgroup".into()];
+    conformance::run_case(&mut contexts, &spec, &case).unwrap();
+}

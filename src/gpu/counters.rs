@@ -19,6 +19,7 @@ pub struct TrafficCounters {
     workgroups: AtomicU64,
     bytes_bound: AtomicU64,
     max_groups: AtomicU64,
+    max_segments: AtomicU64,
 }
 
 /// A snapshot (or the difference of two) of [`TrafficCounters`].
@@ -87,9 +88,21 @@ impl TrafficCounters {
         self.max_groups.load(Ordering::SeqCst)
     }
 
-    /// Restart the largest-dispatch watermark (the conformance runner, per case).
+    /// The most binding segments any one device array (a
+    /// [`super::SegmentedBuffer`]) was split into since the last reset.
+    pub fn max_segments(&self) -> u64 {
+        self.max_segments.load(Ordering::SeqCst)
+    }
+
+    /// Restart the largest-dispatch and most-segments watermarks (the
+    /// conformance runner, per case).
     pub fn reset_max_groups(&self) {
         self.max_groups.store(0, Ordering::SeqCst);
+        self.max_segments.store(0, Ordering::SeqCst);
+    }
+
+    pub(crate) fn segmented(&self, segments: u64) {
+        self.max_segments.fetch_max(segments, Ordering::SeqCst);
     }
 
     pub(crate) fn submitted(&self) {

@@ -50,6 +50,7 @@ impl SegmentedBuffer {
             let n = (len - s * seg_elems).min(seg_elems);
             segments.push(ctx.storage_buffer(&format!("{label}[{s}]"), n * 4)?);
         }
+        ctx.traffic_counters().segmented(count);
         Ok(SegmentedBuffer {
             segments,
             seg_elems,
@@ -67,6 +68,7 @@ impl SegmentedBuffer {
             let n = (len - s * seg_elems).min(seg_elems);
             segments.push(batch.scratch(&format!("{label}[{s}]"), n * 4)?);
         }
+        ctx.traffic_counters().segmented(count);
         Ok(SegmentedBuffer {
             segments,
             seg_elems,

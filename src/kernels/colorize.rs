@@ -375,7 +375,7 @@ pub fn colorize_gpu(
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{case_image, random_words, CaseReport, CaseSpec};
+use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
 use glam::{DQuat, DVec3};
 
 /// Points for a case: random in a box around the cameras, or `extremes`
@@ -460,7 +460,14 @@ pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<Case
     let mut report = CaseReport {
         elements: case.n,
         compared: 0,
-        segments: 1,
+        // Extremes: on the vertical through the first camera (its centre,
+        // zenith and nadir), on its ±180° seam (y = 0 behind it), or 1 km
+        // or more away.
+        extreme_share: share_of(&points, |p| {
+            (p[0] == 0.0 && p[1] == 0.0)
+                || (p[1] == 0.0 && p[0] < 0.0)
+                || p.iter().any(|c| c.abs() >= 1e3)
+        }),
         ..Default::default()
     };
     // f32 trig may move a point across a depth-pixel edge: allow 0.5% of

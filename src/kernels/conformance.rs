@@ -186,14 +186,47 @@ fn default_seed() -> u64 {
     1
 }
 
-/// What a case did, for checking its coverage claims.
+/// What a case did, for checking its coverage claims. The kernel's runner
+/// fills `elements`, `compared`, `mismatch`, `extreme_share` and `verified`
+/// from the data it actually ran; [`run_case`] fills `segments` and
+/// `max_workgroups` from what the device was given.
 #[derive(Debug, Clone, Default)]
 pub struct CaseReport {
     pub elements: u64,
     pub compared: u64,
-    pub segments: usize,
+    /// The most binding segments any device array of the case was split into.
+    pub segments: u64,
     pub max_workgroups: u64,
     pub mismatch: Option<String>,
+    /// The share of the input at the kernel's extremes (each runner says
+    /// what those are: 0 and the type's maximum for words and pixels, far
+    /// from the origin for coordinates, ...), measured on the input itself.
+    pub extreme_share: f64,
+    /// Kernel-specific coverage the runner saw happen ("stability": keys
+    /// with ties; "seams": faces whose samples cross the ±180° seam; ...).
+    pub verified: Vec<&'static str>,
+}
+
+/// An `extreme_values` claim needs at least this share of extreme input.
+pub const EXTREME_SHARE: f64 = 0.1;
+
+/// The share of `items` for which `extreme` holds (0 for none).
+pub fn share_of<T>(items: &[T], extreme: impl Fn(&T) -> bool) -> f64 {
+    if items.is_empty() {
+        return 0.0;
+    }
+    items.iter().filter(|x| extreme(x)).count() as f64 / items.len() as f64
+}
+
+/// The share of words at 0 or u32::MAX.
+pub fn extreme_words(words: &[u32]) -> f64 {
+    share_of(words, |&w| w == 0 || w == u32::MAX)
+}
+
+/// The share of RGBA channels at 0 or 255.
+pub fn extreme_channels(pixels: &[u32]) -> f64 {
+    let channels: Vec<u8> = pixels.iter().flat_map(|p| p.to_le_bytes()).collect();
+    share_of(&channels, |&c| c == 0 || c == 255)
 }
 
 pub fn spec_dir(root: &Path) -> PathBuf {
@@ -401,18 +434,29 @@ pub fn run_case(
     }
     .map_err(|e| format!("{}/{}: {e}", spec.name, case.name))?;
     report.max_workgroups = ctx.traffic_counters().max_groups();
+    report.segments = ctx.traffic_counters().max_segments();
     if let Some(m) = &report.mismatch {
         return Err(format!("{}/{}: {m}", spec.name, case.name));
     }
+    // Invocations per workgroup of each entry point, from the spec (which
+    // `check_spec_against_shader` holds to the shader).
+    let sizes: BTreeSet<u64> = spec
+        .entry_points
+        .iter()
+        .map(|e| e.workgroup_size.iter().map(|&d| d as u64).product())
+        .collect();
     for claim in &case.covers {
         let ok = match claim.as_str() {
             "empty" => report.elements == 0,
             "one_element" => report.elements == 1,
-            "non_multiple_of_workgroup" => report.elements % 256 != 0 && report.elements > 256,
+            "non_multiple_of_workgroup" => sizes
+                .iter()
+                .all(|&wg| report.elements > wg && report.elements % wg != 0),
             "over_65535_workgroups" => report.max_workgroups > 65_535,
-            "extreme_values" => matches!(case.data.as_str(), "max" | "extremes"),
+            "extreme_values" => report.extreme_share >= EXTREME_SHARE,
             "over_one_binding" => report.segments > 1,
-            "multi_segment" | "stability" | "seams" | "filter" => true,
+            other if report.verified.contains(&other) => true,
+            other if matches!(other, "stability" | "seams" | "filter") => false,
             other => {
                 return Err(format!(
                     "{}/{}: unknown coverage '{other}'",
@@ -475,8 +519,11 @@ fn first_difference(got: &[u32], want: &[u32]) -> Option<String> {
         .map(|i| format!("element {i}: gpu {:#x} != reference {:#x}", got[i], want[i]))
 }
 
-fn segments_of(ctx: &GpuContext, n: u64) -> usize {
-    n.div_ceil(ctx.segment_elems()) as usize
+/// Whether two keys are equal.
+fn has_ties(keys: &[u32]) -> bool {
+    let mut sorted = keys.to_vec();
+    sorted.sort_unstable();
+    sorted.windows(2).any(|w| w[0] == w[1])
 }
 
 // ---------- per-kernel cases ----------
@@ -500,8 +547,8 @@ fn case_prefix_sum(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport>
     Ok(CaseReport {
         elements: case.n,
         compared: want.len() as u64,
-        segments: segments_of(ctx, case.n),
         mismatch,
+        extreme_share: extreme_words(&values),
         ..Default::default()
     })
 }
@@ -533,8 +580,8 @@ fn case_compact(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
     Ok(CaseReport {
         elements: case.n,
         compared: want.len() as u64,
-        segments: segments_of(ctx, case.n),
         mismatch,
+        extreme_share: extreme_words(&values),
         ..Default::default()
     })
 }
@@ -556,8 +603,14 @@ fn case_radix_sort(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport>
     Ok(CaseReport {
         elements: case.n,
         compared: wk.len() as u64,
-        segments: segments_of(ctx, case.n),
         mismatch,
+        extreme_share: extreme_words(&keys),
+        // Equal keys must keep their order: only ties can show instability.
+        verified: if has_ties(&keys) {
+            vec!["stability"]
+        } else {
+            Vec::new()
+        },
         ..Default::default()
     })
 }
@@ -609,7 +662,7 @@ pub fn case_image(width: u32, height: u32, data: &str, seed: u64) -> Result<Pack
 fn image_difference(
     got: &PackedImage,
     want: &PackedImage,
-    include: impl Fn(u32, u32) -> bool,
+    mut include: impl FnMut(u32, u32) -> bool,
 ) -> (u32, Option<(u32, u32)>, u64) {
     let mut worst = 0;
     let mut at = None;
@@ -663,9 +716,24 @@ fn case_erp_cubemap(
             .ok_or_else(|| Error::InvalidArgument(format!("faces {names:?}")))?,
     };
     let got = erp_cubemap::erp_to_faces_gpu(ctx, &erp, &which, size, filter)?;
+    // Seams: some sample's taps wrap around the ±180° meridian.
+    let wraps = which.iter().any(|&face| {
+        (0..size * size).any(|p| {
+            let (u, _) = erp_cubemap::face_pixel_source(w, w / 2, face, size, p % size, p / size);
+            u < 0.0 || u.floor() >= (w - 1) as f32
+        })
+    });
+    let mut verified = Vec::new();
+    if wraps && w > 2 {
+        verified.push("seams");
+    }
+    if filter != erp_cubemap::Filter::Bilinear {
+        verified.push("filter");
+    }
     let mut report = CaseReport {
         elements: size as u64 * size as u64 * which.len() as u64,
-        segments: 1,
+        extreme_share: extreme_channels(&erp.pixels),
+        verified,
         ..Default::default()
     };
     for (face, img) in which.iter().zip(&got) {
@@ -704,8 +772,12 @@ fn case_cubemap_erp(
         .collect::<Result<_>>()?;
     let got = cubemap_erp::cubemap_to_erp_gpu(ctx, &faces, w, h, filter)?;
     let want = cubemap_erp::cubemap_to_erp_reference(&faces, w, h, filter)?;
+    // Seams: some compared pixel samples within a texel of a cube edge.
+    let mut near_edge = false;
     let (worst, at, compared) = image_difference(&got, &want, |x, y| {
         let (_, u, v, margin) = cubemap_erp::erp_pixel_source(w, h, size, x, y);
+        let edge = (size as f32 - 2.0).max(0.0);
+        near_edge |= margin > 1e-5 && (u < 1.0 || v < 1.0 || u > edge || v > edge);
         // On a cube edge either face is right; with nearest, so is either pixel.
         margin > 1e-5
             && (filter == erp_cubemap::Filter::Bilinear || (!near_half(u) && !near_half(v)))
@@ -716,11 +788,23 @@ fn case_cubemap_erp(
             spec.tolerance.max_abs
         )
     });
+    let mut verified = Vec::new();
+    if near_edge && size > 2 {
+        verified.push("seams");
+    }
+    if filter != erp_cubemap::Filter::Bilinear {
+        verified.push("filter");
+    }
+    let pixels: Vec<u32> = faces
+        .iter()
+        .flat_map(|f| f.pixels.iter().copied())
+        .collect();
     Ok(CaseReport {
         elements: w as u64 * h as u64,
         compared,
-        segments: 1,
         mismatch,
+        extreme_share: extreme_channels(&pixels),
+        verified,
         ..Default::default()
     })
 }

@@ -255,7 +255,7 @@ fn binding_bytes(r: &wgpu::BindingResource<'_>) -> u64 {
 // ---------- conformance ----------
 
 use crate::geometry::kdtree::KdTree;
-use crate::kernels::conformance::{random_words, CaseReport, CaseSpec};
+use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
 use crate::kernels::voxel_grid::NeighbourIndex;
 use crate::lidar::icp::{register_cpu, MapView};
 
@@ -439,8 +439,10 @@ pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result
     )?;
     let mut report = CaseReport {
         elements: case.n,
-        segments: 1,
         compared: 1,
+        // Extremes: source points 1 km or more from the origin (f32
+        // spacing of 1e-4 m there), here on map points (zero residuals).
+        extreme_share: share_of(&world_source, |p| p.length() >= 1e3),
         ..Default::default()
     };
     let d = got.pose.inverse() * want.pose;

@@ -404,7 +404,7 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{case_image, random_words, CaseReport, CaseSpec};
+use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
 
 pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
     case.allow(&["width", "height", "check_every"])?;
@@ -439,7 +439,7 @@ pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<Case
     let mut report = CaseReport {
         elements: case.n,
         compared: subset.len() as u64,
-        segments: 1,
+        extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
         ..Default::default()
     };
     // A rotated test point within f32 rounding of .5 may land on either pixel:

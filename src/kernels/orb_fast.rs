@@ -535,7 +535,7 @@ pub fn scores_gpu(
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{case_image, CaseReport, CaseSpec};
+use crate::kernels::conformance::{case_image, share_of, CaseReport, CaseSpec};
 
 pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
     case.allow(&["width", "height", "threshold"])?;
@@ -566,7 +566,7 @@ pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<Case
     let mut report = CaseReport {
         elements: w as u64 * h as u64,
         compared: want_scores.len() as u64,
-        segments: 1,
+        extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
         ..Default::default()
     };
     // Corner decisions are integer tests: exact. Harris sums may differ by

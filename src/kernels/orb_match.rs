@@ -211,7 +211,7 @@ fn mutual_ratio(ab: &[Nearest], ba: &[Nearest], ratio: f32) -> Vec<(u32, u32, u3
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{random_words, CaseReport, CaseSpec};
+use crate::kernels::conformance::{extreme_words, random_words, CaseReport, CaseSpec};
 
 pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
     case.allow(&["train"])?;
@@ -252,11 +252,13 @@ pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<Case
         .zip(&want)
         .position(|(a, b)| a != b)
         .map(|i| format!("query {i}: gpu {:?} vs reference {:?}", got[i], want[i]));
+    // Extremes: all-zero and all-one descriptor words (distances 0 and 256).
+    let words: Vec<u32> = query.iter().chain(&train).flatten().copied().collect();
     Ok(CaseReport {
         elements: case.n,
         compared: want.len() as u64,
-        segments: 1,
         mismatch,
+        extreme_share: extreme_words(&words),
         ..Default::default()
     })
 }

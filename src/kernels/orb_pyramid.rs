@@ -589,7 +589,7 @@ pub fn record(
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{random_words, CaseReport, CaseSpec, KernelSpec};
+use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec, KernelSpec};
 
 /// Conformance inputs: random bytes, a smooth ramp with texture, all 0,
 /// all 255, or a 0/255 checkerboard ("extremes").
@@ -637,7 +637,7 @@ pub(crate) fn conformance_case(
     let mut report = CaseReport {
         elements: want.pixels.len() as u64,
         compared: want.pixels.len() as u64,
-        segments: 1,
+        extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
         ..Default::default()
     };
     if (got.width, got.height) != (want.width, want.height) || got.pixels.len() != want.pixels.len()

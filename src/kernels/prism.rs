@@ -27,7 +27,7 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
-use super::conformance::{random_words, CaseReport, CaseSpec};
+use super::conformance::{random_words, share_of, CaseReport, CaseSpec};
 use super::prefix_sum::ScanMode;
 pub use super::prism_cpu::sweep_cpu;
 use super::radix_sort::SortOptions;
@@ -651,11 +651,13 @@ pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result
             )
         });
     }
+    // Extremes: channels at 0 or 255 (bins at the corners of the colour cube).
+    let channels: Vec<u8> = colours.iter().flatten().copied().collect();
     Ok(CaseReport {
         elements: case.n,
         compared: (w.len() + want.bins.len()) as u64,
-        segments: case.n.div_ceil(ctx.segment_elems()) as usize,
         mismatch,
+        extreme_share: share_of(&channels, |&c| c == 0 || c == 255),
         ..Default::default()
     })
 }

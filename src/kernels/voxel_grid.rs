@@ -436,7 +436,7 @@ impl GpuVoxelGrid {
 // ---------- conformance ----------
 
 use crate::geometry::kdtree::dist2;
-use crate::kernels::conformance::{random_words, CaseReport, CaseSpec};
+use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
 
 fn unit(w: u32) -> f32 {
     (w >> 8) as f32 / (1u32 << 24) as f32
@@ -522,7 +522,11 @@ pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result
     let tree = KdTree::new(&points);
     let mut report = CaseReport {
         elements: case.n,
-        segments: 1,
+        // Extremes: points 1e3 or more from the origin (f32 spacing of
+        // 1e-4 m and worse), or exactly on a voxel corner (floor ties).
+        extreme_share: share_of(&points, |p| {
+            p.iter().any(|c| c.abs() >= 1e3) || p.iter().all(|c| (c / voxel).fract() == 0.0)
+        }),
         ..Default::default()
     };
     let tol = |d: f32| 1e-5 * (1.0 + d);
