@@ -464,9 +464,8 @@ pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<Case
         // zenith and nadir), on its ±180° seam (y = 0 behind it), or 1 km
         // or more away.
         extreme_share: share_of(&points, |p| {
-            (p[0] == 0.0 && p[1] == 0.0)
-                || (p[1] == 0.0 && p[0] < 0.0)
-                || p.iter().any(|c| c.abs() >= 1e3)
+            // (x = y = 0) or (y = 0, x < 0): y = 0 and x <= 0.
+            (p[1] == 0.0 && p[0] <= 0.0) || p.iter().any(|c| c.abs() >= 1e3)
         }),
         ..Default::default()
     };

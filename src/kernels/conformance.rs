@@ -456,7 +456,7 @@ pub fn run_case(
             "extreme_values" => report.extreme_share >= EXTREME_SHARE,
             "over_one_binding" => report.segments > 1,
             other if report.verified.contains(&other) => true,
-            other if matches!(other, "stability" | "seams" | "filter") => false,
+            "stability" | "seams" | "filter" => false,
             other => {
                 return Err(format!(
                     "{}/{}: unknown coverage '{other}'",
