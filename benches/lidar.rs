@@ -7,7 +7,8 @@
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use omnisplat::kernels::voxel_grid::{case_points, NeighbourIndex};
+use omnisplat::kernels::voxel_grid::cases::case_points;
+use omnisplat::kernels::voxel_grid::NeighbourIndex;
 use omnisplat::lidar::odometry::{Odometry, OdometryParams};
 use omnisplat::synth::{self, lidar, scene::Scene};
 

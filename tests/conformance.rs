@@ -186,3 +186,17 @@ fn claims_the_run_did_not_show_are_refused() {
     case.covers = vec!["non_multiple_of_workgroup".into()];
     conformance::run_case(&mut contexts, &spec, &case).unwrap();
 }
+
+#[test]
+fn every_spec_has_a_runner_and_every_runner_a_spec() {
+    let specs: std::collections::BTreeSet<String> = conformance::load_all_specs(root())
+        .unwrap()
+        .into_iter()
+        .map(|s| s.name)
+        .collect();
+    let runners: std::collections::BTreeSet<String> = conformance::RUNNERS
+        .iter()
+        .map(|(n, _)| n.to_string())
+        .collect();
+    assert_eq!(specs, runners);
+}

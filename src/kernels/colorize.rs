@@ -375,130 +375,138 @@ pub fn colorize_gpu(
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
-use glam::{DQuat, DVec3};
+/// This kernel's conformance cases (`kernels-spec/colorize.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-/// Points for a case: random in a box around the cameras, or `extremes`
-/// (at a camera centre, straight up and down, on the ±180° seam, far away).
-fn case_points(data: &str, n: u64, seed: u64) -> Vec<[f32; 3]> {
-    let w = random_words(3 * n, seed);
-    let u = |i: u64, a: u64| (w[(3 * i + a) as usize] >> 8) as f32 / (1u32 << 24) as f32;
-    (0..n)
-        .map(|i| match (data, i % 6) {
-            ("extremes" | "max", 0) => [0.0, 0.0, 1.5],
-            ("extremes" | "max", 1) => [0.0, 0.0, 1.5 + 3.0 + u(i, 0)],
-            ("extremes" | "max", 2) => [0.0, 0.0, 1.5 - 1.2 - u(i, 0)],
-            ("extremes" | "max", 3) => [-5.0 - 10.0 * u(i, 0), 0.0, 1.5 + u(i, 1)],
-            ("extremes" | "max", 4) => [
-                1.0e4 * (u(i, 0) - 0.5),
-                1.0e4 * (u(i, 1) - 0.5),
-                10.0 * u(i, 2),
-            ],
-            _ => [
-                40.0 * u(i, 0) - 20.0,
-                40.0 * u(i, 1) - 20.0,
-                13.0 * u(i, 2) - 3.0,
-            ],
-        })
-        .collect()
-}
+    use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
+    use glam::{DQuat, DVec3};
 
-pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
-    case.allow(&["erp_width", "views", "mask_below_deg"])?;
-    let width = case.u32_or("erp_width", 64)?;
-    let n_views = case.u32_or("views", 2)?;
-    let mut opts = ColorizeOptions::default();
-    if case.extra.contains_key("mask_below_deg") {
-        opts.mask_below_deg = Some(case.f64_or("mask_below_deg", 30.0)? as f32);
-    }
-    let points = case_points(&case.data, case.n, case.seed);
-    let images: Vec<PackedImage> = (0..n_views)
-        .map(|k| {
-            case_image(
-                width,
-                width / 2,
-                if case.data == "random" {
-                    "smooth"
-                } else {
-                    &case.data
-                },
-                case.seed + k as u64,
-            )
-        })
-        .collect::<Result<_>>()?;
-    // Panorama axes from world (x east, y north, z up) at yaw k * 0.4 rad.
-    let axes = glam::DMat3::from_cols(
-        DVec3::new(0.0, 0.0, 1.0),
-        DVec3::new(-1.0, 0.0, 0.0),
-        DVec3::new(0.0, -1.0, 0.0),
-    );
-    let views = |images: &[PackedImage]| -> Vec<Result<View>> {
-        images
-            .iter()
-            .enumerate()
-            .map(|(k, image)| {
-                let world_from_lidar = Se3::new(
-                    DQuat::from_rotation_z(0.4 * k as f64),
-                    DVec3::new(0.7 * k as f64, 0.0, 1.5),
-                );
-                let lidar_from_cam = Se3::from_mat3(axes, DVec3::ZERO).inverse();
-                Ok(View {
-                    image: image.clone(),
-                    cam_from_world: (world_from_lidar * lidar_from_cam).inverse(),
-                })
+    /// Points for a case: random in a box around the cameras, or `extremes`
+    /// (at a camera centre, straight up and down, on the ±180° seam, far away).
+    fn case_points(data: &str, n: u64, seed: u64) -> Vec<[f32; 3]> {
+        let w = random_words(3 * n, seed);
+        let u = |i: u64, a: u64| (w[(3 * i + a) as usize] >> 8) as f32 / (1u32 << 24) as f32;
+        (0..n)
+            .map(|i| match (data, i % 6) {
+                ("extremes" | "max", 0) => [0.0, 0.0, 1.5],
+                ("extremes" | "max", 1) => [0.0, 0.0, 1.5 + 3.0 + u(i, 0)],
+                ("extremes" | "max", 2) => [0.0, 0.0, 1.5 - 1.2 - u(i, 0)],
+                ("extremes" | "max", 3) => [-5.0 - 10.0 * u(i, 0), 0.0, 1.5 + u(i, 1)],
+                ("extremes" | "max", 4) => [
+                    1.0e4 * (u(i, 0) - 0.5),
+                    1.0e4 * (u(i, 1) - 0.5),
+                    10.0 * u(i, 2),
+                ],
+                _ => [
+                    40.0 * u(i, 0) - 20.0,
+                    40.0 * u(i, 1) - 20.0,
+                    13.0 * u(i, 2) - 3.0,
+                ],
             })
             .collect()
-    };
-    let got = colorize_gpu(ctx, &points, views(&images), &opts)?;
-    let want = colorize_reference(&points, views(&images), &opts)?;
-    if case.n >= 1000 && want.seen() == 0 {
-        return Err(Error::InvalidArgument(format!(
-            "case '{}' sees no point: it would compare nothing",
-            case.name
-        )));
     }
-    let mut report = CaseReport {
-        elements: case.n,
-        compared: 0,
-        // Extremes: on the vertical through the first camera (its centre,
-        // zenith and nadir), on its ±180° seam (y = 0 behind it), or 1 km
-        // or more away.
-        extreme_share: share_of(&points, |p| {
-            // (x = y = 0) or (y = 0, x < 0): y = 0 and x <= 0.
-            (p[1] == 0.0 && p[0] <= 0.0) || p.iter().any(|c| c.abs() >= 1e3)
-        }),
-        ..Default::default()
-    };
-    // f32 trig may move a point across a depth-pixel edge: allow 0.5% of
-    // points to differ in visibility or chosen frame; the rest must agree.
-    let mut differ = 0usize;
-    for i in 0..points.len() {
-        if got.frame[i] != want.frame[i] {
-            differ += 1;
-            continue;
+
+    pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["erp_width", "views", "mask_below_deg"])?;
+        let width = case.u32_or("erp_width", 64)?;
+        let n_views = case.u32_or("views", 2)?;
+        let mut opts = ColorizeOptions::default();
+        if case.extra.contains_key("mask_below_deg") {
+            opts.mask_below_deg = Some(case.f64_or("mask_below_deg", 30.0)? as f32);
         }
-        report.compared += 1;
-        if got.frame[i] == UNSEEN_FRAME {
-            continue;
+        let points = case_points(&case.data, case.n, case.seed);
+        let images: Vec<PackedImage> = (0..n_views)
+            .map(|k| {
+                case_image(
+                    width,
+                    width / 2,
+                    if case.data == "random" {
+                        "smooth"
+                    } else {
+                        &case.data
+                    },
+                    case.seed + k as u64,
+                )
+            })
+            .collect::<Result<_>>()?;
+        // Panorama axes from world (x east, y north, z up) at yaw k * 0.4 rad.
+        let axes = glam::DMat3::from_cols(
+            DVec3::new(0.0, 0.0, 1.0),
+            DVec3::new(-1.0, 0.0, 0.0),
+            DVec3::new(0.0, -1.0, 0.0),
+        );
+        let views = |images: &[PackedImage]| -> Vec<Result<View>> {
+            images
+                .iter()
+                .enumerate()
+                .map(|(k, image)| {
+                    let world_from_lidar = Se3::new(
+                        DQuat::from_rotation_z(0.4 * k as f64),
+                        DVec3::new(0.7 * k as f64, 0.0, 1.5),
+                    );
+                    let lidar_from_cam = Se3::from_mat3(axes, DVec3::ZERO).inverse();
+                    Ok(View {
+                        image: image.clone(),
+                        cam_from_world: (world_from_lidar * lidar_from_cam).inverse(),
+                    })
+                })
+                .collect()
+        };
+        let got = colorize_gpu(ctx, &points, views(&images), &opts)?;
+        let want = colorize_reference(&points, views(&images), &opts)?;
+        if case.n >= 1000 && want.seen() == 0 {
+            return Err(Error::InvalidArgument(format!(
+                "case '{}' sees no point: it would compare nothing",
+                case.name
+            )));
         }
-        let (a, b) = (got.colour[i].to_le_bytes(), want.colour[i].to_le_bytes());
-        let d = (0..4)
-            .map(|c| (a[c] as i32 - b[c] as i32).unsigned_abs())
-            .max()
-            .unwrap_or(0);
-        if d > 1 || (got.range[i] - want.range[i]).abs() > 1e-4 * (1.0 + want.range[i]) {
+        let mut report = CaseReport {
+            elements: case.n,
+            compared: 0,
+            // Extremes: on the vertical through the first camera (its centre,
+            // zenith and nadir), on its ±180° seam (y = 0 behind it), or 1 km
+            // or more away.
+            extreme_share: share_of(&points, |p| {
+                // (x = y = 0) or (y = 0, x < 0): y = 0 and x <= 0.
+                (p[1] == 0.0 && p[0] <= 0.0) || p.iter().any(|c| c.abs() >= 1e3)
+            }),
+            ..Default::default()
+        };
+        // f32 trig may move a point across a depth-pixel edge: allow 0.5% of
+        // points to differ in visibility or chosen frame; the rest must agree.
+        let mut differ = 0usize;
+        for i in 0..points.len() {
+            if got.frame[i] != want.frame[i] {
+                differ += 1;
+                continue;
+            }
+            report.compared += 1;
+            if got.frame[i] == UNSEEN_FRAME {
+                continue;
+            }
+            let (a, b) = (got.colour[i].to_le_bytes(), want.colour[i].to_le_bytes());
+            let d = (0..4)
+                .map(|c| (a[c] as i32 - b[c] as i32).unsigned_abs())
+                .max()
+                .unwrap_or(0);
+            if d > 1 || (got.range[i] - want.range[i]).abs() > 1e-4 * (1.0 + want.range[i]) {
+                report.mismatch = Some(format!(
+                    "point {i}: gpu colour {a:?} range {} vs reference {b:?} range {}",
+                    got.range[i], want.range[i]
+                ));
+                break;
+            }
+        }
+        if report.mismatch.is_none() && differ as f64 > 0.005 * points.len() as f64 + 1.0 {
             report.mismatch = Some(format!(
-                "point {i}: gpu colour {a:?} range {} vs reference {b:?} range {}",
-                got.range[i], want.range[i]
+                "{differ} of {} points differ in visibility or frame",
+                points.len()
             ));
-            break;
         }
+        Ok(report)
     }
-    if report.mismatch.is_none() && differ as f64 > 0.005 * points.len() as f64 + 1.0 {
-        report.mismatch = Some(format!(
-            "{differ} of {} points differ in visibility or frame",
-            points.len()
-        ));
-    }
-    Ok(report)
 }

@@ -406,6 +406,42 @@ impl Contexts {
     }
 }
 
+/// Runs one case of a kernel on a device and compares it with the reference.
+pub type Runner = fn(&Arc<GpuContext>, &KernelSpec, &CaseSpec) -> Result<CaseReport>;
+
+/// Every kernel's case runner, by the `name` of its spec.
+pub const RUNNERS: &[(&str, Runner)] = &[
+    ("prefix_sum", |ctx, _, case| case_prefix_sum(ctx, case)),
+    ("compact", |ctx, _, case| case_compact(ctx, case)),
+    ("radix_sort", |ctx, _, case| case_radix_sort(ctx, case)),
+    ("erp_cubemap", case_erp_cubemap),
+    ("cubemap_erp", case_cubemap_erp),
+    ("prism", |ctx, _, case| {
+        prism::cases::conformance_case(ctx, case)
+    }),
+    ("voxel_grid", |ctx, _, case| {
+        voxel_grid::cases::conformance_case(ctx, case)
+    }),
+    ("icp", |ctx, _, case| {
+        icp::cases::conformance_case(ctx, case)
+    }),
+    ("colorize", |ctx, _, case| {
+        colorize::cases::conformance_case(ctx, case)
+    }),
+    ("orb_fast", |ctx, _, case| {
+        orb_fast::cases::conformance_case(ctx, case)
+    }),
+    ("orb_describe", |ctx, _, case| {
+        orb_describe::cases::conformance_case(ctx, case)
+    }),
+    ("orb_match", |ctx, _, case| {
+        orb_match::cases::conformance_case(ctx, case)
+    }),
+    ("orb_pyramid", |ctx, spec, case| {
+        orb_pyramid::cases::conformance_case(ctx, spec, case)
+    }),
+];
+
 /// Run one case and check its coverage claims. `Err` is a failure message.
 pub fn run_case(
     contexts: &mut Contexts,
@@ -416,23 +452,13 @@ pub fn run_case(
         .get(case.binding_cap_bytes)
         .map_err(|e| e.to_string())?;
     ctx.traffic_counters().reset_max_groups();
-    let mut report = match spec.name.as_str() {
-        "prefix_sum" => case_prefix_sum(&ctx, case),
-        "compact" => case_compact(&ctx, case),
-        "radix_sort" => case_radix_sort(&ctx, case),
-        "erp_cubemap" => case_erp_cubemap(&ctx, spec, case),
-        "cubemap_erp" => case_cubemap_erp(&ctx, spec, case),
-        "prism" => prism::conformance_case(&ctx, case),
-        "voxel_grid" => voxel_grid::conformance_case(&ctx, case),
-        "icp" => icp::conformance_case(&ctx, case),
-        "colorize" => colorize::conformance_case(&ctx, case),
-        "orb_fast" => orb_fast::conformance_case(&ctx, case),
-        "orb_describe" => orb_describe::conformance_case(&ctx, case),
-        "orb_match" => orb_match::conformance_case(&ctx, case),
-        "orb_pyramid" => orb_pyramid::conformance_case(&ctx, spec, case),
-        other => return Err(format!("no conformance runner for kernel '{other}'")),
-    }
-    .map_err(|e| format!("{}/{}: {e}", spec.name, case.name))?;
+    let runner = RUNNERS
+        .iter()
+        .find(|(name, _)| *name == spec.name)
+        .map(|(_, run)| run)
+        .ok_or_else(|| format!("no conformance runner for kernel '{}'", spec.name))?;
+    let mut report =
+        runner(&ctx, spec, case).map_err(|e| format!("{}/{}: {e}", spec.name, case.name))?;
     report.max_workgroups = ctx.traffic_counters().max_groups();
     report.segments = ctx.traffic_counters().max_segments();
     if let Some(m) = &report.mismatch {

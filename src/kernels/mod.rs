@@ -3,6 +3,9 @@
 
 pub mod colorize;
 pub mod compact;
+/// The kernel contract's runner and test inputs (`kernels-spec/*.toml`);
+/// only with the `conformance` feature (tests and benches).
+#[cfg(feature = "conformance")]
 pub mod conformance;
 pub mod cpu_simd;
 pub mod cubemap_erp;

@@ -404,56 +404,64 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
+/// This kernel's conformance cases (`kernels-spec/orb_describe.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
-    case.allow(&["width", "height", "check_every"])?;
-    let every = case.u32_or("check_every", 1)?.max(1) as usize;
-    let (w, h) = (case.u32_or("width", 96)?, case.u32_or("height", 64)?);
-    let gray: Vec<u8> = if w * h == 0 {
-        Vec::new()
-    } else {
-        let data = if matches!(case.data.as_str(), "extremes" | "max") {
-            "extremes"
+    use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
+
+    pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["width", "height", "check_every"])?;
+        let every = case.u32_or("check_every", 1)?.max(1) as usize;
+        let (w, h) = (case.u32_or("width", 96)?, case.u32_or("height", 64)?);
+        let gray: Vec<u8> = if w * h == 0 {
+            Vec::new()
         } else {
-            "smooth"
+            let data = if matches!(case.data.as_str(), "extremes" | "max") {
+                "extremes"
+            } else {
+                "smooth"
+            };
+            case_image(w, h, data, case.seed)?
+                .pixels
+                .iter()
+                .map(|p| (p & 0xff) as u8)
+                .collect()
         };
-        case_image(w, h, data, case.seed)?
-            .pixels
-            .iter()
-            .map(|p| (p & 0xff) as u8)
-            .collect()
-    };
-    let r = random_words(case.n * 2, case.seed);
-    let kps: Vec<(u32, u32)> = if w * h == 0 {
-        Vec::new()
-    } else {
-        (0..case.n as usize)
-            .map(|i| (r[2 * i] % w, r[2 * i + 1] % h))
-            .collect()
-    };
-    let (gd, ga) = describe_gpu(ctx, &gray, w, h, &kps)?;
-    let checked: Vec<usize> = (0..kps.len()).step_by(every).collect();
-    let subset: Vec<(u32, u32)> = checked.iter().map(|&i| kps[i]).collect();
-    let (rd, ra) = describe_reference(&gray, w, h, &subset)?;
-    let mut report = CaseReport {
-        elements: case.n,
-        compared: subset.len() as u64,
-        extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
-        ..Default::default()
-    };
-    // A rotated test point within f32 rounding of .5 may land on either pixel:
-    // allow 4 of 256 bits; orientations must agree to 1e-4.
-    for (j, &i) in checked.iter().enumerate() {
-        let bits = hamming(&gd[i], &rd[j]);
-        let da = (ga[i].0 - ra[j].0).abs().max((ga[i].1 - ra[j].1).abs());
-        if bits > 4 || da > 1e-4 {
-            report.mismatch = Some(format!(
-                "keypoint {i} {:?}: {bits} bits differ, orientation off by {da}",
-                kps[i]
-            ));
-            break;
+        let r = random_words(case.n * 2, case.seed);
+        let kps: Vec<(u32, u32)> = if w * h == 0 {
+            Vec::new()
+        } else {
+            (0..case.n as usize)
+                .map(|i| (r[2 * i] % w, r[2 * i + 1] % h))
+                .collect()
+        };
+        let (gd, ga) = describe_gpu(ctx, &gray, w, h, &kps)?;
+        let checked: Vec<usize> = (0..kps.len()).step_by(every).collect();
+        let subset: Vec<(u32, u32)> = checked.iter().map(|&i| kps[i]).collect();
+        let (rd, ra) = describe_reference(&gray, w, h, &subset)?;
+        let mut report = CaseReport {
+            elements: case.n,
+            compared: subset.len() as u64,
+            extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
+            ..Default::default()
+        };
+        // A rotated test point within f32 rounding of .5 may land on either pixel:
+        // allow 4 of 256 bits; orientations must agree to 1e-4.
+        for (j, &i) in checked.iter().enumerate() {
+            let bits = hamming(&gd[i], &rd[j]);
+            let da = (ga[i].0 - ra[j].0).abs().max((ga[i].1 - ra[j].1).abs());
+            if bits > 4 || da > 1e-4 {
+                report.mismatch = Some(format!(
+                    "keypoint {i} {:?}: {bits} bits differ, orientation off by {da}",
+                    kps[i]
+                ));
+                break;
+            }
         }
+        Ok(report)
     }
-    Ok(report)
 }

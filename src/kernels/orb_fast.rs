@@ -137,6 +137,7 @@ pub fn nms_reference(score: &[f32], width: u32, height: u32) -> Vec<f32> {
         .collect()
 }
 
+#[cfg(feature = "conformance")]
 fn corners_of(kept: &[f32], width: u32) -> Vec<Corner> {
     kept.iter()
         .enumerate()
@@ -535,56 +536,64 @@ pub fn scores_gpu(
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{case_image, share_of, CaseReport, CaseSpec};
+/// This kernel's conformance cases (`kernels-spec/orb_fast.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
-    case.allow(&["width", "height", "threshold"])?;
-    let w = case.u32_or("width", 64)?;
-    let h = case.u32_or("height", 48)?;
-    let t = case.u32_or("threshold", 20)?.min(255) as u8;
-    let gray: Vec<u8> = if w == 0 || h == 0 {
-        Vec::new()
-    } else {
-        let data = if case.data == "extremes" || case.data == "max" {
-            "extremes"
+    use crate::kernels::conformance::{case_image, share_of, CaseReport, CaseSpec};
+
+    pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["width", "height", "threshold"])?;
+        let w = case.u32_or("width", 64)?;
+        let h = case.u32_or("height", 48)?;
+        let t = case.u32_or("threshold", 20)?.min(255) as u8;
+        let gray: Vec<u8> = if w == 0 || h == 0 {
+            Vec::new()
         } else {
-            "random"
+            let data = if case.data == "extremes" || case.data == "max" {
+                "extremes"
+            } else {
+                "random"
+            };
+            let img = case_image(w, h, data, case.seed)?;
+            img.pixels.iter().map(|p| (p & 0xff) as u8).collect()
         };
-        let img = case_image(w, h, data, case.seed)?;
-        img.pixels.iter().map(|p| (p & 0xff) as u8).collect()
-    };
-    let got_scores = scores_gpu(ctx, &gray, w, h, t)?;
-    let got = detect_gpu(ctx, &gray, w, h, t)?;
-    let want_scores = fast_harris_reference(&gray, w, h, t)?;
-    let want = corners_of(&nms_reference(&want_scores, w, h), w);
-    if case.data == "random" && w as u64 * h as u64 > 1000 && want.is_empty() {
-        return Err(Error::InvalidArgument(format!(
-            "case '{}' has no corner: it would compare nothing",
-            case.name
-        )));
-    }
-    let mut report = CaseReport {
-        elements: w as u64 * h as u64,
-        compared: want_scores.len() as u64,
-        extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
-        ..Default::default()
-    };
-    // Corner decisions are integer tests: exact. Harris sums may differ by
-    // f32 rounding (fused multiply-add): 1e-4 relative.
-    for (i, (&g, &r)) in got_scores.iter().zip(&want_scores).enumerate() {
-        if (g > 0.0) != (r > 0.0) || (g - r).abs() > 1e-4 * r.abs().max(1.0) {
-            report.mismatch = Some(format!("pixel {i}: gpu score {g} vs reference {r}"));
-            return Ok(report);
+        let got_scores = scores_gpu(ctx, &gray, w, h, t)?;
+        let got = detect_gpu(ctx, &gray, w, h, t)?;
+        let want_scores = fast_harris_reference(&gray, w, h, t)?;
+        let want = corners_of(&nms_reference(&want_scores, w, h), w);
+        if case.data == "random" && w as u64 * h as u64 > 1000 && want.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "case '{}' has no corner: it would compare nothing",
+                case.name
+            )));
         }
+        let mut report = CaseReport {
+            elements: w as u64 * h as u64,
+            compared: want_scores.len() as u64,
+            extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
+            ..Default::default()
+        };
+        // Corner decisions are integer tests: exact. Harris sums may differ by
+        // f32 rounding (fused multiply-add): 1e-4 relative.
+        for (i, (&g, &r)) in got_scores.iter().zip(&want_scores).enumerate() {
+            if (g > 0.0) != (r > 0.0) || (g - r).abs() > 1e-4 * r.abs().max(1.0) {
+                report.mismatch = Some(format!("pixel {i}: gpu score {g} vs reference {r}"));
+                return Ok(report);
+            }
+        }
+        let same =
+            got.len() == want.len() && got.iter().zip(&want).all(|(a, b)| a.x == b.x && a.y == b.y);
+        if !same {
+            report.mismatch = Some(format!(
+                "after NMS the gpu keeps {} corners, the reference {}",
+                got.len(),
+                want.len()
+            ));
+        }
+        Ok(report)
     }
-    let same =
-        got.len() == want.len() && got.iter().zip(&want).all(|(a, b)| a.x == b.x && a.y == b.y);
-    if !same {
-        report.mismatch = Some(format!(
-            "after NMS the gpu keeps {} corners, the reference {}",
-            got.len(),
-            want.len()
-        ));
-    }
-    Ok(report)
 }

@@ -211,54 +211,62 @@ fn mutual_ratio(ab: &[Nearest], ba: &[Nearest], ratio: f32) -> Vec<(u32, u32, u3
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{extreme_words, random_words, CaseReport, CaseSpec};
+/// This kernel's conformance cases (`kernels-spec/orb_match.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
-    case.allow(&["train"])?;
-    let m = case.u32_or("train", 100)? as u64;
-    let descs = |n: u64, seed: u64| -> Vec<Descriptor> {
-        let w = random_words(n * 8, seed);
-        let extreme = matches!(case.data.as_str(), "extremes" | "max");
-        w.chunks(8)
-            .enumerate()
-            .map(|(i, c)| {
-                std::array::from_fn(|k| {
-                    if extreme {
-                        if i % 2 == 0 {
-                            0
+    use crate::kernels::conformance::{extreme_words, random_words, CaseReport, CaseSpec};
+
+    pub(crate) fn conformance_case(ctx: &GpuContext, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["train"])?;
+        let m = case.u32_or("train", 100)? as u64;
+        let descs = |n: u64, seed: u64| -> Vec<Descriptor> {
+            let w = random_words(n * 8, seed);
+            let extreme = matches!(case.data.as_str(), "extremes" | "max");
+            w.chunks(8)
+                .enumerate()
+                .map(|(i, c)| {
+                    std::array::from_fn(|k| {
+                        if extreme {
+                            if i % 2 == 0 {
+                                0
+                            } else {
+                                u32::MAX
+                            }
                         } else {
-                            u32::MAX
+                            c[k]
                         }
-                    } else {
-                        c[k]
-                    }
+                    })
                 })
-            })
-            .collect()
-    };
-    let train = descs(m, case.seed ^ 0x7A);
-    // Queries: noisy copies of train descriptors (so matches exist) and random ones.
-    let mut query = descs(case.n, case.seed);
-    for (i, q) in query.iter_mut().enumerate().filter(|(i, _)| i % 2 == 0) {
-        if !train.is_empty() {
-            *q = train[i % train.len()];
-            q[0] ^= 1 << (i % 32);
+                .collect()
+        };
+        let train = descs(m, case.seed ^ 0x7A);
+        // Queries: noisy copies of train descriptors (so matches exist) and random ones.
+        let mut query = descs(case.n, case.seed);
+        for (i, q) in query.iter_mut().enumerate().filter(|(i, _)| i % 2 == 0) {
+            if !train.is_empty() {
+                *q = train[i % train.len()];
+                q[0] ^= 1 << (i % 32);
+            }
         }
+        let got = nearest_gpu(ctx, &query, &train)?;
+        let want = nearest_reference(&query, &train);
+        let mismatch = got
+            .iter()
+            .zip(&want)
+            .position(|(a, b)| a != b)
+            .map(|i| format!("query {i}: gpu {:?} vs reference {:?}", got[i], want[i]));
+        // Extremes: all-zero and all-one descriptor words (distances 0 and 256).
+        let words: Vec<u32> = query.iter().chain(&train).flatten().copied().collect();
+        Ok(CaseReport {
+            elements: case.n,
+            compared: want.len() as u64,
+            mismatch,
+            extreme_share: extreme_words(&words),
+            ..Default::default()
+        })
     }
-    let got = nearest_gpu(ctx, &query, &train)?;
-    let want = nearest_reference(&query, &train);
-    let mismatch = got
-        .iter()
-        .zip(&want)
-        .position(|(a, b)| a != b)
-        .map(|i| format!("query {i}: gpu {:?} vs reference {:?}", got[i], want[i]));
-    // Extremes: all-zero and all-one descriptor words (distances 0 and 256).
-    let words: Vec<u32> = query.iter().chain(&train).flatten().copied().collect();
-    Ok(CaseReport {
-        elements: case.n,
-        compared: want.len() as u64,
-        mismatch,
-        extreme_share: extreme_words(&words),
-        ..Default::default()
-    })
 }

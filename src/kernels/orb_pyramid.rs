@@ -589,104 +589,113 @@ pub fn record(
 
 // ---------- conformance ----------
 
-use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec, KernelSpec};
+/// This kernel's conformance cases (`kernels-spec/orb_pyramid.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-/// Conformance inputs: random bytes, a smooth ramp with texture, all 0,
-/// all 255, or a 0/255 checkerboard ("extremes").
-fn case_gray(w: u32, h: u32, data: &str, seed: u64) -> Result<Vec<u8>> {
-    let n = w as u64 * h as u64;
-    Ok(match data {
-        "random" => random_words(n, seed).iter().map(|r| *r as u8).collect(),
-        "smooth" => (0..n)
-            .map(|i| {
-                let (x, y) = ((i % w as u64) as f64, (i / w as u64) as f64);
-                (127.5 + 100.0 * (x * 0.05).sin() * (y * 0.031).cos() + 20.0 * (x * 0.7).sin())
-                    as u8
-            })
-            .collect(),
-        "zeros" => vec![0; n as usize],
-        "max" => vec![255; n as usize],
-        "extremes" => (0..n)
-            .map(|i| {
-                if (i % w as u64 + i / w as u64) & 1 == 0 {
-                    0
-                } else {
-                    255
-                }
-            })
-            .collect(),
-        other => {
-            return Err(Error::InvalidArgument(format!(
-                "unknown grey data '{other}'"
-            )))
-        }
-    })
-}
+    use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec, KernelSpec};
 
-pub(crate) fn conformance_case(
-    ctx: &GpuContext,
-    spec: &KernelSpec,
-    case: &CaseSpec,
-) -> Result<CaseReport> {
-    case.allow(&["width", "height", "scale"])?;
-    let (w, h) = (case.u32_or("width", 67)?, case.u32_or("height", 45)?);
-    let scale = case.f64_or("scale", 1.2)? as f32;
-    let gray = case_gray(w, h, &case.data, case.seed)?;
-    let got = downsample_gpu(ctx, &gray, w, h, scale)?;
-    let want = downsample_reference(&gray, w, h, scale)?;
-    let mut report = CaseReport {
-        elements: want.pixels.len() as u64,
-        compared: want.pixels.len() as u64,
-        extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
-        ..Default::default()
-    };
-    if (got.width, got.height) != (want.width, want.height) || got.pixels.len() != want.pixels.len()
-    {
-        report.mismatch = Some(format!(
-            "gpu level {}x{} ({} pixels) vs reference {}x{}",
-            got.width,
-            got.height,
-            got.pixels.len(),
-            want.width,
-            want.height
-        ));
-        return Ok(report);
+    /// Conformance inputs: random bytes, a smooth ramp with texture, all 0,
+    /// all 255, or a 0/255 checkerboard ("extremes").
+    fn case_gray(w: u32, h: u32, data: &str, seed: u64) -> Result<Vec<u8>> {
+        let n = w as u64 * h as u64;
+        Ok(match data {
+            "random" => random_words(n, seed).iter().map(|r| *r as u8).collect(),
+            "smooth" => (0..n)
+                .map(|i| {
+                    let (x, y) = ((i % w as u64) as f64, (i / w as u64) as f64);
+                    (127.5 + 100.0 * (x * 0.05).sin() * (y * 0.031).cos() + 20.0 * (x * 0.7).sin())
+                        as u8
+                })
+                .collect(),
+            "zeros" => vec![0; n as usize],
+            "max" => vec![255; n as usize],
+            "extremes" => (0..n)
+                .map(|i| {
+                    if (i % w as u64 + i / w as u64) & 1 == 0 {
+                        0
+                    } else {
+                        255
+                    }
+                })
+                .collect(),
+            other => {
+                return Err(Error::InvalidArgument(format!(
+                    "unknown grey data '{other}'"
+                )))
+            }
+        })
     }
-    let worst = got
-        .pixels
-        .iter()
-        .zip(&want.pixels)
-        .enumerate()
-        .map(|(i, (&a, &b))| ((a as i32 - b as i32).unsigned_abs(), i))
-        .max();
-    if let Some((d, i)) = worst {
-        if d > spec.tolerance.max_abs {
+
+    pub(crate) fn conformance_case(
+        ctx: &GpuContext,
+        spec: &KernelSpec,
+        case: &CaseSpec,
+    ) -> Result<CaseReport> {
+        case.allow(&["width", "height", "scale"])?;
+        let (w, h) = (case.u32_or("width", 67)?, case.u32_or("height", 45)?);
+        let scale = case.f64_or("scale", 1.2)? as f32;
+        let gray = case_gray(w, h, &case.data, case.seed)?;
+        let got = downsample_gpu(ctx, &gray, w, h, scale)?;
+        let want = downsample_reference(&gray, w, h, scale)?;
+        let mut report = CaseReport {
+            elements: want.pixels.len() as u64,
+            compared: want.pixels.len() as u64,
+            extreme_share: share_of(&gray, |&g| g == 0 || g == 255),
+            ..Default::default()
+        };
+        if (got.width, got.height) != (want.width, want.height)
+            || got.pixels.len() != want.pixels.len()
+        {
             report.mismatch = Some(format!(
-                "pixel ({}, {}): gpu {} vs reference {} (tolerance {})",
-                i as u32 % want.width,
-                i as u32 / want.width,
-                got.pixels[i],
-                want.pixels[i],
-                spec.tolerance.max_abs
+                "gpu level {}x{} ({} pixels) vs reference {}x{}",
+                got.width,
+                got.height,
+                got.pixels.len(),
+                want.width,
+                want.height
             ));
             return Ok(report);
         }
-    }
-    // The constant images must stay constant: area resampling preserves means.
-    let constant = match case.data.as_str() {
-        "zeros" => Some(0u8),
-        "max" => Some(255u8),
-        _ => None,
-    };
-    if let Some(v) = constant {
-        if let Some(i) = want.pixels.iter().position(|&p| p != v) {
-            report.mismatch = Some(format!(
-                "a constant {v} image resampled to {} at pixel {i}",
-                want.pixels[i]
-            ));
+        let worst = got
+            .pixels
+            .iter()
+            .zip(&want.pixels)
+            .enumerate()
+            .map(|(i, (&a, &b))| ((a as i32 - b as i32).unsigned_abs(), i))
+            .max();
+        if let Some((d, i)) = worst {
+            if d > spec.tolerance.max_abs {
+                report.mismatch = Some(format!(
+                    "pixel ({}, {}): gpu {} vs reference {} (tolerance {})",
+                    i as u32 % want.width,
+                    i as u32 / want.width,
+                    got.pixels[i],
+                    want.pixels[i],
+                    spec.tolerance.max_abs
+                ));
+                return Ok(report);
+            }
         }
+        // The constant images must stay constant: area resampling preserves means.
+        let constant = match case.data.as_str() {
+            "zeros" => Some(0u8),
+            "max" => Some(255u8),
+            _ => None,
+        };
+        if let Some(v) = constant {
+            if let Some(i) = want.pixels.iter().position(|&p| p != v) {
+                report.mismatch = Some(format!(
+                    "a constant {v} image resampled to {} at pixel {i}",
+                    want.pixels[i]
+                ));
+            }
+        }
+        Ok(report)
     }
-    Ok(report)
 }
 
 #[cfg(test)]

@@ -23,11 +23,9 @@
 //! conformance cases and the fast path are checked against.
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
 
 use serde::Serialize;
 
-use super::conformance::{random_words, share_of, CaseReport, CaseSpec};
 use super::prefix_sum::ScanMode;
 pub use super::prism_cpu::sweep_cpu;
 use super::radix_sort::SortOptions;
@@ -575,96 +573,109 @@ pub fn sweep_gpu(
 
 // ---------- conformance ----------
 
-/// The colours of a conformance case: `random` (24-bit, or drawn from a
-/// `palette` of K random colours so that bins overflow), `extremes` (each
-/// channel 0 or 255: eight giant bins, black included), `max` (all white:
-/// one giant bin) or `zeros` (all black).
-fn case_colours(case: &CaseSpec) -> Result<Vec<[u8; 3]>> {
-    let words = random_words(case.n, case.seed);
-    let rgb = |w: u32| [w as u8, (w >> 8) as u8, (w >> 16) as u8];
-    Ok(match case.data.as_str() {
-        "random" => match case.u32_or("palette", 0)? {
-            0 => words.iter().map(|&w| rgb(w)).collect(),
-            k => {
-                let pool = random_words(k as u64, case.seed ^ 0x9A1E_77E5);
-                words.iter().map(|&w| rgb(pool[(w % k) as usize])).collect()
-            }
-        },
-        "extremes" => words
-            .iter()
-            .map(|&w| [0, 1, 2].map(|c| if w >> c & 1 == 1 { 255 } else { 0 }))
-            .collect(),
-        "max" => vec![[255; 3]; case.n as usize],
-        "zeros" => vec![[0; 3]; case.n as usize],
-        other => {
-            return Err(Error::InvalidArgument(format!(
-                "prism: unknown data '{other}'"
-            )))
-        }
-    })
-}
+/// This kernel's conformance cases (`kernels-spec/prism.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-/// One `kernels-spec/prism.toml` case: GPU bins and survivors vs the reference.
-pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-    case.allow(&["keep", "q", "space", "palette"])?;
-    let colours = case_colours(case)?;
-    let options = PrismOptions {
-        n: case.u32_or("keep", 10)?,
-        q: case.u32_or("q", 1)?,
-        space: case.str_or("space", "rgb")?.parse()?,
-        seed: case.seed,
-    };
-    let got = sweep(&Compute::Gpu(ctx.clone()), &colours, &options, &[options.n])?;
-    let want = sweep_reference(&colours, &options, &[options.n]);
-    let mut mismatch = None;
-    if got.bins != want.bins {
-        let at = got
-            .bins
-            .iter()
-            .zip(&want.bins)
-            .position(|(a, b)| a != b)
-            .unwrap_or(got.bins.len().min(want.bins.len()));
-        mismatch = Some(format!(
-            "bins: gpu has {} occupied, reference {}; first difference at {at}: gpu {:?} != reference {:?}",
-            got.bins.len(),
-            want.bins.len(),
-            got.bins.get(at),
-            want.bins.get(at)
-        ));
+    use std::sync::Arc;
+
+    use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
+
+    /// The colours of a conformance case: `random` (24-bit, or drawn from a
+    /// `palette` of K random colours so that bins overflow), `extremes` (each
+    /// channel 0 or 255: eight giant bins, black included), `max` (all white:
+    /// one giant bin) or `zeros` (all black).
+    fn case_colours(case: &CaseSpec) -> Result<Vec<[u8; 3]>> {
+        let words = random_words(case.n, case.seed);
+        let rgb = |w: u32| [w as u8, (w >> 8) as u8, (w >> 16) as u8];
+        Ok(match case.data.as_str() {
+            "random" => match case.u32_or("palette", 0)? {
+                0 => words.iter().map(|&w| rgb(w)).collect(),
+                k => {
+                    let pool = random_words(k as u64, case.seed ^ 0x9A1E_77E5);
+                    words.iter().map(|&w| rgb(pool[(w % k) as usize])).collect()
+                }
+            },
+            "extremes" => words
+                .iter()
+                .map(|&w| [0, 1, 2].map(|c| if w >> c & 1 == 1 { 255 } else { 0 }))
+                .collect(),
+            "max" => vec![[255; 3]; case.n as usize],
+            "zeros" => vec![[0; 3]; case.n as usize],
+            other => {
+                return Err(Error::InvalidArgument(format!(
+                    "prism: unknown data '{other}'"
+                )))
+            }
+        })
     }
-    let (g, w) = (&got.kept[0], &want.kept[0]);
-    let expected = expected_kept(&want.bins, options.n);
-    if mismatch.is_none() && w.len() as u64 != expected {
-        mismatch = Some(format!(
-            "reference kept {} points, not Σ min(|bin|, n) = {expected}",
-            w.len()
-        ));
+
+    /// One `kernels-spec/prism.toml` case: GPU bins and survivors vs the reference.
+    pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["keep", "q", "space", "palette"])?;
+        let colours = case_colours(case)?;
+        let options = PrismOptions {
+            n: case.u32_or("keep", 10)?,
+            q: case.u32_or("q", 1)?,
+            space: case.str_or("space", "rgb")?.parse()?,
+            seed: case.seed,
+        };
+        let got = sweep(&Compute::Gpu(ctx.clone()), &colours, &options, &[options.n])?;
+        let want = sweep_reference(&colours, &options, &[options.n]);
+        let mut mismatch = None;
+        if got.bins != want.bins {
+            let at = got
+                .bins
+                .iter()
+                .zip(&want.bins)
+                .position(|(a, b)| a != b)
+                .unwrap_or(got.bins.len().min(want.bins.len()));
+            mismatch = Some(format!(
+                "bins: gpu has {} occupied, reference {}; first difference at {at}: gpu {:?} != reference {:?}",
+                got.bins.len(),
+                want.bins.len(),
+                got.bins.get(at),
+                want.bins.get(at)
+            ));
+        }
+        let (g, w) = (&got.kept[0], &want.kept[0]);
+        let expected = expected_kept(&want.bins, options.n);
+        if mismatch.is_none() && w.len() as u64 != expected {
+            mismatch = Some(format!(
+                "reference kept {} points, not Σ min(|bin|, n) = {expected}",
+                w.len()
+            ));
+        }
+        if mismatch.is_none() && g != w {
+            mismatch = Some(if g.len() != w.len() {
+                format!("gpu kept {} points, reference {}", g.len(), w.len())
+            } else {
+                let i = g.iter().zip(w).position(|(a, b)| a != b).unwrap_or(0);
+                format!(
+                    "survivor {i}: gpu point {} != reference point {}",
+                    g[i], w[i]
+                )
+            });
+        }
+        // Extremes: channels at 0 or 255 (bins at the corners of the colour cube).
+        let channels: Vec<u8> = colours.iter().flatten().copied().collect();
+        Ok(CaseReport {
+            elements: case.n,
+            compared: (w.len() + want.bins.len()) as u64,
+            mismatch,
+            extreme_share: share_of(&channels, |&c| c == 0 || c == 255),
+            ..Default::default()
+        })
     }
-    if mismatch.is_none() && g != w {
-        mismatch = Some(if g.len() != w.len() {
-            format!("gpu kept {} points, reference {}", g.len(), w.len())
-        } else {
-            let i = g.iter().zip(w).position(|(a, b)| a != b).unwrap_or(0);
-            format!(
-                "survivor {i}: gpu point {} != reference point {}",
-                g[i], w[i]
-            )
-        });
-    }
-    // Extremes: channels at 0 or 255 (bins at the corners of the colour cube).
-    let channels: Vec<u8> = colours.iter().flatten().copied().collect();
-    Ok(CaseReport {
-        elements: case.n,
-        compared: (w.len() + want.bins.len()) as u64,
-        mismatch,
-        extreme_share: share_of(&channels, |&c| c == 0 || c == 255),
-        ..Default::default()
-    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::conformance::random_words;
 
     #[test]
     fn the_hash_inverts_exactly() {

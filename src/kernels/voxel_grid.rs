@@ -435,139 +435,147 @@ impl GpuVoxelGrid {
 
 // ---------- conformance ----------
 
-use crate::geometry::kdtree::dist2;
-use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
+/// This kernel's conformance cases (`kernels-spec/voxel_grid.toml`), built only
+/// with the `conformance` feature, which the tests and benches turn on: the
+/// release binary carries no test harness.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
 
-fn unit(w: u32) -> f32 {
-    (w >> 8) as f32 / (1u32 << 24) as f32
-}
+    use crate::geometry::kdtree::dist2;
+    use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
 
-/// Test clouds: random | clustered | few_distinct (many exact duplicates) |
-/// extremes (far from the origin, and on voxel boundaries).
-pub fn case_points(data: &str, n: u64, seed: u64, voxel: f32) -> Result<Vec<[f32; 3]>> {
-    let w = random_words(n * 3, seed);
-    let r = |i: u64, a: u64| unit(w[(3 * i + a) as usize]);
-    Ok(match data {
-        "random" => (0..n)
-            .map(|i| [20.0 * r(i, 0), 20.0 * r(i, 1), 5.0 * r(i, 2)])
-            .collect(),
-        "clustered" => (0..n)
-            .map(|i| {
-                let c = (w[(3 * i) as usize] % 17) as f32;
-                [
-                    c * 1.7 + 0.3 * r(i, 1),
-                    (c * 7.3) % 11.0 + 0.3 * r(i, 2),
-                    0.2 * r(i, 0),
-                ]
-            })
-            .collect(),
-        "few_distinct" => (0..n)
-            .map(|i| {
-                let c = (w[(3 * i) as usize] % 9) as f32;
-                [c * 0.31, c * 0.17, 0.05 * c]
-            })
-            .collect(),
-        "extremes" | "max" => (0..n)
-            .map(|i| {
-                let far = 1.0e5f32;
-                match i % 3 {
-                    0 => [far + 10.0 * r(i, 0), -far + 10.0 * r(i, 1), r(i, 2)],
-                    // Exactly on voxel faces and corners.
-                    1 => [
-                        voxel * (w[(3 * i) as usize] % 8) as f32,
-                        voxel * (w[(3 * i + 1) as usize] % 8) as f32,
-                        0.0,
-                    ],
-                    _ => [-voxel * 3.0 * r(i, 0), voxel * r(i, 1), -voxel * r(i, 2)],
-                }
-            })
-            .collect(),
-        other => {
-            return Err(Error::InvalidArgument(format!(
-                "unknown point data '{other}'"
-            )))
-        }
-    })
-}
+    fn unit(w: u32) -> f32 {
+        (w >> 8) as f32 / (1u32 << 24) as f32
+    }
 
-pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-    case.allow(&["queries", "k", "radius", "voxel", "check_every"])?;
-    let voxel = case.f64_or("voxel", 0.5)? as f32;
-    let radius = case.f64_or("radius", voxel as f64)? as f32;
-    let k = case.u32_or("k", 8)? as usize;
-    let n_queries = case.u32_or("queries", 1000)? as u64;
-    let every = case.u32_or("check_every", 1)?.max(1) as usize;
-    let points = case_points(&case.data, case.n, case.seed, voxel)?;
-    // Half the queries sit on points (distance-0 ties with duplicates), half anywhere nearby.
-    let jitter = random_words(n_queries * 3, case.seed ^ 0x51);
-    let queries: Vec<[f32; 3]> = (0..n_queries as usize)
-        .map(|i| {
-            let j = |a: usize| unit(jitter[3 * i + a]) - 0.5;
-            match (i % 2, points.is_empty()) {
-                (0, false) => points[i / 2 % points.len()],
-                (_, false) => {
-                    let p = points[(jitter[3 * i] as usize) % points.len()];
+    /// Test clouds: random | clustered | few_distinct (many exact duplicates) |
+    /// extremes (far from the origin, and on voxel boundaries).
+    pub fn case_points(data: &str, n: u64, seed: u64, voxel: f32) -> Result<Vec<[f32; 3]>> {
+        let w = random_words(n * 3, seed);
+        let r = |i: u64, a: u64| unit(w[(3 * i + a) as usize]);
+        Ok(match data {
+            "random" => (0..n)
+                .map(|i| [20.0 * r(i, 0), 20.0 * r(i, 1), 5.0 * r(i, 2)])
+                .collect(),
+            "clustered" => (0..n)
+                .map(|i| {
+                    let c = (w[(3 * i) as usize] % 17) as f32;
                     [
-                        p[0] + 2.0 * voxel * j(0),
-                        p[1] + 2.0 * voxel * j(1),
-                        p[2] + 2.0 * voxel * j(2),
+                        c * 1.7 + 0.3 * r(i, 1),
+                        (c * 7.3) % 11.0 + 0.3 * r(i, 2),
+                        0.2 * r(i, 0),
                     ]
-                }
-                (_, true) => [j(0), j(1), j(2)],
+                })
+                .collect(),
+            "few_distinct" => (0..n)
+                .map(|i| {
+                    let c = (w[(3 * i) as usize] % 9) as f32;
+                    [c * 0.31, c * 0.17, 0.05 * c]
+                })
+                .collect(),
+            "extremes" | "max" => (0..n)
+                .map(|i| {
+                    let far = 1.0e5f32;
+                    match i % 3 {
+                        0 => [far + 10.0 * r(i, 0), -far + 10.0 * r(i, 1), r(i, 2)],
+                        // Exactly on voxel faces and corners.
+                        1 => [
+                            voxel * (w[(3 * i) as usize] % 8) as f32,
+                            voxel * (w[(3 * i + 1) as usize] % 8) as f32,
+                            0.0,
+                        ],
+                        _ => [-voxel * 3.0 * r(i, 0), voxel * r(i, 1), -voxel * r(i, 2)],
+                    }
+                })
+                .collect(),
+            other => {
+                return Err(Error::InvalidArgument(format!(
+                    "unknown point data '{other}'"
+                )))
             }
         })
-        .collect();
-    let grid = GpuVoxelGrid::build(ctx, &points, voxel)?;
-    let got = grid.knn(&queries, k, radius)?;
-    let tree = KdTree::new(&points);
-    let mut report = CaseReport {
-        elements: case.n,
-        // Extremes: points 1e3 or more from the origin (f32 spacing of
-        // 1e-4 m and worse), or exactly on a voxel corner (floor ties).
-        extreme_share: share_of(&points, |p| {
-            p.iter().any(|c| c.abs() >= 1e3) || p.iter().all(|c| (c / voxel).fract() == 0.0)
-        }),
-        ..Default::default()
-    };
-    let tol = |d: f32| 1e-5 * (1.0 + d);
-    for qi in (0..queries.len()).step_by(every) {
-        let q = queries[qi];
-        let (want, count) = tree.knn_within(q, k, radius);
-        report.compared += 1;
-        let g: Vec<(u32, f32)> = got.of(qi).collect();
-        // Counts may differ only by points within rounding of the radius.
-        let (_, lo) = tree.knn_within(q, 0, radius * (1.0 - 1e-5));
-        let (_, hi) = tree.knn_within(q, 0, radius * (1.0 + 1e-5));
-        let gc = got.count[qi];
-        if gc != count && !(lo..=hi).contains(&gc) {
-            report.mismatch = Some(format!(
-                "query {qi} {q:?}: gpu counts {gc} within r, reference {count}"
-            ));
-            break;
-        }
-        if g.len().abs_diff(want.len()) > (hi - lo) as usize {
-            report.mismatch = Some(format!(
-                "query {qi}: gpu returned {} neighbours, reference {}",
-                g.len(),
-                want.len()
-            ));
-            break;
-        }
-        for (t, ((gi, gd), (wd, wi))) in g.iter().zip(&want).enumerate() {
-            let same = gi == wi && (gd - wd).abs() <= tol(*wd);
-            // A different index is fine only for an exact or rounding tie.
-            let tie = (gd - wd).abs() <= tol(*wd)
-                && (dist2(points[*gi as usize], q) - wd).abs() <= tol(*wd);
-            if !same && !tie {
+    }
+
+    pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["queries", "k", "radius", "voxel", "check_every"])?;
+        let voxel = case.f64_or("voxel", 0.5)? as f32;
+        let radius = case.f64_or("radius", voxel as f64)? as f32;
+        let k = case.u32_or("k", 8)? as usize;
+        let n_queries = case.u32_or("queries", 1000)? as u64;
+        let every = case.u32_or("check_every", 1)?.max(1) as usize;
+        let points = case_points(&case.data, case.n, case.seed, voxel)?;
+        // Half the queries sit on points (distance-0 ties with duplicates), half anywhere nearby.
+        let jitter = random_words(n_queries * 3, case.seed ^ 0x51);
+        let queries: Vec<[f32; 3]> = (0..n_queries as usize)
+            .map(|i| {
+                let j = |a: usize| unit(jitter[3 * i + a]) - 0.5;
+                match (i % 2, points.is_empty()) {
+                    (0, false) => points[i / 2 % points.len()],
+                    (_, false) => {
+                        let p = points[(jitter[3 * i] as usize) % points.len()];
+                        [
+                            p[0] + 2.0 * voxel * j(0),
+                            p[1] + 2.0 * voxel * j(1),
+                            p[2] + 2.0 * voxel * j(2),
+                        ]
+                    }
+                    (_, true) => [j(0), j(1), j(2)],
+                }
+            })
+            .collect();
+        let grid = GpuVoxelGrid::build(ctx, &points, voxel)?;
+        let got = grid.knn(&queries, k, radius)?;
+        let tree = KdTree::new(&points);
+        let mut report = CaseReport {
+            elements: case.n,
+            // Extremes: points 1e3 or more from the origin (f32 spacing of
+            // 1e-4 m and worse), or exactly on a voxel corner (floor ties).
+            extreme_share: share_of(&points, |p| {
+                p.iter().any(|c| c.abs() >= 1e3) || p.iter().all(|c| (c / voxel).fract() == 0.0)
+            }),
+            ..Default::default()
+        };
+        let tol = |d: f32| 1e-5 * (1.0 + d);
+        for qi in (0..queries.len()).step_by(every) {
+            let q = queries[qi];
+            let (want, count) = tree.knn_within(q, k, radius);
+            report.compared += 1;
+            let g: Vec<(u32, f32)> = got.of(qi).collect();
+            // Counts may differ only by points within rounding of the radius.
+            let (_, lo) = tree.knn_within(q, 0, radius * (1.0 - 1e-5));
+            let (_, hi) = tree.knn_within(q, 0, radius * (1.0 + 1e-5));
+            let gc = got.count[qi];
+            if gc != count && !(lo..=hi).contains(&gc) {
                 report.mismatch = Some(format!(
-                    "query {qi} {q:?} rank {t}: gpu ({gi}, {gd}) vs reference ({wi}, {wd})"
+                    "query {qi} {q:?}: gpu counts {gc} within r, reference {count}"
                 ));
                 break;
             }
+            if g.len().abs_diff(want.len()) > (hi - lo) as usize {
+                report.mismatch = Some(format!(
+                    "query {qi}: gpu returned {} neighbours, reference {}",
+                    g.len(),
+                    want.len()
+                ));
+                break;
+            }
+            for (t, ((gi, gd), (wd, wi))) in g.iter().zip(&want).enumerate() {
+                let same = gi == wi && (gd - wd).abs() <= tol(*wd);
+                // A different index is fine only for an exact or rounding tie.
+                let tie = (gd - wd).abs() <= tol(*wd)
+                    && (dist2(points[*gi as usize], q) - wd).abs() <= tol(*wd);
+                if !same && !tie {
+                    report.mismatch = Some(format!(
+                        "query {qi} {q:?} rank {t}: gpu ({gi}, {gd}) vs reference ({wi}, {wd})"
+                    ));
+                    break;
+                }
+            }
+            if report.mismatch.is_some() {
+                break;
+            }
         }
-        if report.mismatch.is_some() {
-            break;
-        }
+        Ok(report)
     }
-    Ok(report)
 }
