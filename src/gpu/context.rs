@@ -767,13 +767,12 @@ impl GpuContext {
         shader: &'static str,
         source: &'static str,
         entry: &'static str,
-        bindings: &[(u32, super::pipeline::Binding)],
     ) -> Result<Arc<Kernel>> {
         let mut cache = self.kernels.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(k) = cache.get(&(shader, entry)) {
             return Ok(k.clone());
         }
-        let k = Arc::new(Kernel::new(self, shader, source, entry, bindings)?);
+        let k = Arc::new(Kernel::new(self, shader, source, entry)?);
         cache.insert((shader, entry), k.clone());
         Ok(k)
     }

@@ -9,7 +9,6 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, Vec4f};
 use crate::io::image::PackedImage;
 use crate::kernels::erp_cubemap::{sample, unpack_f, Filter};
@@ -274,28 +273,8 @@ pub fn colorize_gpu(
     }
     ctx.check_binding(&format!("{n} map points"), n * 16)?;
     ctx.check_binding(&format!("colours of {n} points"), n * 12)?;
-    let splat = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "splat_depth",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-        ],
-    )?;
-    let shade = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "sample_colour",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (3, B::StorageRead),
-            (4, B::StorageRead),
-            (5, B::StorageReadWrite),
-        ],
-    )?;
+    let splat = ctx.kernel(SHADER, SOURCE, "splat_depth")?;
+    let shade = ctx.kernel(SHADER, SOURCE, "sample_colour")?;
     let packed: Vec<f32> = points
         .iter()
         .flat_map(|p| [p[0], p[1], p[2], 0.0])

@@ -5,7 +5,6 @@
 
 use super::prefix_sum::{record as exclusive_scan_record, ScanMode};
 use crate::error::Result;
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 
 pub const SHADER: &str = "compact";
@@ -134,18 +133,7 @@ pub fn record_scatter(
     if flags.is_empty() || out.is_empty() {
         return Ok(out);
     }
-    let kernel = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "scatter_kept",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageRead),
-            (3, B::StorageRead),
-            (4, B::StorageReadWrite),
-        ],
-    )?;
+    let kernel = ctx.kernel(SHADER, SOURCE, "scatter_kept")?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     for s in 0..flags.segment_count() {
         let (src_start, len) = flags.segment_range(s);

@@ -7,7 +7,6 @@ use rayon::prelude::*;
 use super::erp_cubemap::{sample, unpack_f, Filter};
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::{Face, FaceIntrinsics};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, Vec4f};
 use crate::io::image::PackedImage;
 
@@ -165,21 +164,7 @@ pub fn cubemap_to_erp_gpu(
     let pixels = erp_width as u64 * erp_height as u64;
     ctx.check_binding("one cube face", n as u64 * n as u64 * 4)?;
     ctx.check_binding("the output panorama", pixels * 4)?;
-    let kernel = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "face_to_erp",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageRead),
-            (3, B::StorageRead),
-            (4, B::StorageRead),
-            (5, B::StorageRead),
-            (6, B::StorageRead),
-            (7, B::StorageReadWrite),
-        ],
-    )?;
+    let kernel = ctx.kernel(SHADER, SOURCE, "face_to_erp")?;
     let k = FaceIntrinsics::new(n);
     let rows = rotation_rows_face_pano();
     let params = Params {

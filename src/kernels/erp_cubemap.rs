@@ -12,7 +12,6 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::{Face, FaceIntrinsics};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer, Vec4f, STAGING_MAX};
 use crate::io::image::PackedImage;
 
@@ -303,16 +302,7 @@ pub fn record(
 ) -> Result<Vec<TrackedBuffer>> {
     let ctx = batch.ctx();
     validate_for_device(ctx, erp_width, erp_height, face_size)?;
-    let kernel = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "erp_to_face",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-        ],
-    )?;
+    let kernel = ctx.kernel(SHADER, SOURCE, "erp_to_face")?;
     let k = FaceIntrinsics::new(face_size);
     let pixels = face_size as u64 * face_size as u64;
     let grid = fold_workgroups(

@@ -18,7 +18,6 @@ use glam::{DQuat, DVec3};
 use super::voxel_grid::GpuVoxelGrid;
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, GpuContext, WorkgroupGrid};
 use crate::lidar::icp::{IcpOptions, IcpResult, MIN_CORRESPONDENCES};
 
@@ -66,25 +65,7 @@ struct State {
 const CONVERGED: u32 = 1;
 
 fn kernel(ctx: &GpuContext, entry: &'static str) -> Result<Arc<crate::gpu::Kernel>> {
-    let bindings: &[(u32, B)] = match entry {
-        "accumulate" => &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageRead),
-            (3, B::StorageRead),
-            (4, B::StorageRead),
-            (5, B::StorageRead),
-            (6, B::StorageRead),
-            (7, B::StorageReadWrite),
-        ],
-        _ => &[
-            (0, B::Uniform),
-            (8, B::StorageRead),
-            (9, B::StorageReadWrite),
-            (10, B::StorageReadWrite),
-        ],
-    };
-    ctx.kernel(SHADER, SOURCE, entry, bindings)
+    ctx.kernel(SHADER, SOURCE, entry)
 }
 
 fn to_f32x4(v: DVec3, w: f32) -> [f32; 4] {

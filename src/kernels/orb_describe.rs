@@ -3,7 +3,6 @@
 //! reference side by side.
 
 use crate::error::{Error, Result};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
 use crate::kernels::cpu_simd::{Kernel, Simd};
 use crate::synth::rng::{hash3, normal};
@@ -319,19 +318,7 @@ pub fn record(
 ) -> Result<(TrackedBuffer, TrackedBuffer)> {
     let ctx = batch.ctx();
     ctx.check_binding("ORB descriptors", n * 32)?;
-    let kernel = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "describe",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageRead),
-            (3, B::StorageRead),
-            (4, B::StorageReadWrite),
-            (5, B::StorageReadWrite),
-        ],
-    )?;
+    let kernel = ctx.kernel(SHADER, SOURCE, "describe")?;
     // The sampling pattern is a constant: uploaded once per device.
     let pattern = ctx.constant_words("orb pattern", || {
         brief_pattern()

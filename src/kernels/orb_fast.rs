@@ -6,7 +6,6 @@
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 use crate::kernels::compact;
 use crate::kernels::cpu_simd::{Kernel, Simd};
@@ -399,26 +398,8 @@ pub fn record_scores(
     let ctx = batch.ctx();
     let n = width as u64 * height as u64;
     ctx.check_binding(&format!("a {width}x{height} score image"), n * 4)?;
-    let fast = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "fast_harris",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-        ],
-    )?;
-    let nms = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "nms",
-        &[
-            (0, B::Uniform),
-            (3, B::StorageRead),
-            (4, B::StorageReadWrite),
-        ],
-    )?;
+    let fast = ctx.kernel(SHADER, SOURCE, "fast_harris")?;
+    let nms = ctx.kernel(SHADER, SOURCE, "nms")?;
     let score = batch.scratch("orb score", n * 4)?;
     let kept = SegmentedBuffer::scratch(batch, "orb kept", n)?;
     if kept.segment_count() != 1 {

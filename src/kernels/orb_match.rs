@@ -3,7 +3,6 @@
 //! CPU reference side by side.
 
 use crate::error::Result;
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext};
 use crate::kernels::orb_describe::{hamming, Descriptor};
 
@@ -98,17 +97,7 @@ pub fn nearest_pairs_gpu(
     pairs: &[(usize, usize)],
 ) -> Result<Vec<Vec<Nearest>>> {
     check_pairs(sets.len(), pairs)?;
-    let kernel = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "match_nearest",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageRead),
-            (3, B::StorageReadWrite),
-        ],
-    )?;
+    let kernel = ctx.kernel(SHADER, SOURCE, "match_nearest")?;
     // Upload each set that a pair uses, once.
     let mut uploaded: Vec<Option<crate::gpu::TrackedBuffer>> =
         (0..sets.len()).map(|_| None).collect();

@@ -19,7 +19,6 @@
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
 use crate::kernels::cpu_simd::{Kernel, Simd};
 
@@ -551,16 +550,7 @@ pub fn record(
     sizes: &[(u32, u32)],
 ) -> Result<Vec<TrackedBuffer>> {
     let ctx = batch.ctx();
-    let kernel = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "downsample",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-        ],
-    )?;
+    let kernel = ctx.kernel(SHADER, SOURCE, "downsample")?;
     let mut outputs = Vec::with_capacity(sizes.len());
     for &(w, h) in sizes {
         let n = w as u64 * h as u64;

@@ -6,7 +6,6 @@
 //! and are scanned by recursion, so the only bound on `n` is u32 indexing.
 
 use crate::error::Result;
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 
 pub const SHADER: &str = "prefix_sum";
@@ -143,28 +142,8 @@ pub fn record_into(
         batch.clear(total, 4);
         return Ok(());
     }
-    let reduce = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "reduce_blocks",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (3, B::StorageReadWrite),
-        ],
-    )?;
-    let scan = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "scan_blocks",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-            (3, B::StorageReadWrite),
-            (4, B::StorageReadWrite),
-        ],
-    )?;
+    let reduce = ctx.kernel(SHADER, SOURCE, "reduce_blocks")?;
+    let scan = ctx.kernel(SHADER, SOURCE, "scan_blocks")?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let num_blocks = n.div_ceil(block_len);
     let blocks_per_segment = input.seg_elems() / block_len;

@@ -31,7 +31,6 @@ pub use super::prism_cpu::sweep_cpu;
 use super::radix_sort::SortOptions;
 use super::{compact, prefix_sum, radix_sort};
 use crate::error::{Error, Result};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer};
 
 pub const SHADER: &str = "prism";
@@ -373,45 +372,11 @@ pub fn sweep_gpu(
         });
     }
 
-    let kernel =
-        |entry: &'static str, bindings: &[(u32, B)]| ctx.kernel(SHADER, SOURCE, entry, bindings);
-    let bin_keys = kernel(
-        "bin_keys",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-            (3, B::StorageReadWrite),
-        ],
-    )?;
-    let run_heads = kernel(
-        "run_heads",
-        &[
-            (0, B::Uniform),
-            (5, B::StorageRead),
-            (10, B::StorageRead),
-            (11, B::StorageReadWrite),
-        ],
-    )?;
-    let run_rank = kernel(
-        "run_rank",
-        &[
-            (0, B::Uniform),
-            (12, B::StorageRead),
-            (13, B::StorageRead),
-            (14, B::StorageRead),
-            (15, B::StorageReadWrite),
-        ],
-    )?;
-    let mark = kernel(
-        "mark_survivors",
-        &[
-            (0, B::Uniform),
-            (6, B::StorageRead),
-            (8, B::StorageReadWrite),
-            (16, B::StorageRead),
-        ],
-    )?;
+    let kernel = |entry: &'static str| ctx.kernel(SHADER, SOURCE, entry);
+    let bin_keys = kernel("bin_keys")?;
+    let run_heads = kernel("run_heads")?;
+    let run_rank = kernel("run_rank")?;
+    let mark = kernel("mark_survivors")?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let seed32 = mix_seed(options.seed);
     let params =

@@ -8,7 +8,6 @@
 
 use super::prefix_sum::{record_into as record_scan_into, ScanMode};
 use crate::error::{Error, Result};
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer};
 
 pub const SHADER: &str = "radix_sort";
@@ -158,29 +157,8 @@ pub fn record(
             limit_name: "max_storage_buffer_binding_size",
         });
     }
-    let histogram = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "histogram",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-        ],
-    )?;
-    let scatter = ctx.kernel(
-        SHADER,
-        SOURCE,
-        "scatter",
-        &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-            (3, B::StorageRead),
-            (4, B::StorageReadWrite),
-            (5, B::StorageReadWrite),
-        ],
-    )?;
+    let histogram = ctx.kernel(SHADER, SOURCE, "histogram")?;
+    let scatter = ctx.kernel(SHADER, SOURCE, "scatter")?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let blocks_per_segment = keys.seg_elems() / block_len;
     let hist = SegmentedBuffer::scratch(batch, "sort histogram", hist_len)?;

@@ -14,7 +14,6 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::geometry::kdtree::KdTree;
-use crate::gpu::Binding as B;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 use crate::kernels::radix_sort::{self, SortOptions};
 
@@ -165,36 +164,7 @@ pub struct GpuVoxelGrid {
 }
 
 fn kernel(ctx: &GpuContext, entry: &'static str) -> Result<Arc<crate::gpu::Kernel>> {
-    let bindings: &[(u32, B)] = match entry {
-        "voxel_slots" => &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (2, B::StorageReadWrite),
-            (3, B::StorageReadWrite),
-        ],
-        "cell_ranges" => &[
-            (0, B::Uniform),
-            (4, B::StorageRead),
-            (5, B::StorageReadWrite),
-        ],
-        "gather" => &[
-            (0, B::Uniform),
-            (1, B::StorageRead),
-            (6, B::StorageRead),
-            (7, B::StorageReadWrite),
-        ],
-        _ => &[
-            (0, B::Uniform),
-            (8, B::StorageRead),
-            (9, B::StorageRead),
-            (10, B::StorageRead),
-            (11, B::StorageRead),
-            (12, B::StorageReadWrite),
-            (13, B::StorageReadWrite),
-            (14, B::StorageReadWrite),
-        ],
-    };
-    ctx.kernel(SHADER, SOURCE, entry, bindings)
+    ctx.kernel(SHADER, SOURCE, entry)
 }
 
 fn pack(points: &[[f32; 3]]) -> Vec<f32> {
