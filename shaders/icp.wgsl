@@ -170,6 +170,17 @@ fn accumulate(
             v[28] = 1.0;
         }
     }
+    sum_workgroup(lid, v);
+    if lid == 0u {
+        for (var c = 0u; c < VALUES; c = c + 1u) {
+            partials[group * STRIDE + c] = sums[c * WG];
+        }
+    }
+}
+
+// Tree-sum each invocation's `v` over the workgroup: value c's total ends
+// in sums[c * WG]. Call from uniform control flow (it has barriers).
+fn sum_workgroup(lid: u32, v: array<f32, 29>) {
     for (var c = 0u; c < VALUES; c = c + 1u) {
         sums[c * WG + lid] = v[c];
     }
@@ -181,11 +192,6 @@ fn accumulate(
             }
         }
         workgroupBarrier();
-    }
-    if lid == 0u {
-        for (var c = 0u; c < VALUES; c = c + 1u) {
-            partials[group * STRIDE + c] = sums[c * WG];
-        }
     }
 }
 
@@ -346,18 +352,7 @@ fn solve(@builtin(local_invocation_index) lid: u32) {
             v[c] = v[c] + partials_in[g * STRIDE + c];
         }
     }
-    for (var c = 0u; c < VALUES; c = c + 1u) {
-        sums[c * WG + lid] = v[c];
-    }
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if lid < s {
-            for (var c = 0u; c < VALUES; c = c + 1u) {
-                sums[c * WG + lid] = sums[c * WG + lid] + sums[c * WG + lid + s];
-            }
-        }
-        workgroupBarrier();
-    }
+    sum_workgroup(lid, v);
     if lid != 0u || state.done != 0u {
         return;
     }

@@ -20,7 +20,7 @@ pub use cost_model::{CostEstimate, CostModel};
 pub use counters::{Traffic, TrafficCounters};
 pub use dispatch::{fold_workgroups, WorkgroupGrid};
 pub use memory::{size_class, MemoryStats, MemoryTracker, TrackedBuffer, IDLE_CAP_BYTES};
-pub use pipeline::{Binding, Kernel};
+pub use pipeline::{reflect, reflect_bindings, Binding, Kernel, Reflected};
 pub use segmented::{SegmentedBuffer, SegmentedRead, SEGMENT_GRANULE};
 
 /// A `vec4<f32>` for uniform blocks laid out by encase.

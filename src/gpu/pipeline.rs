@@ -115,11 +115,27 @@ impl Kernel {
     }
 }
 
+/// One binding an entry point uses, as its declaration states it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Reflected {
+    pub binding: u32,
+    pub name: String,
+    pub kind: Binding,
+}
+
 /// The group-0 bindings `entry` of `source` uses, ascending by binding
 /// index, each with the kind its declaration gives (a read_write buffer the
 /// entry only reads is still read_write: the layout must match the
 /// declaration).
 pub fn reflect_bindings(shader: &str, source: &str, entry: &str) -> Result<Vec<(u32, Binding)>> {
+    Ok(reflect(shader, source, entry)?
+        .into_iter()
+        .map(|r| (r.binding, r.kind))
+        .collect())
+}
+
+/// [`reflect_bindings`] with the variables' names.
+pub fn reflect(shader: &str, source: &str, entry: &str) -> Result<Vec<Reflected>> {
     let bad = |message: String| Error::Gpu {
         context: format!("reflecting shaders/{shader}.wgsl entry point '{entry}'"),
         message,
@@ -145,7 +161,7 @@ pub fn reflect_bindings(shader: &str, source: &str, entry: &str) -> Result<Vec<(
         if uses[handle].is_empty() {
             continue;
         }
-        let name = var.name.as_deref().unwrap_or("?");
+        let name = var.name.clone().unwrap_or_default();
         if binding.group != 0 {
             return Err(bad(format!("'{name}' is outside group 0")));
         }
@@ -159,9 +175,13 @@ pub fn reflect_bindings(shader: &str, source: &str, entry: &str) -> Result<Vec<(
             naga::AddressSpace::Storage { .. } => Binding::StorageRead,
             other => return Err(bad(format!("'{name}' is in address space {other:?}"))),
         };
-        bindings.push((binding.binding, kind));
+        bindings.push(Reflected {
+            binding: binding.binding,
+            name,
+            kind,
+        });
     }
-    bindings.sort_by_key(|b| b.0);
+    bindings.sort_by_key(|b| b.binding);
     Ok(bindings)
 }
 

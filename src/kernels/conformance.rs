@@ -22,7 +22,7 @@ use super::{
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
-use crate::gpu::{Compute, GpuContext, GpuOptions, SegmentedBuffer};
+use crate::gpu::{Binding, Compute, GpuContext, GpuOptions, SegmentedBuffer};
 use crate::io::image::{unpack, PackedImage};
 
 /// Fresh buffers in conformance runs are filled with this word.
@@ -274,7 +274,7 @@ pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> 
             return problems;
         }
     };
-    let (module, info) = match validate_wgsl(&source) {
+    let (module, _) = match validate_wgsl(&source) {
         Ok(v) => v,
         Err(e) => {
             problems.push(format!("{}: {e}", spec.shader));
@@ -282,7 +282,7 @@ pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> 
         }
     };
     let declared: BTreeSet<&str> = spec.entry_points.iter().map(|e| e.name.as_str()).collect();
-    for (index, ep) in module.entry_points.iter().enumerate() {
+    for ep in module.entry_points.iter() {
         if ep.stage != naga::ShaderStage::Compute {
             continue;
         }
@@ -299,37 +299,26 @@ pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> 
                 spec.name, ep.name, want.workgroup_size, ep.workgroup_size
             ));
         }
-        let uses = info.get_entry_point(index);
-        let mut used = Vec::new();
-        for (handle, var) in module.global_variables.iter() {
-            let Some(binding) = &var.binding else {
-                continue;
-            };
-            if uses[handle].is_empty() {
+        let used = match crate::gpu::reflect(&spec.name, &source, &ep.name) {
+            Ok(r) => r,
+            Err(e) => {
+                problems.push(format!("{}::{}: {e}", spec.name, ep.name));
                 continue;
             }
-            let access = match var.space {
-                naga::AddressSpace::Uniform => "uniform",
-                naga::AddressSpace::Storage { access }
-                    if access.contains(naga::StorageAccess::STORE) =>
-                {
-                    "read_write"
+        };
+        let mut used: Vec<BindingSpec> = used
+            .into_iter()
+            .map(|r| BindingSpec {
+                binding: r.binding,
+                name: r.name,
+                access: match r.kind {
+                    Binding::Uniform => "uniform",
+                    Binding::StorageRead => "read",
+                    Binding::StorageReadWrite => "read_write",
                 }
-                naga::AddressSpace::Storage { .. } => "read",
-                _ => "other",
-            };
-            if binding.group != 0 {
-                problems.push(format!(
-                    "{}::{}: binding outside group 0",
-                    spec.name, ep.name
-                ));
-            }
-            used.push(BindingSpec {
-                binding: binding.binding,
-                name: var.name.clone().unwrap_or_default(),
-                access: access.to_string(),
-            });
-        }
+                .to_string(),
+            })
+            .collect();
         used.sort();
         let mut want_bindings = want.bindings.clone();
         want_bindings.sort();
