@@ -72,21 +72,26 @@ fn specs_match_their_shaders() {
 fn a_spec_that_drifts_from_its_shader_is_caught() {
     // The checker itself must be able to fail: break a copy of a real spec.
     let mut spec = conformance::load_spec(&root().join("kernels-spec/prefix_sum.toml")).unwrap();
-    spec.entry_points[0].workgroup_size = [64, 1, 1];
-    spec.entry_points[1].bindings.pop();
+    assert!(
+        !spec.workgroup_sizes.is_empty(),
+        "sizes come from the shader"
+    );
+    spec.host = "src/kernels/no_such_file.rs".into();
     spec.cases
         .retain(|c| !c.covers.iter().any(|k| k == "empty"));
     let problems = conformance::check_spec_against_shader(root(), &spec);
     assert!(
-        problems.iter().any(|p| p.contains("workgroup")),
-        "{problems:?}"
-    );
-    assert!(
-        problems.iter().any(|p| p.contains("bindings")),
+        problems.iter().any(|p| p.contains("no_such_file")),
         "{problems:?}"
     );
     assert!(
         problems.iter().any(|p| p.contains("'empty'")),
+        "{problems:?}"
+    );
+    spec.shader = "shaders/radix_sort.wgsl".into();
+    let problems = conformance::check_spec_against_shader(root(), &spec);
+    assert!(
+        problems.iter().any(|p| p.contains("shader should be")),
         "{problems:?}"
     );
 }

@@ -22,7 +22,7 @@ use super::{
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
-use crate::gpu::{Binding, Compute, GpuContext, GpuOptions, SegmentedBuffer};
+use crate::gpu::{Compute, GpuContext, GpuOptions, SegmentedBuffer};
 use crate::io::image::{unpack, PackedImage};
 
 /// Fresh buffers in conformance runs are filled with this word.
@@ -54,8 +54,12 @@ pub struct KernelSpec {
     /// Required categories that cannot apply to this kernel, each with why.
     #[serde(default)]
     pub exempt: Vec<Exemption>,
-    pub entry_points: Vec<EntryPointSpec>,
     pub cases: Vec<CaseSpec>,
+    /// Invocations per workgroup of each compute entry point, read from the
+    /// shader when the spec is loaded (the spec does not restate the
+    /// interface: naga's reflection is the one statement of it).
+    #[serde(skip)]
+    pub workgroup_sizes: Vec<u64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -71,23 +75,6 @@ pub struct Tolerance {
     /// Largest allowed |gpu - reference| per element (per channel for images).
     pub max_abs: u32,
     pub why: String,
-}
-
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EntryPointSpec {
-    pub name: String,
-    pub workgroup_size: [u32; 3],
-    pub bindings: Vec<BindingSpec>,
-}
-
-#[derive(Debug, Clone, Deserialize, PartialEq, Eq, PartialOrd, Ord)]
-#[serde(deny_unknown_fields)]
-pub struct BindingSpec {
-    pub binding: u32,
-    pub name: String,
-    /// "uniform", "read" or "read_write".
-    pub access: String,
 }
 
 /// One conformance case. The common fields are typed; kernel-specific ones
@@ -233,9 +220,28 @@ pub fn spec_dir(root: &Path) -> PathBuf {
     root.join("kernels-spec")
 }
 
+/// A spec, with the workgroup sizes of its shader (`root/spec.shader`,
+/// where `root` is the folder above `kernels-spec/`). A shader that does not
+/// parse leaves them empty; [`check_spec_against_shader`] reports it.
 pub fn load_spec(path: &Path) -> Result<KernelSpec> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    toml::from_str(&text).map_err(|e| Error::bad_file(path, format!("invalid kernel spec: {e}")))
+    let mut spec: KernelSpec = toml::from_str(&text)
+        .map_err(|e| Error::bad_file(path, format!("invalid kernel spec: {e}")))?;
+    let root = path
+        .parent()
+        .and_then(Path::parent)
+        .unwrap_or(Path::new("."));
+    if let Ok(source) = std::fs::read_to_string(root.join(&spec.shader)) {
+        if let Ok((module, _)) = validate_wgsl(&source) {
+            spec.workgroup_sizes = module
+                .entry_points
+                .iter()
+                .filter(|e| e.stage == naga::ShaderStage::Compute)
+                .map(|e| e.workgroup_size.iter().map(|&d| d as u64).product())
+                .collect();
+        }
+    }
+    Ok(spec)
 }
 
 /// Every spec under `root/kernels-spec`, sorted by name.
@@ -252,9 +258,9 @@ pub fn load_all_specs(root: &Path) -> Result<Vec<KernelSpec>> {
     Ok(specs)
 }
 
-/// Static checks: names agree, the shader validates, entry points, workgroup
-/// sizes and bindings match naga's reflection, and the required categories
-/// are claimed. Returns a list of problems (empty when the spec is sound).
+/// Static checks: names agree, the host file exists, the shader validates and
+/// every compute entry point's layout can be reflected, and the required
+/// categories are claimed. Returns a list of problems (empty when sound).
 pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> {
     let mut problems = Vec::new();
     let expected_shader = format!("shaders/{}.wgsl", spec.name);
@@ -281,61 +287,22 @@ pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> 
             return problems;
         }
     };
-    let declared: BTreeSet<&str> = spec.entry_points.iter().map(|e| e.name.as_str()).collect();
+    let mut entries = 0;
     for ep in module.entry_points.iter() {
         if ep.stage != naga::ShaderStage::Compute {
             continue;
         }
-        let Some(want) = spec.entry_points.iter().find(|e| e.name == ep.name) else {
-            problems.push(format!(
-                "{}: entry point '{}' is not in the spec",
-                spec.name, ep.name
-            ));
-            continue;
-        };
-        if want.workgroup_size != ep.workgroup_size {
-            problems.push(format!(
-                "{}::{}: spec says workgroup {:?}, shader has {:?}",
-                spec.name, ep.name, want.workgroup_size, ep.workgroup_size
-            ));
-        }
-        let used = match crate::gpu::reflect(&spec.name, &source, &ep.name) {
-            Ok(r) => r,
-            Err(e) => {
-                problems.push(format!("{}::{}: {e}", spec.name, ep.name));
-                continue;
-            }
-        };
-        let mut used: Vec<BindingSpec> = used
-            .into_iter()
-            .map(|r| BindingSpec {
-                binding: r.binding,
-                name: r.name,
-                access: match r.kind {
-                    Binding::Uniform => "uniform",
-                    Binding::StorageRead => "read",
-                    Binding::StorageReadWrite => "read_write",
-                }
-                .to_string(),
-            })
-            .collect();
-        used.sort();
-        let mut want_bindings = want.bindings.clone();
-        want_bindings.sort();
-        if used != want_bindings {
-            problems.push(format!(
-                "{}::{}: spec bindings {:?} differ from the shader's used bindings {:?}",
-                spec.name, ep.name, want_bindings, used
-            ));
+        entries += 1;
+        // The layout every dispatch will use must be derivable.
+        if let Err(e) = crate::gpu::reflect(&spec.name, &source, &ep.name) {
+            problems.push(format!("{}::{}: {e}", spec.name, ep.name));
         }
     }
-    for name in declared {
-        if !module.entry_points.iter().any(|e| e.name == name) {
-            problems.push(format!(
-                "{}: spec names entry point '{name}' that the shader lacks",
-                spec.name
-            ));
-        }
+    if entries == 0 {
+        problems.push(format!(
+            "{}: the shader has no compute entry point",
+            spec.name
+        ));
     }
     let claimed: BTreeSet<&str> = spec
         .cases
@@ -453,13 +420,14 @@ pub fn run_case(
     if let Some(m) = &report.mismatch {
         return Err(format!("{}/{}: {m}", spec.name, case.name));
     }
-    // Invocations per workgroup of each entry point, from the spec (which
-    // `check_spec_against_shader` holds to the shader).
-    let sizes: BTreeSet<u64> = spec
-        .entry_points
-        .iter()
-        .map(|e| e.workgroup_size.iter().map(|&d| d as u64).product())
-        .collect();
+    // Invocations per workgroup of each entry point, from the shader.
+    let sizes: BTreeSet<u64> = spec.workgroup_sizes.iter().copied().collect();
+    if sizes.is_empty() {
+        return Err(format!(
+            "{}: no workgroup sizes (does {} parse?)",
+            spec.name, spec.shader
+        ));
+    }
     for claim in &case.covers {
         let ok = match claim.as_str() {
             "empty" => report.elements == 0,
