@@ -68,23 +68,8 @@ fn bench(c: &mut Criterion) {
             "sfm-{}",
             if dev.gpu().is_some() { "gpu" } else { "cpu" }
         ));
-        group.bench_function(name.as_str(), |b| {
-            b.iter(|| {
-                let writer =
-                    StageWriter::begin(&out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
-                sfm::run(
-                    &dev,
-                    &run.join("cubemap"),
-                    &times,
-                    None,
-                    &SfmParams::default(),
-                    writer,
-                )
-                .unwrap()
-                .1
-            })
-        });
-        common::report_traffic(&format!("sfm stage {name}"), &dev, || {
+        // One sfm stage over the run's cube faces, into `out`.
+        let stage = || {
             let writer =
                 StageWriter::begin(&out, "sfm", serde_json::json!({}), vec![], vec![]).unwrap();
             sfm::run(
@@ -95,8 +80,11 @@ fn bench(c: &mut Criterion) {
                 &SfmParams::default(),
                 writer,
             )
-            .unwrap();
-        });
+            .unwrap()
+            .1
+        };
+        group.bench_function(name.as_str(), |b| b.iter(stage));
+        common::report_traffic(&format!("sfm stage {name}"), &dev, || drop(stage()));
         if let Some(g) = dev.gpu() {
             eprintln!("{name}: peak device bytes {}", g.memory().peak_bytes);
         }

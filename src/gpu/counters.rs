@@ -96,7 +96,7 @@ impl TrafficCounters {
 
     /// Restart the largest-dispatch and most-segments watermarks (the
     /// conformance runner, per case).
-    pub fn reset_max_groups(&self) {
+    pub fn reset_watermarks(&self) {
         self.max_groups.store(0, Ordering::SeqCst);
         self.max_segments.store(0, Ordering::SeqCst);
     }
@@ -171,7 +171,7 @@ mod tests {
             }
         );
         assert_eq!(c.max_groups(), 70_000);
-        c.reset_max_groups();
+        c.reset_watermarks();
         assert_eq!(c.max_groups(), 0);
     }
 }

@@ -407,7 +407,7 @@ pub fn run_case(
     let ctx = contexts
         .get(case.binding_cap_bytes)
         .map_err(|e| e.to_string())?;
-    ctx.traffic_counters().reset_max_groups();
+    ctx.traffic_counters().reset_watermarks();
     let runner = RUNNERS
         .iter()
         .find(|(name, _)| *name == spec.name)
