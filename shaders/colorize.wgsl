@@ -50,10 +50,6 @@ struct Params {
 @group(0) @binding(4) var<storage, read> image: array<u32>;
 @group(0) @binding(5) var<storage, read_write> best: array<u32>; // 3 per point: colour, range bits, frame
 
-fn point_id(lid: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return (wid.x + wid.y * nwg.x) * WG + lid;
-}
-
 fn to_cam(p: vec3<f32>) -> vec3<f32> {
     return vec3<f32>(
         dot(params.row0.xyz, p) + params.row0.w,
@@ -89,7 +85,7 @@ fn splat_depth(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = point_id(lid, wid, nwg);
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.n {
         return;
     }
@@ -112,10 +108,6 @@ fn splat_depth(
     }
 }
 
-fn unpack_rgba(p: u32) -> vec4<f32> {
-    return vec4<f32>(f32(p & 0xffu), f32((p >> 8u) & 0xffu), f32((p >> 16u) & 0xffu), f32(p >> 24u));
-}
-
 fn texel(x: i32, y: i32) -> vec4<f32> {
     let w = i32(params.image_width);
     let xw = ((x % w) + w) % w;
@@ -129,7 +121,7 @@ fn sample_colour(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = point_id(lid, wid, nwg);
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.n {
         return;
     }

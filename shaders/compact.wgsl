@@ -34,7 +34,7 @@ fn scatter_kept(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = (wid.x + wid.y * nwg.x) * WG + lid;
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.n || flags[i] == 0u {
         return;
     }

@@ -32,15 +32,6 @@ struct Params {
 @group(0) @binding(6) var<storage, read> face_d: array<u32>;
 @group(0) @binding(7) var<storage, read_write> erp: array<u32>;
 
-fn unpack_rgba(p: u32) -> vec4<f32> {
-    return vec4<f32>(f32(p & 0xffu), f32((p >> 8u) & 0xffu), f32((p >> 16u) & 0xffu), f32(p >> 24u));
-}
-
-fn pack_rgba(c: vec4<f32>) -> u32 {
-    let q = vec4<u32>(clamp(floor(c + vec4<f32>(0.5)), vec4<f32>(0.0), vec4<f32>(255.0)));
-    return q.x | (q.y << 8u) | (q.z << 16u) | (q.w << 24u);
-}
-
 fn face_texel(k: u32, x: i32, y: i32) -> vec4<f32> {
     let n = i32(params.face_size);
     let idx = u32(clamp(y, 0, n - 1) * n + clamp(x, 0, n - 1));
@@ -73,7 +64,7 @@ fn face_to_erp(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let pixel = (wid.x + wid.y * nwg.x) * WG + lid;
+    let pixel = invocation_from_folded(lid, wid, nwg, WG);
     if pixel >= params.erp_width * params.erp_height {
         return;
     }

@@ -36,15 +36,6 @@ struct Params {
 @group(0) @binding(1) var<storage, read> erp: array<u32>;
 @group(0) @binding(2) var<storage, read_write> face: array<u32>;
 
-fn unpack_rgba(p: u32) -> vec4<f32> {
-    return vec4<f32>(f32(p & 0xffu), f32((p >> 8u) & 0xffu), f32((p >> 16u) & 0xffu), f32(p >> 24u));
-}
-
-fn pack_rgba(c: vec4<f32>) -> u32 {
-    let q = vec4<u32>(clamp(floor(c + vec4<f32>(0.5)), vec4<f32>(0.0), vec4<f32>(255.0)));
-    return q.x | (q.y << 8u) | (q.z << 16u) | (q.w << 24u);
-}
-
 fn erp_texel(x: i32, y: i32) -> vec4<f32> {
     let w = i32(params.erp_width);
     let h = i32(params.erp_height);
@@ -59,7 +50,7 @@ fn erp_to_face(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let pixel = (wid.x + wid.y * nwg.x) * WG + lid;
+    let pixel = invocation_from_folded(lid, wid, nwg, WG);
     let n = params.face_size;
     if pixel >= n * n {
         return;

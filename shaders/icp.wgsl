@@ -72,16 +72,6 @@ struct State {
 
 var<workgroup> sums: array<f32, 1856>; // VALUES * WG
 
-fn voxel_of(p: vec3<f32>) -> vec3<i32> {
-    return vec3<i32>(floor(p * params.inv_voxel));
-}
-
-// Teschner et al.'s spatial hash, as the grid was built with.
-fn slot_of(v: vec3<i32>) -> u32 {
-    let h = (u32(v.x) * 73856093u) ^ (u32(v.y) * 19349663u) ^ (u32(v.z) * 83492791u);
-    return h & params.table_mask;
-}
-
 // Slot in grid order of the nearest point within the correspondence
 // distance, ties broken by map index (the k-d tree's order); NONE if none.
 // A slot two neighbour voxels share is scanned twice, which cannot change a
@@ -90,11 +80,11 @@ fn nearest(q: vec3<f32>) -> u32 {
     var best = NONE;
     var best_d2 = params.max_dist2;
     var best_index = NONE;
-    let centre = voxel_of(q);
+    let centre = voxel_of(q, params.inv_voxel);
     for (var dz = -1; dz <= 1; dz = dz + 1) {
         for (var dy = -1; dy <= 1; dy = dy + 1) {
             for (var dx = -1; dx <= 1; dx = dx + 1) {
-                let s = slot_of(centre + vec3<i32>(dx, dy, dz));
+                let s = voxel_slot(centre + vec3<i32>(dx, dy, dz), params.table_mask);
                 let end = grid_cells[2u * s + 1u];
                 for (var j = grid_cells[2u * s]; j < end; j = j + 1u) {
                     let d = grid_points[j].xyz - q;
@@ -135,7 +125,7 @@ fn accumulate(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let group = wid.x + wid.y * nwg.x;
+    let group = workgroup_from_folded(wid, nwg);
     let i = group * WG + lid;
     var v: array<f32, 29>;
     for (var c = 0u; c < VALUES; c = c + 1u) {

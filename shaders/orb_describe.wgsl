@@ -28,7 +28,7 @@ fn px(x: i32, y: i32) -> f32 {
     let xc = clamp(x, 0, i32(params.width) - 1);
     let yc = clamp(y, 0, i32(params.height) - 1);
     let i = u32(yc) * params.width + u32(xc);
-    return f32((gray[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu);
+    return f32(byte_of_word(gray[i >> 2u], i));
 }
 
 fn rotated(p: vec2<i32>, c: f32, s: f32) -> vec2<i32> {
@@ -43,7 +43,7 @@ fn describe(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let k = (wid.x + wid.y * nwg.x) * WG + lid;
+    let k = invocation_from_folded(lid, wid, nwg, WG);
     if k >= params.n {
         return;
     }

@@ -33,11 +33,7 @@ const CY = array<i32, 16>(-3, -3, -2, -1, 0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3)
 
 fn px(x: i32, y: i32) -> i32 {
     let i = u32(y) * params.width + u32(x);
-    return i32((gray[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu);
-}
-
-fn pixel_index(lid: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return (wid.x + wid.y * nwg.x) * WG + lid;
+    return i32(byte_of_word(gray[i >> 2u], i));
 }
 
 fn is_fast9(x: i32, y: i32) -> bool {
@@ -89,7 +85,7 @@ fn fast_harris(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = pixel_index(lid, wid, nwg);
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.width * params.height {
         return;
     }
@@ -110,7 +106,7 @@ fn nms(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = pixel_index(lid, wid, nwg);
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.width * params.height {
         return;
     }

@@ -23,7 +23,7 @@ fn match_nearest(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let q = (wid.x + wid.y * nwg.x) * WG + lid;
+    let q = invocation_from_folded(lid, wid, nwg, WG);
     if q >= params.queries {
         return;
     }

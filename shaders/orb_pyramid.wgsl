@@ -33,7 +33,7 @@ fn downsample(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let word = (wid.x + wid.y * nwg.x) * WG + lid;
+    let word = invocation_from_folded(lid, wid, nwg, WG);
     let total = params.out_width * params.out_height;
     if word * 4u >= total {
         return;
@@ -71,7 +71,7 @@ fn level_pixel(o: u32) -> u32 {
         for (var i = i0; i <= i1; i = i + 1u) {
             let wx = min(xb, (i + 1u) * ow) - max(xa, i * ow);
             let k = j * iw + i;
-            row = row + wx * ((src[k >> 2u] >> ((k & 3u) * 8u)) & 0xffu);
+            row = row + wx * byte_of_word(src[k >> 2u], k);
         }
         // Row mean in 1/256 grey levels (weights sum to iw), rounded.
         acc = acc + wy * ((row * 256u + iw / 2u) / iw);

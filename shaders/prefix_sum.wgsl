@@ -50,11 +50,6 @@ fn load(i: u32) -> u32 {
     return x;
 }
 
-// Linear workgroup index of a launch folded into 2-D (see gpu/dispatch.rs).
-fn block_from_workgroup(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return wid.x + wid.y * nwg.x;
-}
-
 // Inclusive scan of one value per thread across the workgroup.
 fn workgroup_inclusive_scan(lid: u32, value: u32) -> u32 {
     partial[lid] = value;
@@ -79,7 +74,7 @@ fn reduce_blocks(
 ) {
     let items = params.items;
     let block_len = WG * items;
-    let block = block_from_workgroup(wid, nwg);
+    let block = workgroup_from_folded(wid, nwg);
     let num_blocks = (params.n + block_len - 1u) / block_len;
     if block >= num_blocks {
         return;
@@ -104,7 +99,7 @@ fn scan_blocks(
 ) {
     let items = params.items;
     let block_len = WG * items;
-    let block = block_from_workgroup(wid, nwg);
+    let block = workgroup_from_folded(wid, nwg);
     let num_blocks = (params.n + block_len - 1u) / block_len;
     if block >= num_blocks {
         return;

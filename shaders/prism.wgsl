@@ -60,10 +60,6 @@ struct Params {
 @group(0) @binding(15) var<storage, read_write> ranks: array<u32>;
 @group(0) @binding(16) var<storage, read> ranks_in: array<u32>;
 
-fn linear_index(lid: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return (wid.x + wid.y * nwg.x) * WG + lid;
-}
-
 // Chris Wellons' lowbias32 and its exact inverse (both bijections of u32).
 fn lowbias32(v: u32) -> u32 {
     var x = v;
@@ -117,7 +113,7 @@ fn bin_keys(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = linear_index(lid, wid, nwg);
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.n {
         return;
     }
@@ -131,7 +127,7 @@ fn run_heads(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let p = linear_index(lid, wid, nwg);
+    let p = invocation_from_folded(lid, wid, nwg, WG);
     if p >= params.n {
         return;
     }
@@ -154,7 +150,7 @@ fn run_rank(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let p = linear_index(lid, wid, nwg);
+    let p = invocation_from_folded(lid, wid, nwg, WG);
     if p >= params.n {
         return;
     }
@@ -169,7 +165,7 @@ fn mark_survivors(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let p = linear_index(lid, wid, nwg);
+    let p = invocation_from_folded(lid, wid, nwg, WG);
     if p >= params.n {
         return;
     }

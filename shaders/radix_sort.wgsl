@@ -45,10 +45,6 @@ var<workgroup> packed: array<vec4<u32>, WG>;
 var<workgroup> tile_total: array<u32, RADIX>;
 var<workgroup> running: array<u32, RADIX>;
 
-fn block_from_workgroup(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return wid.x + wid.y * nwg.x;
-}
-
 fn digit_of(key: u32) -> u32 {
     return (key >> params.shift) & (RADIX - 1u);
 }
@@ -77,7 +73,7 @@ fn histogram(
 ) {
     let block_len = params.tiles * WG;
     let blocks_here = (params.n + block_len - 1u) / block_len;
-    let block = block_from_workgroup(wid, nwg);
+    let block = workgroup_from_folded(wid, nwg);
     if block >= blocks_here {
         return;
     }
@@ -103,7 +99,7 @@ fn scatter(
 ) {
     let block_len = params.tiles * WG;
     let blocks_here = (params.n + block_len - 1u) / block_len;
-    let block = block_from_workgroup(wid, nwg);
+    let block = workgroup_from_folded(wid, nwg);
     if block >= blocks_here {
         return;
     }

@@ -48,31 +48,17 @@ struct Params {
 @group(0) @binding(13) var<storage, read_write> out_dist2: array<f32>;
 @group(0) @binding(14) var<storage, read_write> out_count: array<u32>;
 
-fn global_id(lid: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return (wid.x + wid.y * nwg.x) * WG + lid;
-}
-
-fn voxel_of(p: vec3<f32>) -> vec3<i32> {
-    return vec3<i32>(floor(p * params.inv_voxel));
-}
-
-// Teschner et al.'s spatial hash, in wrapping u32 arithmetic.
-fn slot_of(v: vec3<i32>) -> u32 {
-    let h = (u32(v.x) * 73856093u) ^ (u32(v.y) * 19349663u) ^ (u32(v.z) * 83492791u);
-    return h & params.table_mask;
-}
-
 @compute @workgroup_size(256)
 fn voxel_slots(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = global_id(lid, wid, nwg);
+    let i = invocation_from_folded(lid, wid, nwg, WG);
     if i >= params.n {
         return;
     }
-    slots[i] = slot_of(voxel_of(points[i].xyz));
+    slots[i] = voxel_slot(voxel_of(points[i].xyz, params.inv_voxel), params.table_mask);
     point_index[i] = i;
 }
 
@@ -82,7 +68,7 @@ fn cell_ranges(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let j = global_id(lid, wid, nwg);
+    let j = invocation_from_folded(lid, wid, nwg, WG);
     if j >= params.n {
         return;
     }
@@ -101,7 +87,7 @@ fn gather(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let j = global_id(lid, wid, nwg);
+    let j = invocation_from_folded(lid, wid, nwg, WG);
     if j >= params.n {
         return;
     }
@@ -121,7 +107,7 @@ fn knn(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let qi = (wid.x + wid.y * nwg.x) * 64u + lid;
+    let qi = invocation_from_folded(lid, wid, nwg, 64u);
     if qi >= params.n {
         return;
     }
@@ -136,11 +122,11 @@ fn knn(
     var visited: array<u32, 27>;
     var n_visited = 0u;
     var within = 0u;
-    let centre = voxel_of(q);
+    let centre = voxel_of(q, params.inv_voxel);
     for (var dz = -1; dz <= 1; dz = dz + 1) {
         for (var dy = -1; dy <= 1; dy = dy + 1) {
             for (var dx = -1; dx <= 1; dx = dx + 1) {
-                let s = slot_of(centre + vec3<i32>(dx, dy, dz));
+                let s = voxel_slot(centre + vec3<i32>(dx, dy, dz), params.table_mask);
                 var seen = false;
                 for (var v = 0u; v < n_visited; v = v + 1u) {
                     if visited[v] == s {

@@ -27,7 +27,17 @@ fn names_in(dir: &str, ext: &str) -> BTreeSet<String> {
 
 #[test]
 fn every_shader_has_a_spec_and_every_spec_a_shader() {
-    let shaders = names_in("shaders", "wgsl");
+    // common.wgsl is the helper module prepended to every kernel, not a kernel.
+    let mut shaders = names_in("shaders", "wgsl");
+    assert!(shaders.remove("common"), "shaders/common.wgsl exists");
+    let compiled: BTreeSet<String> = omnisplat::kernels::wgsl::SHADERS
+        .iter()
+        .map(|(n, _)| n.to_string())
+        .collect();
+    assert_eq!(
+        compiled, shaders,
+        "build.rs generated an interface for each shader"
+    );
     let specs = names_in("kernels-spec", "toml");
     assert!(!shaders.is_empty());
     let no_spec: Vec<_> = shaders.difference(&specs).collect();
@@ -44,11 +54,23 @@ fn every_shader_has_a_spec_and_every_spec_a_shader() {
 
 #[test]
 fn every_wgsl_file_validates_with_naga() {
-    for name in names_in("shaders", "wgsl") {
-        let path = root().join("shaders").join(format!("{name}.wgsl"));
-        let source = std::fs::read_to_string(&path).unwrap();
+    // The helpers alone, then each kernel as the device compiles it.
+    let common = std::fs::read_to_string(root().join("shaders/common.wgsl")).unwrap();
+    if let Err(e) = conformance::validate_wgsl(&common) {
+        panic!("shaders/common.wgsl:\n{e}");
+    }
+    for name in names_in("shaders", "wgsl")
+        .into_iter()
+        .filter(|n| n != "common")
+    {
+        let shader = format!("shaders/{name}.wgsl");
+        let source = conformance::shader_as_compiled(root(), &shader).unwrap();
+        assert_eq!(
+            omnisplat::kernels::wgsl::source(&name),
+            Some(source.as_str())
+        );
         if let Err(e) = conformance::validate_wgsl(&source) {
-            panic!("{}:\n{e}", path.display());
+            panic!("{shader} (after shaders/common.wgsl):\n{e}");
         }
     }
 }

@@ -23,8 +23,10 @@ pub use memory::{size_class, MemoryStats, MemoryTracker, TrackedBuffer, IDLE_CAP
 pub use pipeline::{reflect, reflect_bindings, Binding, Kernel, Reflected};
 pub use segmented::{SegmentedBuffer, SegmentedRead, SEGMENT_GRANULE};
 
-/// A `vec4<f32>` for uniform blocks laid out by encase.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// A `vec4<f32>` for uniform blocks laid out by encase; also plain bytes, so
+/// a dense generated struct holding it can be cast from a readback.
+#[repr(transparent)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Vec4f(pub [f32; 4]);
 
 impl AsRef<[f32; 4]> for Vec4f {

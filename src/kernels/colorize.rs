@@ -7,14 +7,14 @@
 //! sees it from closer than every frame before. Points no frame sees keep
 //! `range = +inf` and are flagged unseen.
 
+use super::wgsl::colorize::{Params, SOURCE};
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, Vec4f};
 use crate::io::image::PackedImage;
 use crate::kernels::erp_cubemap::{sample, unpack_f, Filter};
 
-pub const SHADER: &str = "colorize";
-const SOURCE: &str = include_str!("../../shaders/colorize.wgsl");
+pub const SHADER: &str = super::wgsl::colorize::NAME;
 const WG: u64 = 64;
 const MAX_SPLAT: i32 = 4;
 pub const UNSEEN_FRAME: u32 = u32::MAX;
@@ -75,29 +75,6 @@ impl Colours {
     pub fn seen(&self) -> usize {
         self.frame.iter().filter(|&&f| f != UNSEEN_FRAME).count()
     }
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    image_width: u32,
-    image_height: u32,
-    depth_width: u32,
-    depth_height: u32,
-    frame: u32,
-    _pad0: u32,
-    _pad1: u32,
-    row0: Vec4f,
-    row1: Vec4f,
-    row2: Vec4f,
-    splat_m: f32,
-    tol_abs: f32,
-    tol_rel: f32,
-    min_range: f32,
-    mask_below: f32,
-    _pad2: f32,
-    _pad3: f32,
-    _pad4: f32,
 }
 
 fn check(view: &View, opts: &ColorizeOptions) -> Result<(u32, u32)> {

@@ -4,29 +4,17 @@
 //! kept element. Both scan the flags with the prefix-sum kernel first.
 
 use super::prefix_sum::{record as exclusive_scan_record, ScanMode};
+use super::wgsl::compact::{Params, SOURCE};
 use crate::error::Result;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 
-pub const SHADER: &str = "compact";
-const SOURCE: &str = include_str!("../../shaders/compact.wgsl");
+pub const SHADER: &str = super::wgsl::compact::NAME;
 const WG: u64 = 256;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Emit {
     Values = 0,
     Indices = 1,
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    src_start: u32,
-    dst_start: u32,
-    dst_len: u32,
-    emit: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
 }
 
 /// CPU reference: the kept values, in order.

@@ -231,7 +231,7 @@ pub fn load_spec(path: &Path) -> Result<KernelSpec> {
         .parent()
         .and_then(Path::parent)
         .unwrap_or(Path::new("."));
-    if let Ok(source) = std::fs::read_to_string(root.join(&spec.shader)) {
+    if let Ok(source) = shader_as_compiled(root, &spec.shader) {
         if let Ok((module, _)) = validate_wgsl(&source) {
             spec.workgroup_sizes = module
                 .entry_points
@@ -273,7 +273,7 @@ pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> 
     if !root.join(&spec.host).exists() {
         problems.push(format!("{}: host {} does not exist", spec.name, spec.host));
     }
-    let source = match std::fs::read_to_string(root.join(&spec.shader)) {
+    let source = match shader_as_compiled(root, &spec.shader) {
         Ok(s) => s,
         Err(e) => {
             problems.push(format!("{}: cannot read {}: {e}", spec.name, spec.shader));
@@ -326,6 +326,14 @@ pub fn check_spec_against_shader(root: &Path, spec: &KernelSpec) -> Vec<String> 
 }
 
 /// Parse and validate WGSL with naga.
+/// A shader's source as the device compiles it: `shaders/common.wgsl`
+/// prepended (what build.rs puts in `kernels::wgsl::NAME::SOURCE`), read
+/// from `root` so a spec check sees the files on disk.
+pub fn shader_as_compiled(root: &Path, shader: &str) -> std::io::Result<String> {
+    let common = std::fs::read_to_string(root.join("shaders/common.wgsl"))?;
+    Ok(common + &std::fs::read_to_string(root.join(shader))?)
+}
+
 pub fn validate_wgsl(
     source: &str,
 ) -> std::result::Result<(naga::Module, naga::valid::ModuleInfo), String> {

@@ -2,6 +2,7 @@
 //! reference. The inverse of [`super::erp_cubemap`], used for round-trip
 //! checks and to paint face-space results back onto a panorama.
 
+use super::wgsl::cubemap_erp::{Params, SOURCE};
 use rayon::prelude::*;
 
 use super::erp_cubemap::{sample, unpack_f, Filter};
@@ -10,22 +11,8 @@ use crate::geometry::cubemap::{Face, FaceIntrinsics};
 use crate::gpu::{fold_workgroups, Compute, GpuContext, Vec4f};
 use crate::io::image::PackedImage;
 
-pub const SHADER: &str = "cubemap_erp";
-const SOURCE: &str = include_str!("../../shaders/cubemap_erp.wgsl");
+pub const SHADER: &str = super::wgsl::cubemap_erp::NAME;
 const WG: u64 = 256;
-
-#[derive(encase::ShaderType)]
-struct Params {
-    erp_width: u32,
-    erp_height: u32,
-    face_size: u32,
-    sampling: u32,
-    focal: f32,
-    cx: f32,
-    cy: f32,
-    _pad: f32,
-    rot: [Vec4f; 18],
-}
 
 fn validate(faces: &[PackedImage], erp_width: u32, erp_height: u32) -> Result<u32> {
     if faces.len() != 6 {

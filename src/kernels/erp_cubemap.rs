@@ -8,6 +8,7 @@
 //! [`CubemapMap`] (bit for bit the reference); [`erp_to_face_reference`]
 //! stays the plain reference that the conformance cases compare against.
 
+use super::wgsl::erp_cubemap::{Params, SOURCE};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -15,8 +16,7 @@ use crate::geometry::cubemap::{Face, FaceIntrinsics};
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer, Vec4f, STAGING_MAX};
 use crate::io::image::PackedImage;
 
-pub const SHADER: &str = "erp_cubemap";
-const SOURCE: &str = include_str!("../../shaders/erp_cubemap.wgsl");
+pub const SHADER: &str = super::wgsl::erp_cubemap::NAME;
 const WG: u64 = 256;
 
 /// How a source pixel is read.
@@ -35,21 +35,6 @@ impl Filter {
             Filter::Nearest => 1,
         }
     }
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    erp_width: u32,
-    erp_height: u32,
-    face_size: u32,
-    sampling: u32,
-    focal: f32,
-    cx: f32,
-    cy: f32,
-    _pad: f32,
-    rot_row0: Vec4f,
-    rot_row1: Vec4f,
-    rot_row2: Vec4f,
 }
 
 /// The largest face the CPU path accepts (6 faces of 16384² RGBA = 6 GiB).

@@ -11,6 +11,7 @@
 //! points. Before this kernel each iteration uploaded its queries and read
 //! its matches back (one wait per iteration, about ten per sweep).
 
+use super::wgsl::icp::{Params, State, SOURCE};
 use std::sync::Arc;
 
 use glam::{DQuat, DVec3};
@@ -18,49 +19,15 @@ use glam::{DQuat, DVec3};
 use super::voxel_grid::GpuVoxelGrid;
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
-use crate::gpu::{fold_workgroups, GpuContext, WorkgroupGrid};
+use crate::gpu::{fold_workgroups, GpuContext, Vec4f, WorkgroupGrid};
 use crate::lidar::icp::{IcpOptions, IcpResult, MIN_CORRESPONDENCES};
 
-pub const SHADER: &str = "icp";
-const SOURCE: &str = include_str!("../../shaders/icp.wgsl");
+pub const SHADER: &str = super::wgsl::icp::NAME;
 const WG: u64 = 64;
 /// Words per workgroup in the partial sums (29 used).
 const STRIDE: u64 = 32;
-const STATE_BYTES: u64 = 96;
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    table_mask: u32,
-    groups_x: u32,
-    groups_y: u32,
-    inv_voxel: f32,
-    max_dist2: f32,
-    kernel: f32,
-    degeneracy_ratio: f32,
-    convergence: f32,
-    max_iterations: u32,
-    point_to_plane: u32,
-    min_correspondences: u32,
-}
-
-/// `State` of the shader, as the host writes and reads it.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct State {
-    rotation: [f32; 4],
-    translation: [f32; 4],
-    delta_rotation: [f32; 4],
-    delta_translation: [f32; 4],
-    iterations: u32,
-    correspondences: u32,
-    degenerate: u32,
-    done: u32,
-    rmse: f32,
-    step: f32,
-    degenerate_axes: u32,
-    _pad: u32,
-}
+/// Bytes of `State`, the one readback of a registration.
+const STATE_BYTES: u64 = std::mem::size_of::<State>() as u64;
 
 const CONVERGED: u32 = 1;
 
@@ -127,23 +94,15 @@ pub fn register_gpu(
     let partials = ctx.storage_buffer("icp partial sums", groups.max(1) * STRIDE * 4)?;
     let state = ctx.storage_buffer("icp state", STATE_BYTES)?;
     let start = State {
-        rotation: [
+        rotation: Vec4f([
             initial.rotation.x as f32,
             initial.rotation.y as f32,
             initial.rotation.z as f32,
             initial.rotation.w as f32,
-        ],
-        translation: to_f32x4(initial.translation, 0.0),
-        delta_rotation: [0.0, 0.0, 0.0, 1.0],
-        delta_translation: [0.0; 4],
-        iterations: 0,
-        correspondences: 0,
-        degenerate: 0,
-        done: 0,
-        rmse: 0.0,
-        step: 0.0,
-        degenerate_axes: 0,
-        _pad: 0,
+        ]),
+        translation: Vec4f(to_f32x4(initial.translation, 0.0)),
+        delta_rotation: Vec4f([0.0, 0.0, 0.0, 1.0]),
+        ..State::default()
     };
     ctx.write_bytes(&state, 0, bytemuck::bytes_of(&start));
     let next_groups = ctx.storage_buffer("icp next groups", 12)?;
@@ -198,9 +157,9 @@ pub fn register_gpu(
     let ran = end.iterations as u64;
     ctx.traffic_counters()
         .indirect_work(ran, groups, accumulate_bytes);
-    let [x, y, z, w] = end.delta_rotation.map(f64::from);
+    let [x, y, z, w] = end.delta_rotation.0.map(f64::from);
     let delta = DQuat::from_xyzw(x, y, z, w);
-    let [tx, ty, tz, _] = end.delta_translation.map(f64::from);
+    let [tx, ty, tz, _] = end.delta_translation.0.map(f64::from);
     let pose = if options.max_iterations == 0
         || delta == DQuat::IDENTITY && tx == 0.0 && ty == 0.0 && tz == 0.0
     {

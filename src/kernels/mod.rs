@@ -21,3 +21,4 @@ pub mod prism;
 pub mod prism_cpu;
 pub mod radix_sort;
 pub mod voxel_grid;
+pub mod wgsl;

@@ -2,13 +2,13 @@
 //! 256-bit descriptors. Host wrapper (`shaders/orb_describe.wgsl`) and CPU
 //! reference side by side.
 
+use super::wgsl::orb_describe::{Params, SOURCE};
 use crate::error::{Error, Result};
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
 use crate::kernels::cpu_simd::{Kernel, Simd};
 use crate::synth::rng::{hash3, normal};
 
-pub const SHADER: &str = "orb_describe";
-const SOURCE: &str = include_str!("../../shaders/orb_describe.wgsl");
+pub const SHADER: &str = super::wgsl::orb_describe::NAME;
 const WG: u64 = 64;
 const RADIUS: i32 = 15;
 
@@ -28,14 +28,6 @@ pub fn brief_pattern() -> Vec<[i32; 4]> {
             })
         })
         .collect()
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    width: u32,
-    height: u32,
-    n: u32,
-    _pad: u32,
 }
 
 fn px(gray: &[u8], w: u32, h: u32, x: i32, y: i32) -> f32 {

@@ -3,6 +3,7 @@
 //! reference side by side. Keypoints come out in row-major order; sort them
 //! by score to keep the strongest.
 
+use super::wgsl::orb_fast::{Params, SOURCE};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -11,21 +12,12 @@ use crate::kernels::compact;
 use crate::kernels::cpu_simd::{Kernel, Simd};
 use crate::kernels::prefix_sum::{self, ScanMode};
 
-pub const SHADER: &str = "orb_fast";
-const SOURCE: &str = include_str!("../../shaders/orb_fast.wgsl");
+pub const SHADER: &str = super::wgsl::orb_fast::NAME;
 const WG: u64 = 256;
 pub const BORDER: usize = 6;
 
 const CX: [i32; 16] = [0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1];
 const CY: [i32; 16] = [-3, -3, -2, -1, 0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3];
-
-#[derive(encase::ShaderType)]
-struct Params {
-    width: u32,
-    height: u32,
-    threshold: u32,
-    _pad: u32,
-}
 
 /// A detected corner: pixel position and Harris score.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -2,25 +2,17 @@
 //! and a mutual (cross) check. Host wrapper (`shaders/orb_match.wgsl`) and
 //! CPU reference side by side.
 
+use super::wgsl::orb_match::{Params, SOURCE};
 use crate::error::Result;
 use crate::gpu::{fold_workgroups, Compute, GpuContext};
 use crate::kernels::orb_describe::{hamming, Descriptor};
 
-pub const SHADER: &str = "orb_match";
-const SOURCE: &str = include_str!("../../shaders/orb_match.wgsl");
+pub const SHADER: &str = super::wgsl::orb_match::NAME;
 const WG: u64 = 64;
 pub const NONE: u32 = u32::MAX;
 
 /// Nearest train index, its distance and the second-nearest distance (257 = none).
 pub type Nearest = (u32, u32, u32);
-
-#[derive(encase::ShaderType)]
-struct Params {
-    queries: u32,
-    train: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
 
 /// Parallel over queries (each query's answer is independent, so the
 /// result does not depend on the split).

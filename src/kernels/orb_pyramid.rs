@@ -16,14 +16,14 @@
 //! output pixel-index coordinate x maps to the input's (x + 0.5) sx - 0.5.
 //! Images are one u32 per pixel on the device, as for the other ORB kernels.
 
+use super::wgsl::orb_pyramid::{Params, SOURCE};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, TrackedBuffer};
 use crate::kernels::cpu_simd::{Kernel, Simd};
 
-pub const SHADER: &str = "orb_pyramid";
-const SOURCE: &str = include_str!("../../shaders/orb_pyramid.wgsl");
+pub const SHADER: &str = super::wgsl::orb_pyramid::NAME;
 /// Invocations per workgroup; each makes four pixels (one packed word).
 const WG: u64 = 64;
 /// The largest side either path accepts: it keeps every integer the
@@ -36,14 +36,6 @@ pub struct GrayImage {
     pub width: u32,
     pub height: u32,
     pub pixels: Vec<u8>,
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    in_width: u32,
-    in_height: u32,
-    out_width: u32,
-    out_height: u32,
 }
 
 fn check_input(gray: &[u8], width: u32, height: u32) -> Result<()> {

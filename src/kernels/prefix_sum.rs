@@ -5,11 +5,11 @@
 //! binding are [`SegmentedBuffer`]s; the block sums are a segmented array too
 //! and are scanned by recursion, so the only bound on `n` is u32 indexing.
 
+use super::wgsl::prefix_sum::{Params, SOURCE};
 use crate::error::Result;
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 
-pub const SHADER: &str = "prefix_sum";
-const SOURCE: &str = include_str!("../../shaders/prefix_sum.wgsl");
+pub const SHADER: &str = super::wgsl::prefix_sum::NAME;
 const WG: u64 = 256;
 /// Elements per thread by default: 4 gives 1024-element blocks, which keeps
 /// the block-sum level 1024x smaller than the input.
@@ -23,18 +23,6 @@ const FLAG_WRITE_TOTAL: u32 = 2;
 pub enum ScanMode {
     Raw = 0,
     Predicate = 1,
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    block_base: u32,
-    mode: u32,
-    flags: u32,
-    items: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
 }
 
 /// CPU reference: `out[i] = sum(in[..i])`, plus the grand total.

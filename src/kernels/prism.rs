@@ -22,6 +22,7 @@
 //! sort by bin); [`sweep_reference`] stays the plain reference that the
 //! conformance cases and the fast path are checked against.
 
+use super::wgsl::prism::{Params, SOURCE};
 use std::collections::BTreeMap;
 
 use serde::Serialize;
@@ -33,8 +34,7 @@ use super::{compact, prefix_sum, radix_sort};
 use crate::error::{Error, Result};
 use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer};
 
-pub const SHADER: &str = "prism";
-const SOURCE: &str = include_str!("../../shaders/prism.wgsl");
+pub const SHADER: &str = super::wgsl::prism::NAME;
 const WG: u64 = 64;
 /// Largest bin width in 8-bit levels (two bins per channel).
 pub const MAX_QUANT: u32 = 128;
@@ -321,22 +321,6 @@ pub fn sweep(
             sweep_gpu(ctx, &colours, options, ns)
         }
     }
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    start: u32,
-    dst_start: u32,
-    dst_len: u32,
-    quant: u32,
-    space: u32,
-    seed: u32,
-    keep: u32,
-    segment: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
 }
 
 /// Device-resident PRISM over packed colours ([`pack_rgb`]); see the module docs.

@@ -7,11 +7,11 @@
 //! bins per 4096-element block allows n up to 16x the binding size in bytes.
 
 use super::prefix_sum::{record_into as record_scan_into, ScanMode};
+use super::wgsl::radix_sort::{Params, SOURCE};
 use crate::error::{Error, Result};
 use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer};
 
-pub const SHADER: &str = "radix_sort";
-const SOURCE: &str = include_str!("../../shaders/radix_sort.wgsl");
+pub const SHADER: &str = super::wgsl::radix_sort::NAME;
 const WG: u64 = 256;
 const RADIX: u64 = 16;
 pub const BITS_PER_PASS: u32 = 4;
@@ -34,18 +34,6 @@ impl Default for SortOptions {
             tiles: DEFAULT_TILES,
         }
     }
-}
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    block_base: u32,
-    num_blocks: u32,
-    shift: u32,
-    tiles: u32,
-    dst_start: u32,
-    dst_len: u32,
-    _pad: u32,
 }
 
 fn key_mask(bits: u32) -> u32 {

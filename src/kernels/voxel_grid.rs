@@ -10,6 +10,7 @@
 //! lavapipe's 128 MiB); queries are launched in chunks, so their number is
 //! unbounded.
 
+use super::wgsl::voxel_grid::{Params, SOURCE};
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
@@ -17,26 +18,13 @@ use crate::geometry::kdtree::KdTree;
 use crate::gpu::{fold_workgroups, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
 use crate::kernels::radix_sort::{self, SortOptions};
 
-pub const SHADER: &str = "voxel_grid";
-const SOURCE: &str = include_str!("../../shaders/voxel_grid.wgsl");
+pub const SHADER: &str = super::wgsl::voxel_grid::NAME;
 const WG: u64 = 256;
 const KNN_WG: u64 = 64;
 pub const MAX_K: usize = 16;
 pub const NONE: u32 = u32::MAX;
 /// Voxel indices must stay well inside i32.
 const MAX_VOXEL_INDEX: f32 = (1u32 << 30) as f32;
-
-#[derive(encase::ShaderType)]
-struct Params {
-    n: u32,
-    table_mask: u32,
-    k: u32,
-    _pad0: u32,
-    inv_voxel: f32,
-    radius2: f32,
-    _pad1: f32,
-    _pad2: f32,
-}
 
 /// Results of a batch of queries, `k` slots per query (unused: index NONE).
 #[derive(Debug, Clone, PartialEq)]
