@@ -15,7 +15,6 @@
 // `best` entry, so there are no races, and atomicMin makes the depth buffer
 // independent of scheduling.
 
-const PI: f32 = 3.14159265358979;
 const WG: u32 = 64u; // 64-wide: a 128 MiB point binding (8 M points) needs over 65,535 groups
 const MAX_SPLAT: i32 = 4;
 
@@ -58,25 +57,8 @@ fn to_cam(p: vec3<f32>) -> vec3<f32> {
     );
 }
 
-// Panorama frame (x right, y down, z forward) -> (longitude, latitude).
-fn lon_lat(c: vec3<f32>) -> vec2<f32> {
-    var lon = 0.0;
-    if c.x != 0.0 || c.z != 0.0 {
-        lon = atan2(c.x, c.z);
-    }
-    let lat = atan2(-c.y, sqrt(c.x * c.x + c.z * c.z));
-    return vec2<f32>(lon, lat);
-}
-
-fn pixel(ll: vec2<f32>, w: u32, h: u32) -> vec2<f32> {
-    return vec2<f32>((ll.x / (2.0 * PI) + 0.5) * f32(w) - 0.5, (0.5 - ll.y / PI) * f32(h) - 0.5);
-}
-
 fn depth_index(x: i32, y: i32) -> u32 {
-    let w = i32(params.depth_width);
-    let xw = ((x % w) + w) % w;
-    let yc = clamp(y, 0, i32(params.depth_height) - 1);
-    return u32(yc) * params.depth_width + u32(xw);
+    return erp_index(x, y, params.depth_width, params.depth_height);
 }
 
 @compute @workgroup_size(64)
@@ -94,7 +76,7 @@ fn splat_depth(
     if r < params.min_range {
         return;
     }
-    let px = pixel(lon_lat(c), params.depth_width, params.depth_height);
+    let px = erp_pixel(lon_lat(c), params.depth_width, params.depth_height);
     let centre = vec2<i32>(floor(px + vec2<f32>(0.5)));
     let px_angle = 2.0 * PI / f32(params.depth_width);
     let radius = min(i32(floor(atan(params.splat_m / r) / px_angle + 0.5)), MAX_SPLAT);
@@ -109,10 +91,7 @@ fn splat_depth(
 }
 
 fn texel(x: i32, y: i32) -> vec4<f32> {
-    let w = i32(params.image_width);
-    let xw = ((x % w) + w) % w;
-    let yc = clamp(y, 0, i32(params.image_height) - 1);
-    return unpack_rgba(image[u32(yc) * params.image_width + u32(xw)]);
+    return unpack_rgba(image[erp_index(x, y, params.image_width, params.image_height)]);
 }
 
 @compute @workgroup_size(64)
@@ -134,7 +113,7 @@ fn sample_colour(
     if ll.y < params.mask_below {
         return;
     }
-    let pd = pixel(ll, params.depth_width, params.depth_height);
+    let pd = erp_pixel(ll, params.depth_width, params.depth_height);
     let stored = depth_in[depth_index(i32(floor(pd.x + 0.5)), i32(floor(pd.y + 0.5)))];
     // Empty (no splat reached it): as far as a float goes, like the reference.
     let z = select(bitcast<f32>(~stored), 3.4028235e38, stored == 0u);
@@ -144,7 +123,7 @@ fn sample_colour(
     if r >= bitcast<f32>(best[3u * i + 1u]) {
         return; // an earlier frame saw it from closer
     }
-    let u = pixel(ll, params.image_width, params.image_height);
+    let u = erp_pixel(ll, params.image_width, params.image_height);
     let x0 = floor(u.x);
     let y0 = floor(u.y);
     let fx = u.x - x0;

@@ -46,3 +46,33 @@ fn voxel_slot(v: vec3<i32>, table_mask: u32) -> u32 {
     let h = (u32(v.x) * 73856093u) ^ (u32(v.y) * 19349663u) ^ (u32(v.z) * 83492791u);
     return h & table_mask;
 }
+
+const PI: f32 = 3.14159265358979;
+
+// Longitude and latitude of a direction in the panorama frame (x right,
+// y down, z forward), as CONVENTIONS.md defines the ERP. Straight up or down
+// the longitude is undefined; it is pinned to 0 so that every implementation
+// samples the same pole texel (atan2(0, 0) varies between them).
+fn lon_lat(d: vec3<f32>) -> vec2<f32> {
+    var lon = 0.0;
+    if d.x != 0.0 || d.z != 0.0 {
+        lon = atan2(d.x, d.z);
+    }
+    let lat = atan2(-d.y, sqrt(d.x * d.x + d.z * d.z));
+    return vec2<f32>(lon, lat);
+}
+
+// Continuous pixel coordinates (pixel centres at integers) of a longitude
+// and latitude in a w x h ERP image.
+fn erp_pixel(ll: vec2<f32>, w: u32, h: u32) -> vec2<f32> {
+    return vec2<f32>((ll.x / (2.0 * PI) + 0.5) * f32(w) - 0.5, (0.5 - ll.y / PI) * f32(h) - 0.5);
+}
+
+// Index of texel (x, y) of a w x h ERP image stored row by row: the
+// longitude wraps around, the latitude clamps at the poles.
+fn erp_index(x: i32, y: i32, w: u32, h: u32) -> u32 {
+    let wi = i32(w);
+    let xw = ((x % wi) + wi) % wi;
+    let yc = clamp(y, 0, i32(h) - 1);
+    return u32(yc) * w + u32(xw);
+}

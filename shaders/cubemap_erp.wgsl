@@ -6,7 +6,6 @@
 // Each face has its own binding (six read bindings + one output stays within
 // WebGPU's default of 8 storage buffers per stage).
 
-const PI: f32 = 3.14159265358979;
 const WG: u32 = 256u;
 const FILTER_NEAREST: u32 = 1u;
 

@@ -12,7 +12,6 @@
 // Pixels are RGBA8 packed little-endian in a u32 (r in the low byte), the
 // byte order of an RGBA image buffer. Longitude wraps, latitude clamps.
 
-const PI: f32 = 3.14159265358979;
 const WG: u32 = 256u;
 const FILTER_BILINEAR: u32 = 0u;
 const FILTER_NEAREST: u32 = 1u;
@@ -37,11 +36,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read_write> face: array<u32>;
 
 fn erp_texel(x: i32, y: i32) -> vec4<f32> {
-    let w = i32(params.erp_width);
-    let h = i32(params.erp_height);
-    let xw = ((x % w) + w) % w;
-    let yc = clamp(y, 0, h - 1);
-    return unpack_rgba(erp[u32(yc) * params.erp_width + u32(xw)]);
+    return unpack_rgba(erp[erp_index(x, y, params.erp_width, params.erp_height)]);
 }
 
 @compute @workgroup_size(256)
@@ -63,15 +58,9 @@ fn erp_to_face(
         1.0,
     );
     let d = vec3<f32>(dot(params.rot_row0.xyz, c), dot(params.rot_row1.xyz, c), dot(params.rot_row2.xyz, c));
-    // Straight up or down the longitude is undefined; pin it to 0 so that
-    // every implementation samples the same pole texel (atan2(0, 0) varies).
-    var lon = 0.0;
-    if d.x != 0.0 || d.z != 0.0 {
-        lon = atan2(d.x, d.z);
-    }
-    let lat = atan2(-d.y, sqrt(d.x * d.x + d.z * d.z));
-    let u = (lon / (2.0 * PI) + 0.5) * f32(params.erp_width) - 0.5;
-    let v = (0.5 - lat / PI) * f32(params.erp_height) - 0.5;
+    let uv = erp_pixel(lon_lat(d), params.erp_width, params.erp_height);
+    let u = uv.x;
+    let v = uv.y;
 
     var color: vec4<f32>;
     if params.sampling == FILTER_NEAREST {
