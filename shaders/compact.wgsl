@@ -4,7 +4,8 @@
 // kernel only scatters. Because the output may itself span several bindings,
 // the host launches it once per (source segment, destination segment) pair
 // and each thread writes only when its compact index falls in the bound
-// destination window [dst_start, dst_start + dst_len).
+// destination window [dst_start, dst_start + dst_len), at dst_base of the
+// bound array (0, or a slice of a larger array several compactions share).
 
 const WG: u32 = 256u;
 
@@ -17,7 +18,7 @@ struct Params {
     dst_start: u32, // global compact index of the bound destination window
     dst_len: u32,
     emit: u32,
-    _pad0: u32,
+    dst_base: u32,  // word of `compacted` the window starts at
     _pad1: u32,
     _pad2: u32,
 }
@@ -46,5 +47,5 @@ fn scatter_kept(
     if params.emit == EMIT_VALUES {
         v = values[i];
     }
-    compacted[compact - params.dst_start] = v;
+    compacted[params.dst_base + compact - params.dst_start] = v;
 }

@@ -167,11 +167,12 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
         eprintln!("sfm {key}: cpu {a}, gpu {b}");
         assert!(b <= 2.0 * a.max(0.01), "sfm {key}: cpu {a}, gpu {b}");
     }
-    // Three waits per extracted image (counts, survivors, descriptors), a
-    // few for matching and loop scoring, not one per kernel.
+    // One wait per extracted image (pyramid, detection, selection and
+    // description in one batch: only keypoints and descriptors come back),
+    // a few for matching and loop scoring, not one per kernel.
     let faces = count(&g, "faces_total");
     assert!(
-        (g.gpu_traffic.host_waits as f64) <= 3.0 * faces + 16.0,
+        (g.gpu_traffic.host_waits as f64) <= faces + 16.0,
         "sfm waited {} times for {faces} faces",
         g.gpu_traffic.host_waits
     );

@@ -116,48 +116,103 @@ pub fn record_scatter(
     if let Some(v) = values {
         check_lengths(v.len() as usize, flags.len() as usize)?;
     }
-    let ctx = batch.ctx();
     let out = SegmentedBuffer::scratch(batch, "compacted", capacity.min(flags.len()))?;
     if flags.is_empty() || out.is_empty() {
         return Ok(out);
     }
+    for d in 0..out.segment_count() {
+        let (dst_start, dst_len) = out.segment_range(d);
+        scatter_window(
+            batch,
+            values,
+            flags,
+            offsets,
+            out.segment(d),
+            0,
+            dst_start,
+            dst_len,
+        )?;
+    }
+    Ok(out)
+}
+
+/// [`record_scatter`] into words `base .. base + capacity` of one existing
+/// device buffer, so several compactions (a pyramid's levels) can fill the
+/// slices of one array that a later kernel reads in one binding.
+#[allow(clippy::too_many_arguments)]
+pub fn record_scatter_into(
+    batch: &mut Batch<'_>,
+    values: Option<&SegmentedBuffer>,
+    flags: &SegmentedBuffer,
+    offsets: &SegmentedBuffer,
+    out: &TrackedBuffer,
+    base: u64,
+    capacity: u64,
+) -> Result<()> {
+    if let Some(v) = values {
+        check_lengths(v.len() as usize, flags.len() as usize)?;
+    }
+    if (base + capacity) * 4 > out.size() {
+        return Err(crate::Error::InvalidArgument(format!(
+            "a compaction into words {base}..{} of a {}-byte buffer",
+            base + capacity,
+            out.size()
+        )));
+    }
+    if flags.is_empty() || capacity == 0 {
+        return Ok(());
+    }
+    scatter_window(batch, values, flags, offsets, out, base, 0, capacity)
+}
+
+/// Scatter every source segment's kept elements whose compact index falls
+/// in `[dst_start, dst_start + dst_len)` to `out[base + compact - dst_start]`.
+#[allow(clippy::too_many_arguments)]
+fn scatter_window(
+    batch: &mut Batch<'_>,
+    values: Option<&SegmentedBuffer>,
+    flags: &SegmentedBuffer,
+    offsets: &SegmentedBuffer,
+    out: &TrackedBuffer,
+    base: u64,
+    dst_start: u64,
+    dst_len: u64,
+) -> Result<()> {
+    let ctx = batch.ctx();
     let kernel = ctx.kernel(SHADER, SOURCE, "scatter_kept")?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     for s in 0..flags.segment_count() {
         let (src_start, len) = flags.segment_range(s);
-        for d in 0..out.segment_count() {
-            let (dst_start, dst_len) = out.segment_range(d);
-            // Compact index <= source index, so later windows cannot hold
-            // anything from this segment.
-            if dst_start >= src_start + len {
-                continue;
-            }
-            let value_seg = values.map_or(flags.segment(s), |v| v.segment(s));
-            batch.dispatch(
-                &kernel,
-                &Params {
-                    n: len as u32,
-                    src_start: src_start as u32,
-                    dst_start: dst_start as u32,
-                    dst_len: dst_len as u32,
-                    emit: if values.is_some() {
-                        Emit::Values
-                    } else {
-                        Emit::Indices
-                    } as u32,
-                    _pad0: 0,
-                    _pad1: 0,
-                    _pad2: 0,
-                },
-                &[
-                    value_seg.as_entire_binding(),
-                    flags.segment(s).as_entire_binding(),
-                    offsets.segment(s).as_entire_binding(),
-                    out.segment(d).as_entire_binding(),
-                ],
-                fold_workgroups(len.div_ceil(WG), max_dim)?,
-            )?;
+        // Compact index <= source index, so later windows cannot hold
+        // anything from this segment.
+        if dst_start >= src_start + len {
+            continue;
         }
+        let value_seg = values.map_or(flags.segment(s), |v| v.segment(s));
+        batch.dispatch(
+            &kernel,
+            &Params {
+                n: len as u32,
+                src_start: src_start as u32,
+                dst_start: dst_start as u32,
+                dst_len: dst_len as u32,
+                emit: if values.is_some() {
+                    Emit::Values
+                } else {
+                    Emit::Indices
+                } as u32,
+                dst_base: base as u32,
+                _pad1: 0,
+                _pad2: 0,
+            },
+            &[
+                value_seg.as_entire_binding(),
+                flags.segment(s).as_entire_binding(),
+                offsets.segment(s).as_entire_binding(),
+                out.as_entire_binding(),
+            ],
+            fold_workgroups(len.div_ceil(WG), max_dim)?,
+        )?;
     }
-    Ok(out)
+    Ok(())
 }

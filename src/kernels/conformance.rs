@@ -18,7 +18,7 @@ use serde::Deserialize;
 
 use super::{
     colorize, compact, cubemap_erp, erp_cubemap, icp, orb_describe, orb_fast, orb_match,
-    orb_pyramid, prefix_sum, prism, radix_sort, voxel_grid,
+    orb_pyramid, orb_select, prefix_sum, prism, radix_sort, voxel_grid,
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
@@ -391,6 +391,9 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     }),
     ("colorize", |ctx, _, case| {
         colorize::cases::conformance_case(ctx, case)
+    }),
+    ("orb_select", |ctx, _, case| {
+        orb_select::cases::conformance_case(ctx, case)
     }),
     ("orb_fast", |ctx, _, case| {
         orb_fast::cases::conformance_case(ctx, case)

@@ -16,6 +16,7 @@ pub mod orb_describe;
 pub mod orb_fast;
 pub mod orb_match;
 pub mod orb_pyramid;
+pub mod orb_select;
 pub mod prefix_sum;
 pub mod prism;
 pub mod prism_cpu;

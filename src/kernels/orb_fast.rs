@@ -447,6 +447,29 @@ pub fn record_detect(
     Ok((indices, scores, count))
 }
 
+/// [`record_detect`] with the survivors written into words
+/// `base .. base + width * height` of two existing arrays (pixel index and
+/// score bits), the slices a pyramid's levels share so that `orb_select`
+/// takes them all in one dispatch. Returns the one-word survivor count.
+#[allow(clippy::too_many_arguments)]
+pub fn record_detect_into(
+    batch: &mut Batch<'_>,
+    image: &TrackedBuffer,
+    width: u32,
+    height: u32,
+    threshold: u8,
+    indices: &TrackedBuffer,
+    scores: &TrackedBuffer,
+    base: u64,
+) -> Result<TrackedBuffer> {
+    let (_score, kept) = record_scores(batch, image, width, height, threshold)?;
+    let (offsets, count) = prefix_sum::record(batch, &kept, ScanMode::Predicate)?;
+    let n = kept.len();
+    compact::record_scatter_into(batch, None, &kept, &offsets, indices, base, n)?;
+    compact::record_scatter_into(batch, Some(&kept), &kept, &offsets, scores, base, n)?;
+    Ok(count)
+}
+
 /// Corners after NMS: detection, suppression and compaction run on the
 /// device and only the survivors come back (index and score of each), with
 /// two waits (their count, then exactly them).

@@ -23,6 +23,7 @@ use crate::io::image::{unpack, PackedImage};
 use crate::kernels::orb_describe::{self, describe, Described, Descriptor};
 use crate::kernels::orb_fast::{self, detect, Corner, BORDER};
 use crate::kernels::orb_pyramid::{self, GrayImage};
+use crate::kernels::orb_select::{self, LevelPlan, Survivors};
 
 /// Extractor settings.
 ///
@@ -43,7 +44,7 @@ pub struct OrbParams {
     pub fast_threshold: u8,
     /// At most this many keypoints in all, shared out in proportion to level area.
     pub max_features: usize,
-    /// Cells per side of the grid each level's budget is spread over (>= 1).
+    /// Cells per side of the grid each level's budget is spread over (1 to 32).
     pub grid: u32,
     /// Keypoints closer than this many level pixels to a level's border are dropped.
     pub edge: u32,
@@ -76,10 +77,12 @@ impl OrbParams {
                 self.scale_factor
             )));
         }
-        if self.grid == 0 {
-            return Err(Error::InvalidArgument(
-                "the ORB grid needs at least 1 cell per side".into(),
-            ));
+        if !(1..=orb_select::MAX_GRID).contains(&self.grid) {
+            return Err(Error::InvalidArgument(format!(
+                "the ORB grid needs 1 to {} cells per side, got {}",
+                orb_select::MAX_GRID,
+                self.grid
+            )));
         }
         Ok(())
     }
@@ -144,39 +147,6 @@ fn level_plan(width: u32, height: u32, params: &OrbParams) -> Result<Vec<((u32, 
     Ok(plan)
 }
 
-/// Keep the strongest `budget` corners, at most ceil(budget / cells) per grid
-/// cell first, then the strongest of the rest until the budget is full.
-fn spread(mut corners: Vec<Corner>, w: u32, h: u32, grid: u32, budget: usize) -> Vec<Corner> {
-    corners.sort_by(|a, b| {
-        b.score
-            .total_cmp(&a.score)
-            .then((a.y, a.x).cmp(&(b.y, b.x)))
-    });
-    if corners.len() <= budget {
-        return corners;
-    }
-    let cells = (grid * grid) as usize;
-    let quota = budget.div_ceil(cells);
-    let mut taken = vec![0usize; cells];
-    let (mut chosen, mut rest) = (Vec::with_capacity(budget), Vec::new());
-    for c in corners {
-        let cx = (c.x as u64 * grid as u64 / w as u64) as usize;
-        let cy = (c.y as u64 * grid as u64 / h as u64) as usize;
-        let cell = cy * grid as usize + cx;
-        if taken[cell] < quota {
-            taken[cell] += 1;
-            chosen.push(c);
-        } else {
-            rest.push(c);
-        }
-    }
-    // `chosen` and `rest` are each still strongest first.
-    chosen.truncate(budget);
-    let missing = budget - chosen.len();
-    chosen.extend(rest.into_iter().take(missing));
-    chosen
-}
-
 /// ORB features of a `width` x `height` grey image, on whichever device
 /// `compute` holds (pyramid, detection and description all follow it).
 pub fn extract(
@@ -222,32 +192,20 @@ pub fn extract(
         Compute::Cpu => Box::new(CpuLevels::new(gray, width, height, &plan)?),
         Compute::Gpu(ctx) => Box::new(GpuImages::pyramid(ctx, gray, width, height, &sizes)?),
     };
-    let detected = levels.detect(params.fast_threshold)?;
-    let kept: Vec<Vec<Corner>> = detected
-        .into_iter()
-        .enumerate()
-        .map(|(level, corners)| {
-            let (w, h) = sizes[level];
-            let e = params.edge;
-            let inside: Vec<Corner> = corners
-                .into_iter()
-                .filter(|c| c.x >= e && c.y >= e && c.x + e < w && c.y + e < h)
-                .collect();
-            spread(inside, w, h, params.grid, budgets[level])
-        })
-        .collect();
-    let positions: Vec<Vec<(u32, u32)>> = kept
-        .iter()
-        .map(|k| k.iter().map(|c| (c.x, c.y)).collect())
-        .collect();
-    let described = levels.describe(&positions)?;
+    let selected = levels.select_and_describe(
+        params.fast_threshold,
+        &sizes,
+        &budgets,
+        params.grid,
+        params.edge,
+    )?;
 
     let mut all: Vec<(Keypoint, u32, u32, Descriptor)> = Vec::new();
-    for (level, (kept, (descriptors, angles))) in kept.iter().zip(described).enumerate() {
+    for (level, (kept, (descriptors, angles))) in selected.iter().enumerate() {
         let (w, h) = sizes[level];
         let sx = width as f64 / w as f64;
         let sy = height as f64 / h as f64;
-        for ((c, d), (cos, sin)) in kept.iter().zip(descriptors).zip(angles) {
+        for ((c, &d), &(cos, sin)) in kept.iter().zip(descriptors).zip(angles) {
             let kp = Keypoint {
                 x: ((c.x as f64 + 0.5) * sx - 0.5) as f32,
                 y: ((c.y as f64 + 0.5) * sy - 0.5) as f32,
@@ -278,6 +236,47 @@ pub(crate) trait LevelSource {
     fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>>;
     /// Descriptors and angles of `positions[l]` on level l.
     fn describe(&mut self, positions: &[Vec<(u32, u32)>]) -> Result<Vec<Described>>;
+    /// Detection, selection ([`orb_select`]: the border, the budget spread
+    /// over the grid) and description of the kept corners, per level: the
+    /// kept corners in selection order and their descriptions.
+    fn select_and_describe(
+        &mut self,
+        threshold: u8,
+        sizes: &[(u32, u32)],
+        budgets: &[usize],
+        grid: u32,
+        edge: u32,
+    ) -> Result<Vec<(Vec<Corner>, Described)>> {
+        select_on_host(self, threshold, sizes, budgets, grid, edge)
+    }
+}
+
+/// Detection, then the selection on the host over the survivors read back,
+/// then description: the CPU path, and the GPU path where the survivors do
+/// not fit one binding.
+fn select_on_host<S: LevelSource + ?Sized>(
+    source: &mut S,
+    threshold: u8,
+    sizes: &[(u32, u32)],
+    budgets: &[usize],
+    grid: u32,
+    edge: u32,
+) -> Result<Vec<(Vec<Corner>, Described)>> {
+    let kept: Vec<Vec<Corner>> = source
+        .detect(threshold)?
+        .iter()
+        .zip(sizes)
+        .zip(budgets)
+        .map(|((corners, &(w, h)), &budget)| {
+            orb_select::select_reference(corners, w, h, grid, budget, edge)
+        })
+        .collect();
+    let positions: Vec<Vec<(u32, u32)>> = kept
+        .iter()
+        .map(|k| k.iter().map(|c| (c.x, c.y)).collect())
+        .collect();
+    let described = source.describe(&positions)?;
+    Ok(kept.into_iter().zip(described).collect())
 }
 
 /// The CPU path: levels as host images, and the kernels' CPU fast paths
@@ -324,11 +323,12 @@ impl LevelSource for CpuLevels {
     }
 }
 
-/// The GPU path: grey images on the device (packed four pixels a word),
-/// detected and described together. Three waits for all of them: the
-/// survivor counts, the survivors (index and score), then the descriptors;
-/// the selection between them (grid spread, strongest first) runs on the
-/// host over the survivors only.
+/// The GPU path: grey images on the device (packed four pixels a word).
+/// A pyramid is detected, selected (`orb_select`) and described in one
+/// batch with one wait, and only the kept corners and their descriptors
+/// come back. Separate images (the keyframe stage's, which keeps its own
+/// strongest-N rule) are detected and described with a selection on the
+/// host between: three waits (survivor counts, survivors, descriptors).
 pub(crate) struct GpuImages<'a> {
     ctx: &'a GpuContext,
     sizes: Vec<(u32, u32)>,
@@ -382,6 +382,114 @@ impl<'a> GpuImages<'a> {
 }
 
 impl LevelSource for GpuImages<'_> {
+    fn select_and_describe(
+        &mut self,
+        threshold: u8,
+        sizes: &[(u32, u32)],
+        budgets: &[usize],
+        grid: u32,
+        edge: u32,
+    ) -> Result<Vec<(Vec<Corner>, Described)>> {
+        let ctx = self.ctx;
+        // Every level's survivors in a slice of two shared arrays, each
+        // slice as long as its level (the most NMS can keep), so the
+        // compactions write them where the selection reads them.
+        let mut slices = Vec::with_capacity(self.sizes.len());
+        let mut total = 0u64;
+        for &(w, h) in &self.sizes {
+            slices.push((total, w as u64 * h as u64));
+            total += w as u64 * h as u64;
+        }
+        let fits = total * 4 <= ctx.binding_cap_bytes() && total < u32::MAX as u64;
+        if !fits || sizes != self.sizes.as_slice() || budgets.len() != sizes.len() {
+            return select_on_host(self, threshold, sizes, budgets, grid, edge);
+        }
+        let levels = self.sizes.len() as u64;
+        let mut batch = ctx.batch("orb detect, select, describe");
+        let indices = batch.scratch("orb survivor indices", (total * 4).max(4))?;
+        let scores = batch.scratch("orb survivor scores", (total * 4).max(4))?;
+        let counts = batch.scratch("orb survivor counts", levels * 4)?;
+        batch.clear(&counts, levels * 4);
+        for (l, (img, &(w, h))) in self.images.iter().zip(&self.sizes).enumerate() {
+            if (w as u64) * (h as u64) == 0 {
+                continue;
+            }
+            let count = orb_fast::record_detect_into(
+                &mut batch,
+                img,
+                w,
+                h,
+                threshold,
+                &indices,
+                &scores,
+                slices[l].0,
+            )?;
+            batch.copy(&count, 0, &counts, 4 * l as u64, 4);
+        }
+        let plans: Vec<LevelPlan> = self
+            .sizes
+            .iter()
+            .zip(budgets)
+            .map(|(&(width, height), &b)| LevelPlan {
+                width,
+                height,
+                budget: b.min(u32::MAX as usize) as u32,
+            })
+            .collect();
+        let survivors = Survivors {
+            indices: &indices,
+            scores: &scores,
+            counts: &counts,
+            slices: &slices,
+        };
+        let selected = orb_select::record(&mut batch, &plans, &survivors, grid, edge)?;
+        // Every slot of a level is described (the unused ones hold (0, 0),
+        // which the clamped sampling reads safely), so no count comes back
+        // before description; the host keeps the first `count`.
+        let mut described = Vec::with_capacity(plans.len());
+        for (l, (img, p)) in self.images.iter().zip(&plans).enumerate() {
+            let n = p.budget as u64;
+            if n == 0 {
+                described.push(None);
+                continue;
+            }
+            let kps = batch.scratch("orb keypoints", n * 8)?;
+            batch.copy(&selected.positions, selected.offsets[l] * 8, &kps, 0, n * 8);
+            let (descs, angles) =
+                orb_describe::record(&mut batch, img, p.width, p.height, &kps, n)?;
+            described.push(Some((
+                batch.read_words(&descs, 0, n * 8),
+                batch.read_words(&angles, 0, n * 2),
+            )));
+        }
+        let slots = orb_select::read_selected(&mut batch, &selected);
+        let back = batch.finish()?;
+        let kept = orb_select::corners_of(&back, &slots, &selected);
+        Ok(kept
+            .into_iter()
+            .zip(described)
+            .map(|(corners, d)| {
+                let Some((d, a)) = d else {
+                    return (corners, (Vec::new(), Vec::new()));
+                };
+                let n = corners.len();
+                let descriptors = back
+                    .words(d)
+                    .chunks(8)
+                    .take(n)
+                    .map(|c| std::array::from_fn(|i| c[i]))
+                    .collect();
+                let angles = back
+                    .floats(a)
+                    .chunks(2)
+                    .take(n)
+                    .map(|c| (c[0], c[1]))
+                    .collect();
+                (corners, (descriptors, angles))
+            })
+            .collect())
+    }
+
     fn detect(&mut self, threshold: u8) -> Result<Vec<Vec<Corner>>> {
         let mut batch = self.ctx.batch("orb detect");
         let mut found = Vec::with_capacity(self.images.len());
