@@ -138,8 +138,14 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
     assert_eq!(kc, kg, "keyframes differ between the CPU and GPU paths");
     let (_, g) = both("keyframes");
     let frames = count(&g, "frames");
+    eprintln!(
+        "keyframes: {} host waits for {frames} frames",
+        g.gpu_traffic.host_waits
+    );
+    // One wait per chunk of eight frames for the features (detection,
+    // selection and description in one batch), one per frame matched.
     assert!(
-        (g.gpu_traffic.host_waits as f64) <= 2.0 * frames + 8.0,
+        (g.gpu_traffic.host_waits as f64) <= frames + (frames / 8.0).ceil() + 2.0,
         "keyframes waited {} times for {frames} frames",
         g.gpu_traffic.host_waits
     );
@@ -171,8 +177,12 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
     // description in one batch: only keypoints and descriptors come back),
     // a few for matching and loop scoring, not one per kernel.
     let faces = count(&g, "faces_total");
+    eprintln!(
+        "sfm: {} host waits for {faces} faces",
+        g.gpu_traffic.host_waits
+    );
     assert!(
-        (g.gpu_traffic.host_waits as f64) <= faces + 16.0,
+        (g.gpu_traffic.host_waits as f64) <= faces + 8.0,
         "sfm waited {} times for {faces} faces",
         g.gpu_traffic.host_waits
     );

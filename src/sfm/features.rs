@@ -430,10 +430,12 @@ impl LevelSource for GpuImages<'_> {
             .sizes
             .iter()
             .zip(budgets)
+            // No level keeps more corners than it has pixels, so a huge
+            // budget costs no output slots beyond that.
             .map(|(&(width, height), &b)| LevelPlan {
                 width,
                 height,
-                budget: b.min(u32::MAX as usize) as u32,
+                budget: (b as u64).min(width as u64 * height as u64) as u32,
             })
             .collect();
         let survivors = Survivors {

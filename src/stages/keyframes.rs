@@ -18,8 +18,9 @@ use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::image::{load_image, unpack, PackedImage};
 use crate::kernels::orb_describe::{describe, Descriptor};
-use crate::kernels::orb_fast::{detect, Corner};
+use crate::kernels::orb_fast::detect;
 use crate::kernels::orb_match::match_descriptors;
+use crate::kernels::orb_select::select_reference;
 use crate::sfm::features::{GpuImages, LevelSource};
 use crate::sfm::homography::ransac;
 use crate::stages::ingest::IngestedLog;
@@ -88,53 +89,48 @@ struct Features {
 }
 
 /// Frames whose features are computed together: on the GPU their images,
-/// detection and description share three waits; eight half-resolution
-/// 2048 px frames hold about 4 MiB of grey and 33 MiB of survivor buffers.
+/// detection, selection and description share one batch and one wait;
+/// eight half-resolution 2048 px frames hold about 4 MiB of grey and
+/// 33 MiB of survivor buffers.
 const FEATURE_CHUNK: usize = 8;
 
 /// The strongest `max_features` corners (ties by position, so the choice is
-/// deterministic) and their descriptors, for each frame of `paths`.
+/// deterministic) and their descriptors, for each frame of `paths`: the ORB
+/// selection with one grid cell and no border, so the same rule (and, on
+/// the GPU, the same kernel) as the SfM extractor's levels.
 fn features(compute: &Compute, paths: &[&Path], p: &KeyframeParams) -> Result<Vec<Features>> {
     let grays: Vec<(Vec<u8>, u32, u32)> = paths
         .iter()
         .map(|path| load_image(path).map(|img| half_gray(&img)))
         .collect::<Result<_>>()?;
-    let strongest = |mut corners: Vec<Corner>| {
-        corners.sort_by(|a, b| {
-            b.score
-                .total_cmp(&a.score)
-                .then((a.y, a.x).cmp(&(b.y, b.x)))
-        });
-        corners.truncate(p.max_features);
-        corners
+    let sizes: Vec<(u32, u32)> = grays.iter().map(|(_, w, h)| (*w, *h)).collect();
+    let budgets = vec![p.max_features; grays.len()];
+    let selected = match compute {
+        Compute::Cpu => grays
             .iter()
-            .map(|c| (c.x, c.y))
-            .collect::<Vec<(u32, u32)>>()
-    };
-    let (positions, described) = match compute {
-        Compute::Cpu => {
-            let mut positions = Vec::new();
-            let mut described = Vec::new();
-            for (gray, w, h) in &grays {
-                let kps = strongest(detect(compute, gray, *w, *h, p.fast_threshold)?);
-                described.push(describe(compute, gray, *w, *h, &kps)?);
-                positions.push(kps);
-            }
-            (positions, described)
-        }
+            .map(|(gray, w, h)| {
+                let corners = detect(compute, gray, *w, *h, p.fast_threshold)?;
+                let kept = select_reference(&corners, *w, *h, 1, p.max_features, 0);
+                let at: Vec<(u32, u32)> = kept.iter().map(|c| (c.x, c.y)).collect();
+                Ok((kept, describe(compute, gray, *w, *h, &at)?))
+            })
+            .collect::<Result<Vec<_>>>()?,
         Compute::Gpu(ctx) => {
             let images: Vec<(&[u8], u32, u32)> =
                 grays.iter().map(|(g, w, h)| (&g[..], *w, *h)).collect();
-            let mut on_device = GpuImages::upload(ctx, &images)?;
-            let positions: Vec<_> = on_device
-                .detect(p.fast_threshold)?
-                .into_iter()
-                .map(strongest)
-                .collect();
-            let described = on_device.describe(&positions)?;
-            (positions, described)
+            GpuImages::upload(ctx, &images)?.select_and_describe(
+                p.fast_threshold,
+                &sizes,
+                &budgets,
+                1,
+                0,
+            )?
         }
     };
+    let (positions, described): (Vec<Vec<(u32, u32)>>, Vec<_>) = selected
+        .into_iter()
+        .map(|(kept, d)| (kept.iter().map(|c| (c.x, c.y)).collect(), d))
+        .unzip();
     Ok(positions
         .into_iter()
         .zip(described)
