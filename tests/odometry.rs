@@ -226,12 +226,12 @@ fn too_few_points_use_the_motion_prior() {
 /// target from the identity and compare with the pair's ground truth.
 #[test]
 fn real_scan_pair_registers_close_to_its_ground_truth() {
-    let dir =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/real-lidar-pair");
-    if !dir.join("source.ply").exists() {
-        eprintln!("SKIPPED: real LiDAR pair not found at {}", dir.display());
+    let Some(dir) = common::shared_data_or_skip(
+        "real_scan_pair_registers_close_to_its_ground_truth",
+        "real-lidar-pair",
+    ) else {
         return;
-    }
+    };
     let read = |n: &str| -> Vec<DVec3> {
         let c = omnisplat::io::pointcloud::read_scan(&dir.join(n))
             .unwrap()

@@ -242,15 +242,10 @@ fn real_faces() -> Option<Vec<(String, Vec<u8>)>> {
     use omnisplat::io::image::{load_image, PackedImage};
     use omnisplat::kernels::erp_cubemap::{erp_to_face_reference, Filter};
     use omnisplat::kernels::orb_pyramid::downsample;
-    // OMNISPLAT_SHARED_DIR points elsewhere when the checkout is not beside ../shared.
-    let shared = std::env::var_os("OMNISPLAT_SHARED_DIR")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
-    let path = shared.join("data/real-erp/R0010939.jpg");
-    if !path.exists() {
-        eprintln!("skipped: ../shared not present (no {})", path.display());
-        return None;
-    }
+    let path = common::shared_data_or_skip(
+        "orb_features_repeat_on_real_panorama_faces",
+        "real-erp/R0010939.jpg",
+    )?;
     let erp = load_image(&path).unwrap();
     let small = downsample(&Compute::Cpu, &gray(&erp), erp.width, erp.height, 3.5).unwrap();
     let packed = PackedImage::new(

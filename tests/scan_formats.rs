@@ -4,6 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
+mod common;
+
 use omnisplat::io::pointcloud::lzf;
 use omnisplat::io::pointcloud::{
     read_scan, write_scan, LoadedScan, PcdEncoding, PointCloud, ScanFormat,
@@ -914,12 +916,13 @@ fn clouds_a_format_cannot_hold_are_refused_before_writing() {
 
 #[test]
 fn real_lidar_source_ply_reads_all_points() {
-    let path = Path::new("/work/shared/data/real-lidar-pair/source.ply");
-    if !path.exists() {
-        println!("SKIPPED: {} is not present", path.display());
+    let Some(path) = common::shared_data_or_skip(
+        "real_lidar_source_ply_reads_all_points",
+        "real-lidar-pair/source.ply",
+    ) else {
         return;
-    }
-    let scan = read_ok(path);
+    };
+    let scan = read_ok(&path);
     assert_eq!(scan.cloud.len() + scan.dropped_non_finite, 69_792);
     assert_eq!(scan.cloud.len(), 69_792);
     let intensity = scan

@@ -370,17 +370,9 @@ fn importing_a_non_pinhole_model_is_a_clear_error() {
 /// building), when that folder is there: every keyframe registers.
 #[test]
 fn real_panoramas_register() {
-    let shared = std::env::var_os("OMNISPLAT_SHARED_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
-    let photos = shared.join("data/real-erp");
-    if !photos.join("R0010939.jpg").is_file() {
-        eprintln!(
-            "SKIPPED: real panoramas: ../shared not present (no {})",
-            photos.display()
-        );
+    let Some(photos) = common::shared_data_or_skip("real_panoramas_register", "real-erp") else {
         return;
-    }
+    };
     let tmp = tempfile::tempdir().unwrap();
     let cube = tmp.path().join("cube");
     omnisplat::stages::cubemap::run(

@@ -1,6 +1,9 @@
-//! Shared by the integration tests: the GPU context (or a visible skip).
+//! Shared by the integration tests: the GPU context, pycolmap and the real
+//! data in `../shared/data`, each with a visible skip when it is missing.
 
 #![allow(dead_code)]
+
+use std::path::PathBuf;
 
 use omnisplat::gpu::{Compute, DeviceChoice, GpuOptions};
 use omnisplat::Error;
@@ -59,4 +62,42 @@ pub fn pycolmap(test: &str, script: &str, arg: &std::path::Path) -> Option<Strin
         String::from_utf8_lossy(&out.stderr)
     );
     Some(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// The project's shared folder: `$OMNISPLAT_SHARED_DIR` when set (a checkout
+/// that is not beside `shared/`, such as a worktree elsewhere), otherwise
+/// `shared/` beside the repository root.
+pub fn shared_dir() -> PathBuf {
+    std::env::var_os("OMNISPLAT_SHARED_DIR")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+}
+
+/// `<shared>/data/<what>` (a file or folder of the real data) when it is
+/// there. Without it this prints `SKIPPED: <test>: ../shared/data/<what> not
+/// present` and returns None, unless OMNISPLAT_REQUIRE_SHARED=1 (set by
+/// `.ci/run` when `../shared/data` exists) makes it a failure, so a CI run
+/// that has the data cannot pass by skipping the tests that read it.
+pub fn shared_data_or_skip(test: &str, what: &str) -> Option<PathBuf> {
+    let path = shared_dir().join("data").join(what);
+    if path.exists() {
+        return Some(path);
+    }
+    if std::env::var("OMNISPLAT_REQUIRE_SHARED").as_deref() == Ok("1") {
+        panic!(
+            "{test}: ../shared/data/{what} is required (OMNISPLAT_REQUIRE_SHARED=1) but {} is not there",
+            path.display()
+        );
+    }
+    // Straight to the process's stderr, not through eprintln!, which the
+    // test harness captures and drops for a passing test: a skip should show
+    // in a plain `cargo test` log.
+    use std::io::Write as _;
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED: {test}: ../shared/data/{what} not present (looked for {})",
+        path.display()
+    );
+    None
 }
