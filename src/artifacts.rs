@@ -114,6 +114,23 @@ pub fn fingerprint(
     hex(&h.finalize())
 }
 
+/// A CSV table in memory: RFC 4180 quoting where a field needs it (a comma,
+/// a quote or a line break, as in a path or a failure reason), `\n` line
+/// ends, every row as wide as the header.
+pub fn csv_table(
+    header: &[&str],
+    rows: impl IntoIterator<Item = Vec<String>>,
+) -> std::result::Result<Vec<u8>, String> {
+    let mut w = csv::WriterBuilder::new()
+        .terminator(csv::Terminator::Any(b'\n'))
+        .from_writer(Vec::new());
+    w.write_record(header).map_err(|e| e.to_string())?;
+    for row in rows {
+        w.write_record(&row).map_err(|e| e.to_string())?;
+    }
+    w.into_inner().map_err(|e| e.to_string())
+}
+
 /// The record of a stage folder, if it is complete and matches `fingerprint`.
 pub fn up_to_date(stage_dir: &Path, fingerprint: &str) -> Option<StageRecord> {
     let bytes = std::fs::read(stage_dir.join("stage.json")).ok()?;
@@ -245,13 +262,10 @@ impl StageWriter {
         header: &[&str],
         rows: impl IntoIterator<Item = Vec<String>>,
     ) -> Result<()> {
-        let mut text = header.join(",");
-        text.push('\n');
-        for row in rows {
-            text.push_str(&row.join(","));
-            text.push('\n');
-        }
-        self.write(name, text.as_bytes())
+        // A row of the wrong width is a bug in the stage, not bad input.
+        let bytes = csv_table(header, rows)
+            .map_err(|e| Error::Stage(format!("{}: {e}", self.work_dir.join(name).display())))?;
+        self.write(name, &bytes)
     }
 
     pub fn count(&mut self, key: &str, value: impl Into<serde_json::Value>) {
@@ -310,5 +324,59 @@ impl StageWriter {
             std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
         }
         Ok(self.record.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read_back(bytes: &[u8]) -> Vec<Vec<String>> {
+        csv::ReaderBuilder::new()
+            .has_headers(false)
+            .from_reader(bytes)
+            .records()
+            .map(|r| r.unwrap().iter().map(str::to_string).collect())
+            .collect()
+    }
+
+    #[test]
+    fn csv_fields_with_commas_quotes_and_newlines_round_trip() {
+        let awkward = vec![
+            "/logs/run 3, left/000001.png".to_string(),
+            "he said \"no\"".to_string(),
+            "two\nlines".to_string(),
+        ];
+        let bytes = csv_table(&["path", "reason", "note"], [awkward.clone()]).unwrap();
+        let text = String::from_utf8(bytes.clone()).unwrap();
+        assert!(
+            text.contains("\"/logs/run 3, left/000001.png\"")
+                && text.contains("\"he said \"\"no\"\"\""),
+            "{text}"
+        );
+        assert_eq!(
+            read_back(&bytes),
+            vec![
+                vec!["path".to_string(), "reason".into(), "note".into()],
+                awkward
+            ]
+        );
+    }
+
+    #[test]
+    fn plain_csv_fields_are_written_as_before() {
+        // Tables of numbers and simple names keep the bytes of a plain comma join.
+        let bytes = csv_table(
+            &["frame", "keyframe", "", "overlap"],
+            [vec!["0".into(), "true".into(), "".into(), "0.2500".into()]],
+        )
+        .unwrap();
+        assert_eq!(bytes, b"frame,keyframe,,overlap\n0,true,,0.2500\n");
+    }
+
+    #[test]
+    fn a_csv_row_of_the_wrong_width_is_refused() {
+        let e = csv_table(&["a", "b"], [vec!["1".into()]]).unwrap_err();
+        assert!(e.contains("fields"), "{e}");
     }
 }

@@ -226,6 +226,52 @@ fn a_run_killed_mid_stage_recovers_without_corrupt_artifacts() {
     );
 }
 
+/// Paths are written into the ingest tables as they are: a log folder whose
+/// name holds a comma and a quote gives quoted fields that read back whole.
+#[test]
+fn csv_tables_quote_paths_with_commas_and_quotes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log_dir = tmp.path().join("drive 3, \"left\"");
+    small_log(&log_dir, 2);
+    let out = tmp.path().join("ingest");
+    let (l, w) = ingest::writer_for(&log_dir, &out, &IngestParams::default()).unwrap();
+    let (ingested, _) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let column = |file: &str, name: &str| -> Vec<String> {
+        let mut r = csv::Reader::from_path(out.join(file)).unwrap();
+        let at = r.headers().unwrap().iter().position(|h| h == name).unwrap();
+        r.records()
+            .map(|row| row.unwrap()[at].to_string())
+            .collect()
+    };
+    let want = |paths: Vec<&Path>| -> Vec<String> {
+        paths.iter().map(|p| p.display().to_string()).collect()
+    };
+    let frames = column("frames.csv", "path");
+    assert!(frames[0].contains("drive 3, \"left\""), "{frames:?}");
+    assert_eq!(
+        frames,
+        want(
+            ingested
+                .log
+                .frames
+                .iter()
+                .map(|f| f.path.as_path())
+                .collect()
+        )
+    );
+    assert_eq!(
+        column("scans.csv", "path"),
+        want(
+            ingested
+                .log
+                .scans
+                .iter()
+                .map(|s| s.path.as_path())
+                .collect()
+        )
+    );
+}
+
 #[test]
 fn manifest_logs_with_every_scan_format_ingest() {
     let tmp = tempfile::tempdir().unwrap();

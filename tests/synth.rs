@@ -107,12 +107,13 @@ fn lidar_points_land_on_the_pixels_that_see_them() {
     let origin = synth::EPOCH_NS;
 
     // The GT CSV agrees with the trajectory the synthesizer used.
-    let gt = std::fs::read_to_string(dir.path().join("gt/rig_frames.csv")).unwrap();
-    let row: Vec<f64> = gt
-        .lines()
-        .nth(2)
+    let row: Vec<f64> = csv::Reader::from_path(dir.path().join("gt/rig_frames.csv"))
         .unwrap()
-        .split(',')
+        .records()
+        .nth(1)
+        .unwrap()
+        .unwrap()
+        .iter()
         .map(|v| v.parse().unwrap())
         .collect();
     let frame_pose = trajectory::rig_pose(log.frames[1].timestamp_ns - origin);

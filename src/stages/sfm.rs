@@ -572,7 +572,7 @@ fn report(
                 .iter()
                 .position(|&o| o == k)
                 .map_or(String::new(), |p| p.to_string()),
-            why.unwrap_or_default().replace(',', ";"),
+            why.unwrap_or_default(),
         ]);
     }
     writer.write_csv(
