@@ -28,7 +28,8 @@ pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts2
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
 pub struct FileDigest {
-    /// Relative to the stage folder for outputs; as given for inputs.
+    /// Relative to the stage folder for outputs; absolute (canonical) for
+    /// inputs, so a run folder means the same from any current directory.
     pub path: String,
     pub bytes: u64,
     pub sha256: String,
@@ -68,9 +69,13 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// SHA-256 of a file, streamed.
+/// SHA-256 of a file, streamed, under its canonical path: a stage's record
+/// of its inputs (and its fingerprint) must not depend on the directory the
+/// command was started from. ([`StageWriter::commit`] names outputs relative
+/// to the stage folder instead.)
 pub fn digest_file(path: &Path) -> Result<FileDigest> {
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let path = &std::fs::canonicalize(path).map_err(|e| Error::io(path, e))?;
     let mut hasher = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     let mut bytes = 0u64;

@@ -586,6 +586,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             params.mapper.pnp.seed = seed;
             let record = if let Some(model) = import {
                 let out = out.ok_or_else(|| anyhow::anyhow!("--import needs --out"))?;
+                // Recorded absolute, so the record means the same from any directory.
+                let absolute = |p: &std::path::Path| {
+                    std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e))
+                };
+                let model = absolute(&model)?;
+                let images = images.as_deref().map(absolute).transpose()?;
                 let writer = omnisplat::artifacts::StageWriter::begin(
                     &out,
                     "sfm",

@@ -134,9 +134,32 @@ fn json<T: Serialize>(v: &T) -> serde_json::Value {
     serde_json::to_value(v).expect("parameters serialise")
 }
 
+impl RunOptions {
+    /// The same options with every path absolute, as `run.json` records
+    /// them: a run folder must not depend on where the command was started.
+    /// A log folder that does not exist stays as given, for `log::open` to
+    /// report; a ground-truth file that does not exist is an error naming it.
+    fn absolute(&self) -> Result<RunOptions> {
+        let file = |p: &Option<PathBuf>| -> Result<Option<PathBuf>> {
+            p.as_ref()
+                .map(|p| std::fs::canonicalize(p).map_err(|e| Error::io(p, e)))
+                .transpose()
+        };
+        ensure_writable_dir(&self.out)?;
+        Ok(RunOptions {
+            log: std::fs::canonicalize(&self.log).unwrap_or_else(|_| self.log.clone()),
+            out: std::fs::canonicalize(&self.out).map_err(|e| Error::io(&self.out, e))?,
+            ground_truth: file(&self.ground_truth)?,
+            gt_colours: file(&self.gt_colours)?,
+            ground_truth_frames: file(&self.ground_truth_frames)?,
+            ..self.clone()
+        })
+    }
+}
+
 pub fn run(compute: &Compute, options: &RunOptions) -> Result<RunSummary> {
     let start = Instant::now();
-    ensure_writable_dir(&options.out)?;
+    let options = &options.absolute()?;
     let mut stages = Stages {
         compute,
         out: &options.out,

@@ -184,3 +184,90 @@ fn synth_then_run_then_run_again() {
     assert_eq!(bad.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent/log"));
 }
+
+/// A run folder made with relative paths works from another directory: the
+/// stages record absolute paths (the log's frames and scans in
+/// `ingest/log.json`, input digests in `stage.json`), so `lidar-map` and
+/// `keyframes` started elsewhere find the log's files.
+#[test]
+fn a_run_folder_made_with_relative_paths_works_from_another_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = tmp.path().join("work");
+    let elsewhere = tmp.path().join("elsewhere");
+    std::fs::create_dir_all(&work).unwrap();
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let ok = |out: std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out
+    };
+    let at = |dir: &std::path::Path, args: &[&str]| {
+        ok(omnisplat()
+            .current_dir(dir)
+            .args(["--device", "cpu"])
+            .args(args)
+            .output()
+            .unwrap())
+    };
+    at(
+        &work,
+        &[
+            "synth",
+            "--frames",
+            "2",
+            "--erp-width",
+            "64",
+            "--out",
+            "log",
+        ],
+    );
+    at(&work, &["ingest", "--log", "log", "--out", "run/ingest"]);
+    let log = std::fs::canonicalize(work.join("log")).unwrap();
+    let ingested = omnisplat::stages::ingest::load(&work.join("run/ingest")).unwrap();
+    assert_eq!(ingested.log.root, log);
+    assert!(ingested.log.scans.iter().all(|s| s.path.is_absolute()));
+
+    at(
+        &elsewhere,
+        &[
+            "lidar-map",
+            "--run",
+            "../work/run",
+            "--ground-truth",
+            "../work/log/gt/rig_scans.tum",
+        ],
+    );
+    let record: omnisplat::artifacts::StageRecord =
+        serde_json::from_slice(&std::fs::read(work.join("run/lidar-map/stage.json")).unwrap())
+            .unwrap();
+    assert_eq!(record.counts["scans"], 2);
+    assert_eq!(
+        record.inputs[0].path,
+        log.join("gt/rig_scans.tum").display().to_string()
+    );
+    let keys = at(&elsewhere, &["keyframes", "--run", "../work/run"]);
+    assert!(String::from_utf8_lossy(&keys.stdout).contains("keyframes of 2 frames"));
+
+    // The cubemap stage names its sources absolute in cameras.json and stage.json.
+    at(
+        &elsewhere,
+        &[
+            "cubemap",
+            "--input",
+            "../work/log/stitching",
+            "--out",
+            "cube",
+        ],
+    );
+    let cameras: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(elsewhere.join("cube/cameras.json")).unwrap())
+            .unwrap();
+    let source = log.join("stitching/000000.png").display().to_string();
+    assert_eq!(cameras["frames"][0]["source"], source.as_str());
+    let record: omnisplat::artifacts::StageRecord =
+        serde_json::from_slice(&std::fs::read(elsewhere.join("cube/stage.json")).unwrap()).unwrap();
+    assert_eq!(record.inputs[0].path, source);
+}

@@ -83,6 +83,9 @@ impl Log {
 }
 
 /// Open a log folder: a `manifest.json` wins; otherwise the PAIR-360 layout.
+/// Every path in the [`Log`] is absolute (under the canonical `root`): the
+/// ingest stage stores them in `log.json`, which later stages read from
+/// whatever directory they are started in.
 pub fn open(root: &Path) -> Result<Log> {
     if !root.is_dir() {
         return Err(Error::bad_file(
@@ -90,6 +93,7 @@ pub fn open(root: &Path) -> Result<Log> {
             "log folder does not exist or is not a folder",
         ));
     }
+    let root = &std::fs::canonicalize(root).map_err(|e| Error::io(root, e))?;
     let manifest = root.join("manifest.json");
     if manifest.exists() {
         return manifest::open(&manifest);

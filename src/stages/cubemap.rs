@@ -48,9 +48,11 @@ whose outer pixel edges span 90 degrees. q_pano_face (w x y z) maps face-camera 
 panorama frame (x right, y down, z forward); q_face_pano is its inverse, the cam_from_world rotation \
 when the panorama frame is the world.";
 
-/// The image files of a folder (PNG/JPEG by extension), sorted by name; or the file itself.
+/// The image files of a folder (PNG/JPEG by extension), sorted by name; or
+/// the file itself. Absolute, as `cameras.json` records them as sources.
 pub fn list_inputs(input: &Path) -> Result<Vec<PathBuf>> {
     let meta = std::fs::metadata(input).map_err(|e| Error::io(input, e))?;
+    let input = &std::fs::canonicalize(input).map_err(|e| Error::io(input, e))?;
     if meta.is_file() {
         return Ok(vec![input.to_path_buf()]);
     }
