@@ -538,7 +538,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let trajectory = match method {
                 stages::keyframes::KeyframeMethod::Motion => Some(
-                    stages::colorize::read_trajectory(&run.join("lidar-map/trajectory.json"))?,
+                    stages::lidar_map::read_trajectory(&run.join("lidar-map/trajectory.json"))?,
                 ),
                 stages::keyframes::KeyframeMethod::Overlap => None,
             };

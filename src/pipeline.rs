@@ -205,7 +205,7 @@ pub fn run(compute: &Compute, options: &RunOptions) -> Result<RunSummary> {
         Vec::new(),
         vec![after_ingest.clone(), after_map.clone()],
         |w| {
-            let trajectory = crate::stages::colorize::read_trajectory(
+            let trajectory = crate::stages::lidar_map::read_trajectory(
                 &dir("lidar-map").join("trajectory.json"),
             )?;
             Ok(crate::stages::keyframes::run(

@@ -272,6 +272,34 @@ fn csv_tables_quote_paths_with_commas_and_quotes() {
     );
 }
 
+/// What keyframes and colorize read of lidar-map: `trajectory.json` holds
+/// the poses of `trajectory.tum`; a damaged one is an error naming it.
+#[test]
+fn the_lidar_map_trajectory_reads_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log_dir = tmp.path().join("log");
+    small_log(&log_dir, 2);
+    let run_dir = tmp.path().join("run");
+    pipeline::run(&Compute::Cpu, &options(&log_dir, &run_dir)).unwrap();
+    let json = run_dir.join("lidar-map/trajectory.json");
+    let poses = omnisplat::stages::lidar_map::read_trajectory(&json).unwrap();
+    let tum =
+        omnisplat::io::trajectory::read_tum(&run_dir.join("lidar-map/trajectory.tum")).unwrap();
+    assert_eq!(poses.len(), 2);
+    for ((t, p), (t_tum, p_tum)) in poses.iter().zip(&tum) {
+        assert_eq!(t, t_tum);
+        assert!((p.translation - p_tum.translation).length() < 1e-8);
+    }
+    std::fs::write(&json, b"[{\"timestamp_ns\": 1}]").unwrap();
+    let e = omnisplat::stages::lidar_map::read_trajectory(&json)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("trajectory.json") && e.contains("not a lidar-map trajectory"),
+        "{e}"
+    );
+}
+
 #[test]
 fn manifest_logs_with_every_scan_format_ingest() {
     let tmp = tempfile::tempdir().unwrap();

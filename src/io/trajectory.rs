@@ -36,6 +36,22 @@ pub fn to_tum(poses: &[(i64, Se3)]) -> String {
     s
 }
 
+/// The pose at `t`, interpolated between a trajectory's poses (sorted by
+/// time; held constant beyond its ends). None for an empty trajectory.
+pub fn pose_at(trajectory: &[(i64, Se3)], t: i64) -> Option<Se3> {
+    let first = trajectory.first()?;
+    let last = trajectory.last()?;
+    if t <= first.0 {
+        return Some(first.1);
+    }
+    if t >= last.0 {
+        return Some(last.1);
+    }
+    let k = trajectory.partition_point(|p| p.0 <= t);
+    let (a, b) = (trajectory[k - 1], trajectory[k]);
+    Some(a.1.interpolate(&b.1, (t - a.0) as f64 / (b.0 - a.0) as f64))
+}
+
 fn parse_time_ns(s: &str) -> Option<i64> {
     let (sec, frac) = s.split_once('.').unwrap_or((s, ""));
     let sec: i64 = sec.parse().ok()?;
@@ -152,5 +168,18 @@ mod tests {
         assert!((back[1].1.translation - DVec3::X).length() < 1e-9);
         let e = evaluate(&back, &poses).unwrap();
         assert!(e.ate_rmse_m < 1e-6 && e.matched == 2);
+    }
+
+    #[test]
+    fn pose_at_interpolates_inside_and_holds_the_ends() {
+        let a = Se3::new(DQuat::IDENTITY, DVec3::ZERO);
+        let b = Se3::new(DQuat::from_rotation_z(0.4), DVec3::new(2.0, 0.0, 0.0));
+        let t = [(100, a), (300, b)];
+        let mid = pose_at(&t, 150).unwrap();
+        assert!((mid.translation - DVec3::new(0.5, 0.0, 0.0)).length() < 1e-12);
+        assert!((mid.rotation.angle_between(DQuat::IDENTITY) - 0.1).abs() < 1e-12);
+        assert_eq!(pose_at(&t, 0).unwrap().translation, a.translation);
+        assert_eq!(pose_at(&t, 999).unwrap().translation, b.translation);
+        assert!(pose_at(&[], 5).is_none());
     }
 }

@@ -11,8 +11,6 @@
 
 use std::path::Path;
 
-use serde::Deserialize;
-
 use crate::artifacts::{StageRecord, StageWriter};
 use crate::error::{Error, Result};
 use crate::geometry::kdtree::KdTree;
@@ -20,38 +18,10 @@ use crate::geometry::pose::Se3;
 use crate::gpu::Compute;
 use crate::io::image::{load_image, unpack};
 use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
+use crate::io::trajectory::pose_at;
 use crate::kernels::colorize::{colorize, ColorizeOptions, View, UNSEEN_FRAME};
 use crate::stages::ingest::IngestedLog;
-
-#[derive(Deserialize)]
-struct PoseRow {
-    timestamp_ns: i64,
-    #[serde(rename = "T_world_lidar")]
-    pose: Se3,
-}
-
-/// `T_world_lidar` at `t`, interpolated between the trajectory's poses
-/// (held constant beyond its ends).
-pub fn pose_at(trajectory: &[(i64, Se3)], t: i64) -> Option<Se3> {
-    let first = trajectory.first()?;
-    let last = trajectory.last()?;
-    if t <= first.0 {
-        return Some(first.1);
-    }
-    if t >= last.0 {
-        return Some(last.1);
-    }
-    let k = trajectory.partition_point(|p| p.0 <= t);
-    let (a, b) = (trajectory[k - 1], trajectory[k]);
-    Some(a.1.interpolate(&b.1, (t - a.0) as f64 / (b.0 - a.0) as f64))
-}
-
-pub fn read_trajectory(path: &Path) -> Result<Vec<(i64, Se3)>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let rows: Vec<PoseRow> = serde_json::from_slice(&bytes)
-        .map_err(|e| Error::bad_file(path, format!("not a trajectory: {e}")))?;
-    Ok(rows.into_iter().map(|r| (r.timestamp_ns, r.pose)).collect())
-}
+use crate::stages::lidar_map::read_trajectory;
 
 pub fn run(
     compute: &Compute,

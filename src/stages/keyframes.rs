@@ -240,7 +240,7 @@ pub fn run(
                 Error::InvalidArgument("motion keyframes need the lidar-map trajectory".into())
             })?;
             let pose = |t: i64| {
-                crate::stages::colorize::pose_at(traj, t)
+                crate::io::trajectory::pose_at(traj, t)
                     .unwrap_or(crate::geometry::pose::Se3::IDENTITY)
             };
             let mut last = pose(frames[0].timestamp_ns);

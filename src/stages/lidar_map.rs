@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{StageRecord, StageWriter};
 use crate::error::{Error, Result};
@@ -19,7 +19,8 @@ use crate::io::trajectory::{evaluate, read_tum, to_tum, TrajectoryError};
 use crate::lidar::odometry::{Odometry, OdometryParams};
 use crate::stages::ingest::IngestedLog;
 
-#[derive(Debug, Clone, Serialize)]
+/// One row of `trajectory.json`, as written and as read back.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct PoseRow {
     index: u32,
     timestamp_ns: i64,
@@ -166,4 +167,14 @@ pub fn run(
         error,
         record,
     })
+}
+
+/// `trajectory.json` of a lidar-map stage folder: `T_world_lidar` at each
+/// sweep's timestamp (ns), in sweep order. What keyframes (motion) and
+/// colorize read.
+pub fn read_trajectory(path: &Path) -> Result<Vec<(i64, Se3)>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let rows: Vec<PoseRow> = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::bad_file(path, format!("not a lidar-map trajectory: {e}")))?;
+    Ok(rows.into_iter().map(|r| (r.timestamp_ns, r.pose)).collect())
 }

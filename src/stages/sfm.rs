@@ -429,7 +429,7 @@ fn accuracy(rows: &[PoseRow], truth: &Truth) -> Option<PoseAccuracy> {
     let mut times = Vec::new();
     for r in rows {
         let Some(t) = r.timestamp_ns else { continue };
-        let world_lidar = crate::stages::colorize::pose_at(truth.world_from_lidar, t)?;
+        let world_lidar = crate::io::trajectory::pose_at(truth.world_from_lidar, t)?;
         pairs.push((r.pose, world_lidar * truth.lidar_from_cam));
         times.push(t);
     }
@@ -437,7 +437,7 @@ fn accuracy(rows: &[PoseRow], truth: &Truth) -> Option<PoseAccuracy> {
     // every ground-truth pose in between (not just the keyframes' chords).
     let (t0, t1) = (*times.iter().min()?, *times.iter().max()?);
     let mut along: Vec<glam::DVec3> = vec![
-        (crate::stages::colorize::pose_at(truth.world_from_lidar, t0)? * truth.lidar_from_cam)
+        (crate::io::trajectory::pose_at(truth.world_from_lidar, t0)? * truth.lidar_from_cam)
             .translation,
     ];
     for (t, p) in truth.world_from_lidar {
@@ -446,7 +446,7 @@ fn accuracy(rows: &[PoseRow], truth: &Truth) -> Option<PoseAccuracy> {
         }
     }
     along.push(
-        (crate::stages::colorize::pose_at(truth.world_from_lidar, t1)? * truth.lidar_from_cam)
+        (crate::io::trajectory::pose_at(truth.world_from_lidar, t1)? * truth.lidar_from_cam)
             .translation,
     );
     let length: f64 = along.windows(2).map(|w| (w[1] - w[0]).length()).sum();
