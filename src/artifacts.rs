@@ -24,7 +24,9 @@ use crate::gpu::{Compute, CostModel, KernelTime, Traffic};
 use crate::io::atomic::{ensure_writable_dir, write_atomic};
 
 /// Bump when a stage's outputs change meaning, so old runs are recomputed.
-pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts2");
+/// (artifacts3: a stage that fails on valid input says so in `failure`,
+/// which a reused record must repeat.)
+pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts3");
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
 pub struct FileDigest {
@@ -63,6 +65,30 @@ pub struct StageRecord {
     pub kernel_device_seconds: std::collections::BTreeMap<String, KernelTime>,
     pub device: String,
     pub warnings: Vec<String>,
+    /// Why the stage could not produce its result on valid input (e.g. SfM
+    /// with no pair to initialise from). The record is published so the
+    /// failure is not recomputed, but committing it, or reusing it, is an
+    /// error that repeats this reason.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+}
+
+impl StageRecord {
+    /// The error a recorded failure stands for (None for a stage that succeeded).
+    pub fn failure_error(&self, stage_dir: &Path, reused: bool) -> Option<Error> {
+        self.failure.as_ref().map(|why| {
+            Error::Stage(format!(
+                "{}{}: {why} (recorded in {})",
+                self.stage,
+                if reused {
+                    " (up to date, unchanged input)"
+                } else {
+                    ""
+                },
+                stage_dir.join("stage.json").display()
+            ))
+        })
+    }
 }
 
 fn hex(bytes: &[u8]) -> String {
@@ -222,6 +248,7 @@ impl StageWriter {
                 kernel_device_seconds: Default::default(),
                 device: String::new(),
                 warnings: Vec::new(),
+                failure: None,
             },
             output_names: Vec::new(),
             started: Instant::now(),
@@ -277,6 +304,13 @@ impl StageWriter {
         self.record.counts.insert(key.to_string(), value.into());
     }
 
+    /// Record that the stage cannot produce its result from this (valid)
+    /// input: [`StageWriter::commit`] still publishes the folder with its
+    /// counts and warnings, then returns the failure as an error.
+    pub fn fail(&mut self, reason: impl Into<String>) {
+        self.record.failure = Some(reason.into());
+    }
+
     pub fn warn(&mut self, message: impl Into<String>) {
         let m = message.into();
         tracing::warn!(stage = %self.record.stage, "{m}");
@@ -284,6 +318,8 @@ impl StageWriter {
     }
 
     /// Digest the outputs, write `stage.json`, and swap the folder into place.
+    /// A stage that recorded a [`StageWriter::fail`]ure is published, then
+    /// reported as an error.
     pub fn commit(mut self, compute: &Compute) -> Result<StageRecord> {
         let mut outputs = Vec::with_capacity(self.output_names.len());
         for name in &self.output_names {
@@ -328,7 +364,10 @@ impl StageWriter {
         if old.exists() {
             std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
         }
-        Ok(self.record.clone())
+        match self.record.failure_error(&self.final_dir, false) {
+            Some(e) => Err(e),
+            None => Ok(self.record.clone()),
+        }
     }
 }
 

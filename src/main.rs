@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use omnisplat::gpu::{Compute, DeviceChoice};
 use omnisplat::kernels::erp_cubemap::Filter;
-use omnisplat::stages;
+use omnisplat::stages::{self, Context};
 
 #[derive(Parser)]
 #[command(
@@ -365,13 +365,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             face_size,
             filter,
         } => {
-            let params = stages::cubemap::CubemapParams {
+            let stage = stages::cubemap::CubemapStage::images(&stages::cubemap::CubemapParams {
                 input,
                 face_size,
                 filter,
-            };
-            let frames = stages::cubemap::run(&compute, &params, &out)?;
-            println!("wrote {} x 6 faces to {}", frames.len(), out.display());
+            })?;
+            let record = stage_command(Context::beside(&compute, &out), &stage, &out)?;
+            println!("{} x 6 faces in {}", record.counts["frames"], out.display());
         }
         Command::Synth {
             out,
@@ -410,8 +410,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let params = stages::ingest::IngestParams {
                 max_offset_ns: (max_offset_ms * 1e6).round() as i64,
             };
-            let (log, writer) = stages::ingest::writer_for(&log, &out, &params)?;
-            let (ingested, record) = stages::ingest::run(&compute, log, &params, writer)?;
+            let stage = stages::ingest::IngestStage::open(&log, params)?;
+            let record = stage_command(Context::beside(&compute, &out), &stage, &out)?;
+            let ingested = stages::ingest::load(&out)?;
             println!(
                 "{} frames, {} scans, {} pairs, {} unmatched frames, {} warnings -> {}",
                 ingested.log.frames.len(),
@@ -485,7 +486,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 sweep,
                 outlier_removal: outlier_removal.then(Default::default),
             };
-            let r = stages::prism::run(&compute, &params, &input, &out)?;
+            let stage = stages::prism::PrismStage { params, input };
+            stage_command(Context::beside(&compute, &out), &stage, &out)?;
+            let r = stages::prism::report(&out)?;
             println!(
                 "{} -> {} points ({} bins occupied, reduction {:.3}) in {}",
                 r.raw_points,
@@ -499,69 +502,37 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::LidarMap { run, ground_truth } => {
-            let ingested = stages::ingest::load(&run.join("ingest"))?;
-            let ingest_record: omnisplat::artifacts::StageRecord = serde_json::from_slice(
-                &std::fs::read(run.join("ingest/stage.json"))
-                    .map_err(|e| omnisplat::Error::io(run.join("ingest/stage.json"), e))?,
-            )?;
-            let params = omnisplat::lidar::odometry::OdometryParams::default();
-            let inputs = match &ground_truth {
-                Some(gt) => vec![omnisplat::artifacts::digest_file(gt)?],
-                None => Vec::new(),
+            let stage = stages::lidar_map::LidarMapStage {
+                params: Default::default(),
+                ground_truth,
             };
-            let writer = omnisplat::artifacts::StageWriter::begin(
-                &run.join("lidar-map"),
-                "lidar-map",
-                serde_json::to_value(&params)?,
-                inputs,
-                vec![("ingest".to_string(), ingest_record.fingerprint)],
-            )?;
-            let out = stages::lidar_map::run(
-                &compute,
-                &ingested,
-                &params,
-                ground_truth.as_deref(),
-                writer,
-            )?;
-            println!("{} poses, counts {:?}", out.poses.len(), out.record.counts);
+            let record =
+                stage_command(Context::new(&compute, &run), &stage, &run.join("lidar-map"))?;
+            println!(
+                "{} poses, counts {:?}",
+                record.counts["scans"], record.counts
+            );
         }
         Command::Keyframes {
             run,
             method,
             overlap_threshold,
         } => {
-            let ingested = stages::ingest::load(&run.join("ingest"))?;
-            let params = stages::keyframes::KeyframeParams {
-                method,
-                overlap_threshold,
-                ..Default::default()
+            let stage = stages::keyframes::KeyframesStage {
+                params: stages::keyframes::KeyframeParams {
+                    method,
+                    overlap_threshold,
+                    ..Default::default()
+                },
             };
-            let trajectory = match method {
-                stages::keyframes::KeyframeMethod::Motion => Some(
-                    stages::lidar_map::read_trajectory(&run.join("lidar-map/trajectory.json"))?,
-                ),
-                stages::keyframes::KeyframeMethod::Overlap => None,
-            };
-            let writer = omnisplat::artifacts::StageWriter::begin(
-                &run.join("keyframes"),
-                "keyframes",
-                serde_json::to_value(&params)?,
-                Vec::new(),
-                vec![("ingest".to_string(), upstream_fingerprint(&run, "ingest")?)],
-            )?;
-            let (keys, record) = stages::keyframes::run(
-                &compute,
-                &ingested,
-                trajectory.as_deref(),
-                &params,
-                writer,
-            )?;
+            let dir = run.join("keyframes");
+            let record = stage_command(Context::new(&compute, &run), &stage, &dir)?;
             println!(
                 "{} keyframes of {} frames (reuse ratio {}) -> {}",
-                keys.len(),
-                ingested.pairing.pairs.len(),
+                record.counts["keyframes"],
+                record.counts["frames"],
                 record.counts["keyframe_reuse_ratio"],
-                run.join("keyframes").display()
+                dir.display()
             );
         }
         Command::Sfm {
@@ -590,72 +561,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let absolute = |p: &std::path::Path| {
                     std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e))
                 };
-                let model = absolute(&model)?;
-                let images = images.as_deref().map(absolute).transpose()?;
-                let writer = omnisplat::artifacts::StageWriter::begin(
-                    &out,
-                    "sfm",
-                    serde_json::json!({ "import": model, "images": images }),
-                    Vec::new(),
-                    Vec::new(),
-                )?;
-                stages::sfm::import(&compute, &model, images.as_deref(), writer)?
+                let stage = stages::sfm::SfmImportStage {
+                    model: absolute(&model)?,
+                    images: images.as_deref().map(absolute).transpose()?,
+                };
+                stage_command(Context::beside(&compute, &out), &stage, &out)?
             } else if let Some(run) = run {
-                let ingested = stages::ingest::load(&run.join("ingest"))?;
-                let truth = match &ground_truth_frames {
-                    Some(p) => Some(omnisplat::io::trajectory::read_tum(p)?),
-                    None => None,
+                // The same stage as in `run`, so either command reuses what the other wrote.
+                let stage = stages::sfm::SfmStage {
+                    params,
+                    source: stages::sfm::SfmSource::Run {
+                        ground_truth_frames,
+                    },
                 };
-                let inputs = match &ground_truth_frames {
-                    Some(gt) => vec![omnisplat::artifacts::digest_file(gt)?],
-                    None => Vec::new(),
-                };
-                let writer = omnisplat::artifacts::StageWriter::begin(
-                    &run.join("sfm"),
-                    "sfm",
-                    serde_json::to_value(&params)?,
-                    inputs,
-                    // As in `run`, so either command reuses what the other wrote.
-                    vec![
-                        ("ingest".to_string(), upstream_fingerprint(&run, "ingest")?),
-                        (
-                            "cubemap".to_string(),
-                            upstream_fingerprint(&run, "cubemap")?,
-                        ),
-                    ],
-                )?;
-                stages::sfm::run(
-                    &compute,
-                    &run.join("cubemap"),
-                    &stages::sfm::frame_times(&ingested),
-                    truth.as_deref().map(|t| stages::sfm::Truth {
-                        world_from_lidar: t,
-                        lidar_from_cam: ingested.log.t_cam_lidar.inverse(),
-                    }),
-                    &params,
-                    writer,
-                )?
-                .1
+                stage_command(Context::new(&compute, &run), &stage, &run.join("sfm"))?
             } else {
                 let (Some(cubemap), Some(out)) = (cubemap, out) else {
                     anyhow::bail!("sfm needs --run RUN, or --cubemap DIR --out DIR, or --import MODEL --out DIR");
                 };
-                let writer = omnisplat::artifacts::StageWriter::begin(
-                    &out,
-                    "sfm",
-                    serde_json::to_value(&params)?,
-                    Vec::new(),
-                    Vec::new(),
-                )?;
-                stages::sfm::run(
-                    &compute,
-                    &cubemap,
-                    &Default::default(),
-                    None,
-                    &params,
-                    writer,
-                )?
-                .1
+                let stage = stages::sfm::SfmStage {
+                    params,
+                    source: stages::sfm::SfmSource::Cubemap(cubemap),
+                };
+                stage_command(Context::beside(&compute, &out), &stage, &out)?
             };
             let c = &record.counts;
             let show = |k: &str| c.get(k).map_or("-".to_string(), |v| v.to_string());
@@ -676,13 +604,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The fingerprint recorded in RUN/<stage>/stage.json.
-fn upstream_fingerprint(run: &std::path::Path, stage: &str) -> anyhow::Result<String> {
-    let path = run.join(stage).join("stage.json");
-    let bytes = std::fs::read(&path).map_err(|e| omnisplat::Error::io(&path, e))?;
-    let record: omnisplat::artifacts::StageRecord = serde_json::from_slice(&bytes)
-        .map_err(|e| omnisplat::Error::bad_file(&path, format!("not a stage record: {e}")))?;
-    Ok(record.fingerprint)
+/// One stage from its own subcommand, through the runner `run` uses: a
+/// stage whose parameters, inputs and upstream stages are unchanged is
+/// reused, and says so.
+fn stage_command(
+    ctx: Context,
+    stage: &dyn stages::Stage,
+    dir: &std::path::Path,
+) -> anyhow::Result<omnisplat::artifacts::StageRecord> {
+    let outcome = stages::run_stage(&ctx, stage, dir, stages::Reuse::IfUpToDate)?;
+    if outcome.status == stages::Status::UpToDate {
+        println!(
+            "{}: up to date in {} (parameters and inputs unchanged)",
+            stage.name(),
+            dir.display()
+        );
+    }
+    Ok(outcome.record)
 }
 
 fn main() -> ExitCode {

@@ -132,7 +132,19 @@ fn synth_then_run_then_run_again() {
     let second = run(&[]);
     let table = String::from_utf8_lossy(&second.stdout);
     assert!(!table.contains(" ran "), "{table}");
-    // The keyframes stage on its own, over the same run folder.
+    // The keyframes stage on its own, over the same run folder: with the
+    // parameters `run` used it is the same stage, and reused.
+    let same = omnisplat()
+        .args(["--device", "cpu", "keyframes", "--run"])
+        .arg(dir.path().join("run"))
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&same.stdout);
+    assert!(
+        same.status.success() && said.contains("keyframes: up to date"),
+        "{said}{}",
+        String::from_utf8_lossy(&same.stderr)
+    );
     let keys = omnisplat()
         .args([
             "--device",

@@ -194,8 +194,8 @@ fn stage_writes_faces_cameras_and_stage_json() {
         face_size: None,
         filter: Filter::Nearest,
     };
-    let frames = run(&Compute::Cpu, &params, &out).unwrap();
-    assert_eq!(frames.len(), 2);
+    let record = run(&Compute::Cpu, &params, &out).unwrap();
+    assert_eq!(record.counts["frames"], 2);
     for frame in ["a", "b"] {
         for f in Face::ALL {
             let img = image::open(out.join(format!("{frame}_{}.png", f.letter()))).unwrap();

@@ -48,12 +48,9 @@ fn record(stage_dir: &Path) -> StageRecord {
 
 fn ingest_err(log: &Path) -> String {
     let out = log.parent().unwrap().join("ingest-out");
-    match ingest::writer_for(log, &out, &IngestParams::default()) {
+    match ingest::run(&Compute::Cpu, log, &IngestParams::default(), &out) {
         Err(e) => e.to_string(),
-        Ok((l, w)) => match ingest::run(&Compute::Cpu, l, &IngestParams::default(), w) {
-            Err(e) => e.to_string(),
-            Ok(_) => panic!("ingest of a bad log succeeded"),
-        },
+        Ok(_) => panic!("ingest of a bad log succeeded"),
     }
 }
 
@@ -107,6 +104,28 @@ fn run_writes_every_stage_and_resumes_only_what_changed() {
             "up to date"
         ]
     );
+
+    // A changed map re-runs what reads it (colorize, and PRISM when the
+    // colours change), not the overlap keyframes or their cube faces.
+    let mut o = options(&log_dir, &run_dir);
+    o.face_size = Some(20);
+    o.odometry.max_points_per_voxel = 19;
+    let map = pipeline::run(&Compute::Cpu, &o).unwrap();
+    assert_eq!(
+        statuses(&map)[..5],
+        ["up to date", "ran", "up to date", "up to date", "ran"]
+    );
+    // Motion keyframes read the map: they, and the faces of the keyframes, re-run with it.
+    o.keyframes.method = omnisplat::stages::keyframes::KeyframeMethod::Motion;
+    pipeline::run(&Compute::Cpu, &o).unwrap();
+    o.odometry.max_points_per_voxel = 18;
+    let motion = pipeline::run(&Compute::Cpu, &o).unwrap();
+    assert_eq!(
+        statuses(&motion)[..5],
+        ["up to date", "ran", "ran", "ran", "ran"]
+    );
+    let mut o = options(&log_dir, &run_dir);
+    o.face_size = Some(20);
 
     // A changed input re-runs everything downstream of it.
     let frame = log_dir.join("stitching/000001.png");
@@ -234,8 +253,8 @@ fn csv_tables_quote_paths_with_commas_and_quotes() {
     let log_dir = tmp.path().join("drive 3, \"left\"");
     small_log(&log_dir, 2);
     let out = tmp.path().join("ingest");
-    let (l, w) = ingest::writer_for(&log_dir, &out, &IngestParams::default()).unwrap();
-    let (ingested, _) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, _) =
+        ingest::run(&Compute::Cpu, &log_dir, &IngestParams::default(), &out).unwrap();
     let column = |file: &str, name: &str| -> Vec<String> {
         let mut r = csv::Reader::from_path(out.join(file)).unwrap();
         let at = r.headers().unwrap().iter().position(|h| h == name).unwrap();
@@ -342,9 +361,9 @@ fn manifest_logs_with_every_scan_format_ingest() {
     )
     .unwrap();
     let out = tmp.path().join("ingest");
-    let (l, w) = ingest::writer_for(&dst, &out, &IngestParams::default()).unwrap();
-    assert_eq!(l.layout, "manifest");
-    let (ingested, record) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, record) =
+        ingest::run(&Compute::Cpu, &dst, &IngestParams::default(), &out).unwrap();
+    assert_eq!(ingested.log.layout, "manifest");
     assert_eq!(ingested.pairing.pairs.len(), 4);
     assert!(ingested.scan_points.iter().all(|&n| n > 1000));
     assert!(record.warnings.is_empty(), "{:?}", record.warnings);
@@ -435,8 +454,7 @@ fn bad_logs_are_clear_errors_or_counted_warnings() {
     )
     .unwrap();
     let out = tmp.path().join("nan_out");
-    let (l, w) = ingest::writer_for(&d, &out, &IngestParams::default()).unwrap();
-    let (ingested, rec) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, rec) = ingest::run(&Compute::Cpu, &d, &IngestParams::default(), &out).unwrap();
     assert_eq!(rec.counts["dropped_non_finite_points"], 2);
     assert_eq!(rec.counts["empty_scans"], 1);
     assert_eq!(rec.warnings.len(), 3, "{:?}", rec.warnings);
@@ -447,8 +465,7 @@ fn bad_logs_are_clear_errors_or_counted_warnings() {
     std::fs::write(d.join("LIDAR.csv"), "0\n1000000000\n2000000000\n").unwrap();
     std::fs::write(d.join("CAM.csv"), "10000000\n1400000000\n2040000000\n").unwrap();
     let out = tmp.path().join("far_out");
-    let (l, w) = ingest::writer_for(&d, &out, &IngestParams::default()).unwrap();
-    let (ingested, _) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, _) = ingest::run(&Compute::Cpu, &d, &IngestParams::default(), &out).unwrap();
     assert_eq!(ingested.pairing.unmatched_frames, vec![1]);
     assert_eq!(ingested.pairing.unused_scans, vec![1]);
 }
@@ -507,21 +524,18 @@ fn a_map_that_no_frame_sees_is_an_error_naming_the_calibration() {
     };
     let map_dir = run_dir.join("lidar-map");
     write_scan(&map_dir.join("map.ply"), &cloud, ScanFormat::Ply).unwrap();
-    let writer = omnisplat::artifacts::StageWriter::begin(
-        &tmp.path().join("c"),
-        "colorize",
-        serde_json::json!({}),
-        vec![],
-        vec![],
-    )
-    .unwrap();
-    let err = omnisplat::stages::colorize::run(
-        &Compute::Cpu,
-        &ingested,
-        &map_dir,
-        &Default::default(),
-        None,
-        writer,
+    // The colorize stage of that run, written beside it.
+    let stage = omnisplat::stages::colorize::ColorizeStage {
+        options: Default::default(),
+        gt_colours: None,
+        ground_truth: None,
+    };
+    let out = tmp.path().join("c");
+    let err = omnisplat::stages::run_stage(
+        &omnisplat::stages::Context::new(&Compute::Cpu, &run_dir),
+        &stage,
+        &out,
+        omnisplat::stages::Reuse::Never,
     )
     .unwrap_err()
     .to_string();
@@ -530,7 +544,7 @@ fn a_map_that_no_frame_sees_is_an_error_naming_the_calibration() {
         "{err}"
     );
     assert!(
-        !tmp.path().join("c").exists(),
+        !out.exists() && !tmp.path().join("c.partial").exists(),
         "a failed stage left an output folder"
     );
 }

@@ -9,9 +9,9 @@
 //! colours given explicitly (and the transform from their world into the
 //! run's), `stage.json` records the mean colour error against them.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use crate::artifacts::{StageRecord, StageWriter};
+use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::geometry::kdtree::KdTree;
 use crate::geometry::pose::Se3;
@@ -22,15 +22,88 @@ use crate::io::trajectory::pose_at;
 use crate::kernels::colorize::{colorize, ColorizeOptions, View, UNSEEN_FRAME};
 use crate::stages::ingest::IngestedLog;
 use crate::stages::lidar_map::read_trajectory;
+use crate::stages::{Context, Stage};
 
+/// The colorize stage of a run: reads `ingest` and `lidar-map`; with
+/// ground-truth surface colours, the colour error against them.
+pub struct ColorizeStage {
+    pub options: ColorizeOptions,
+    /// A coloured cloud of the true surface colours, in the ground truth's world.
+    pub gt_colours: Option<PathBuf>,
+    /// The ground-truth TUM trajectory of `T_world_lidar`: it places the
+    /// ground-truth colours in the run's world (without it they are taken
+    /// to be in the run's world already).
+    pub ground_truth: Option<PathBuf>,
+}
+
+impl ColorizeStage {
+    /// The ground-truth colours and the transform from their world into
+    /// the run's, the first sweep's frame: the inverse of the first
+    /// sweep's ground-truth pose.
+    fn gt_colours(&self, ingested: &IngestedLog) -> Result<Option<(&Path, Se3)>> {
+        let Some(colours) = &self.gt_colours else {
+            return Ok(None);
+        };
+        let Some(trajectory) = &self.ground_truth else {
+            return Ok(Some((colours, Se3::IDENTITY)));
+        };
+        let truth = crate::io::trajectory::read_tum(trajectory)?;
+        let first_scan = ingested.log.scans.first().map(|s| s.timestamp_ns);
+        let first = truth
+            .iter()
+            .find(|(t, _)| Some(*t) == first_scan)
+            .ok_or_else(|| Error::bad_file(trajectory, "no pose at the first sweep's timestamp"))?;
+        Ok(Some((colours, first.1.inverse())))
+    }
+}
+
+impl Stage for ColorizeStage {
+    fn name(&self) -> &'static str {
+        "colorize"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        crate::stages::json(&self.options)
+    }
+
+    fn upstream(&self) -> Vec<&'static str> {
+        vec!["ingest", "lidar-map"]
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        // The trajectory is read only to place the ground-truth colours.
+        let mut files: Vec<PathBuf> = self.gt_colours.iter().cloned().collect();
+        if self.gt_colours.is_some() {
+            files.extend(self.ground_truth.iter().cloned());
+        }
+        Ok(files)
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let ingested = ctx.ingested()?;
+        let gt = self.gt_colours(&ingested)?;
+        run(
+            ctx.compute,
+            &ingested,
+            &ctx.stage_dir("lidar-map"),
+            &self.options,
+            gt,
+            writer,
+        )
+    }
+}
+
+/// The stage body, into `writer`: the map of the lidar-map folder
+/// `map_dir` coloured from the paired frames; `gt_colours` is a coloured
+/// cloud of true colours and the transform from its world into the run's.
 pub fn run(
     compute: &Compute,
     ingested: &IngestedLog,
     map_dir: &Path,
     options: &ColorizeOptions,
     gt_colours: Option<(&Path, Se3)>,
-    mut writer: StageWriter,
-) -> Result<StageRecord> {
+    writer: &mut StageWriter,
+) -> Result<()> {
     let map = read_scan(&map_dir.join("map.ply"))?.cloud;
     let trajectory = read_trajectory(&map_dir.join("trajectory.json"))?;
     let lidar_from_cam = ingested.log.t_cam_lidar.inverse();
@@ -151,5 +224,5 @@ pub fn run(
             writer.count("median_colour_error", errors[errors.len() / 2]);
         }
     }
-    writer.commit(compute)
+    Ok(())
 }

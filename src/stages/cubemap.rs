@@ -10,10 +10,11 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::artifacts::{digest_file, StageWriter};
+use crate::artifacts::{StageRecord, StageWriter};
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::{Face, FaceCamera};
 use crate::gpu::Compute;
+use crate::stages::{run_stage, Context, Reuse, Stage};
 
 use crate::io::image::{load_image, save_png};
 use crate::kernels::erp_cubemap::{self, default_face_size, Filter};
@@ -108,25 +109,92 @@ fn preflight(
         .collect()
 }
 
+/// Which panoramas the stage converts.
+#[derive(Debug, Clone)]
+pub enum CubemapSource {
+    /// The keyframes of the run (`keyframes` over the frames of `ingest`).
+    Keyframes,
+    /// Image files given by path (`omnisplat cubemap --input`), digested as inputs.
+    Files(Vec<PathBuf>),
+}
+
+#[derive(Debug, Clone)]
+pub struct CubemapStage {
+    pub face_size: Option<u32>,
+    pub filter: Filter,
+    pub source: CubemapSource,
+}
+
+impl CubemapStage {
+    /// The run's keyframes.
+    pub fn keyframes(face_size: Option<u32>, filter: Filter) -> CubemapStage {
+        CubemapStage {
+            face_size,
+            filter,
+            source: CubemapSource::Keyframes,
+        }
+    }
+
+    /// The panoramas of `params.input` (a file or a folder, listed now).
+    pub fn images(params: &CubemapParams) -> Result<CubemapStage> {
+        Ok(CubemapStage {
+            face_size: params.face_size,
+            filter: params.filter,
+            source: CubemapSource::Files(list_inputs(&params.input)?),
+        })
+    }
+}
+
+impl Stage for CubemapStage {
+    fn name(&self) -> &'static str {
+        "cubemap"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        serde_json::json!({ "face_size": self.face_size, "filter": self.filter })
+    }
+
+    fn upstream(&self) -> Vec<&'static str> {
+        match self.source {
+            CubemapSource::Keyframes => vec!["ingest", "keyframes"],
+            CubemapSource::Files(_) => Vec::new(),
+        }
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        Ok(match &self.source {
+            // The frames are the log's, digested by ingest.
+            CubemapSource::Keyframes => Vec::new(),
+            CubemapSource::Files(files) => files.clone(),
+        })
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let files = match &self.source {
+            CubemapSource::Keyframes => {
+                let ingested = ctx.ingested()?;
+                let keyframes = crate::stages::keyframes::load(&ctx.stage_dir("keyframes"))?;
+                ingested
+                    .log
+                    .frames
+                    .iter()
+                    .filter(|f| keyframes.contains(&f.index))
+                    .map(|f| f.path.clone())
+                    .collect()
+            }
+            CubemapSource::Files(files) => files.clone(),
+        };
+        convert(ctx.compute, &files, self.face_size, self.filter, writer)?;
+        Ok(())
+    }
+}
+
 /// Convert every panorama under `params.input` into the stage folder `out`
-/// (its previous content is replaced when the stage commits).
-pub fn run(compute: &Compute, params: &CubemapParams, out: &Path) -> Result<Vec<FrameFaces>> {
-    let files = list_inputs(&params.input)?;
-    let inputs = files
-        .iter()
-        .map(|f| digest_file(f))
-        .collect::<Result<Vec<_>>>()?;
-    let parameters = serde_json::json!({ "face_size": params.face_size, "filter": params.filter });
-    let mut writer = StageWriter::begin(out, "cubemap", parameters, inputs, Vec::new())?;
-    let frames = convert(
-        compute,
-        &files,
-        params.face_size,
-        params.filter,
-        &mut writer,
-    )?;
-    writer.commit(compute)?;
-    Ok(frames)
+/// (always run, not reused; its previous content is replaced when the stage
+/// commits).
+pub fn run(compute: &Compute, params: &CubemapParams, out: &Path) -> Result<StageRecord> {
+    let stage = CubemapStage::images(params)?;
+    Ok(run_stage(&Context::beside(compute, out), &stage, out, Reuse::Never)?.record)
 }
 
 /// The stage body: faces, `cameras.json` and `faces.csv` into `writer`.
@@ -137,9 +205,6 @@ pub fn convert(
     filter: Filter,
     writer: &mut StageWriter,
 ) -> Result<Vec<FrameFaces>> {
-    if let Some(g) = compute.gpu() {
-        g.reset_peak_memory();
-    }
     let shapes = preflight(compute, files, face_size)?;
     let bar = crate::progress::bar(files.len() as u64, "cubemap");
     let mut frames = Vec::with_capacity(files.len());

@@ -7,16 +7,17 @@
 //! Empty scans and scans with NaN/Inf points are counted warnings (the
 //! empty ones are left out of the pairing); unreadable scans are errors.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{digest_file, FileDigest, StageRecord, StageWriter};
+use crate::artifacts::{StageRecord, StageWriter};
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::log::pairing::{pair_by_time, Pairing};
 use crate::log::{self, Log};
+use crate::stages::{run_stage, Context, Reuse, Stage};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct IngestParams {
@@ -40,42 +41,69 @@ pub struct IngestedLog {
     pub scan_points: Vec<u64>,
 }
 
-/// Every file of the log, digested (the stage's inputs).
-pub fn log_inputs(log: &Log) -> Result<Vec<FileDigest>> {
-    let mut files: Vec<&Path> = log.frames.iter().map(|f| f.path.as_path()).collect();
-    files.extend(log.scans.iter().map(|s| s.path.as_path()));
-    files.push(&log.calibration_file);
-    let mut digests: Vec<FileDigest> = files
-        .par_iter()
-        .map(|p| digest_file(p))
-        .collect::<Result<_>>()?;
+/// Every file of the log (the stage's inputs): frames, scans, calibration,
+/// then the timestamp tables and manifest that exist.
+pub fn log_files(log: &Log) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = log.frames.iter().map(|f| f.path.clone()).collect();
+    files.extend(log.scans.iter().map(|s| s.path.clone()));
+    files.push(log.calibration_file.clone());
     for csv in ["CAM.csv", "LIDAR.csv", "manifest.json"] {
         let p = log.root.join(csv);
         if p.exists() {
-            digests.push(digest_file(&p)?);
+            files.push(p);
         }
     }
-    Ok(digests)
+    files
 }
 
-pub fn writer_for(
-    log_dir: &Path,
-    stage_dir: &Path,
-    params: &IngestParams,
-) -> Result<(Log, StageWriter)> {
-    let log = log::open(log_dir)?;
-    let inputs = log_inputs(&log)?;
-    let parameters = serde_json::to_value(params).expect("params serialise");
-    let writer = StageWriter::begin(stage_dir, "ingest", parameters, inputs, Vec::new())?;
-    Ok((log, writer))
+/// The ingest stage over one log, opened (and so checked) when the stage is made.
+pub struct IngestStage {
+    pub log: Log,
+    pub params: IngestParams,
 }
 
+impl IngestStage {
+    pub fn open(log_dir: &Path, params: IngestParams) -> Result<IngestStage> {
+        Ok(IngestStage {
+            log: log::open(log_dir)?,
+            params,
+        })
+    }
+}
+
+impl Stage for IngestStage {
+    fn name(&self) -> &'static str {
+        "ingest"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        crate::stages::json(&self.params)
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        Ok(log_files(&self.log))
+    }
+
+    fn run(&self, _ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        ingest(self.log.clone(), &self.params, writer)
+    }
+}
+
+/// Ingest the log at `log_dir` into the stage folder `out` (always run, not
+/// reused), and return what later stages read of it.
 pub fn run(
     compute: &Compute,
-    log: Log,
+    log_dir: &Path,
     params: &IngestParams,
-    mut writer: StageWriter,
+    out: &Path,
 ) -> Result<(IngestedLog, StageRecord)> {
+    let stage = IngestStage::open(log_dir, params.clone())?;
+    let outcome = run_stage(&Context::beside(compute, out), &stage, out, Reuse::Never)?;
+    Ok((load(out)?, outcome.record))
+}
+
+/// The stage body: scans checked, frames paired, tables and `log.json` written.
+fn ingest(log: Log, params: &IngestParams, writer: &mut StageWriter) -> Result<()> {
     if params.max_offset_ns < 0 {
         return Err(Error::InvalidArgument("max offset must be >= 0".into()));
     }
@@ -197,8 +225,7 @@ pub fn run(
     writer.count("empty_scans", empty.len());
     writer.count("dropped_non_finite_points", dropped_total);
     writer.count("scan_points", ingested.scan_points.iter().sum::<u64>());
-    let record = writer.commit(compute)?;
-    Ok((ingested, record))
+    Ok(())
 }
 
 /// Read `ingest/log.json` of a run.

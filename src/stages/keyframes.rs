@@ -13,7 +13,7 @@ use std::path::Path;
 use glam::DVec2;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{StageRecord, StageWriter};
+use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::image::{load_image, unpack, PackedImage};
@@ -23,6 +23,7 @@ use crate::kernels::orb_match::match_descriptors;
 use crate::sfm::features::{GpuImages, LevelSource};
 use crate::sfm::homography::ransac;
 use crate::stages::ingest::IngestedLog;
+use crate::stages::{Context, Stage};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -148,13 +149,56 @@ fn features(compute: &Compute, paths: &[&Path], p: &KeyframeParams) -> Result<Ve
         .collect())
 }
 
+/// The keyframes stage of a run: reads `ingest`, and for the motion method
+/// the `lidar-map` trajectory (so only that method reruns when the map does).
+pub struct KeyframesStage {
+    pub params: KeyframeParams,
+}
+
+impl Stage for KeyframesStage {
+    fn name(&self) -> &'static str {
+        "keyframes"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        crate::stages::json(&self.params)
+    }
+
+    fn upstream(&self) -> Vec<&'static str> {
+        match self.params.method {
+            KeyframeMethod::Overlap => vec!["ingest"],
+            KeyframeMethod::Motion => vec!["ingest", "lidar-map"],
+        }
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let ingested = ctx.ingested()?;
+        let trajectory = match self.params.method {
+            KeyframeMethod::Motion => Some(crate::stages::lidar_map::read_trajectory(
+                &ctx.stage_dir("lidar-map").join("trajectory.json"),
+            )?),
+            KeyframeMethod::Overlap => None,
+        };
+        run(
+            ctx.compute,
+            &ingested,
+            trajectory.as_deref(),
+            &self.params,
+            writer,
+        )?;
+        Ok(())
+    }
+}
+
+/// The stage body, into `writer`: the chosen keyframes (indices into the
+/// paired frames).
 pub fn run(
     compute: &Compute,
     ingested: &IngestedLog,
     trajectory: Option<&[(i64, crate::geometry::pose::Se3)]>,
     params: &KeyframeParams,
-    mut writer: StageWriter,
-) -> Result<(Vec<usize>, StageRecord)> {
+    writer: &mut StageWriter,
+) -> Result<Vec<usize>> {
     let frames: Vec<_> = ingested
         .pairing
         .pairs
@@ -291,8 +335,7 @@ pub fn run(
         "keyframe_reuse_ratio",
         keyframes.len() as f64 / frames.len() as f64,
     );
-    let record = writer.commit(compute)?;
-    Ok((keyframes, record))
+    Ok(keyframes)
 }
 
 /// The keyframe frame indices a `keyframes` stage folder holds.

@@ -6,11 +6,11 @@
 //! trajectory given explicitly (the pipeline never looks into a log's `gt/`
 //! by itself), `stage.json` also records ATE RMSE and drift.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{StageRecord, StageWriter};
+use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
 use crate::gpu::Compute;
@@ -18,6 +18,7 @@ use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
 use crate::io::trajectory::{evaluate, read_tum, to_tum, TrajectoryError};
 use crate::lidar::odometry::{Odometry, OdometryParams};
 use crate::stages::ingest::IngestedLog;
+use crate::stages::{Context, Stage};
 
 /// One row of `trajectory.json`, as written and as read back.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -28,18 +29,56 @@ struct PoseRow {
     pose: Se3,
 }
 
+/// The lidar-map stage of a run: reads `ingest`, and the ground-truth
+/// trajectory when one is given.
+pub struct LidarMapStage {
+    pub params: OdometryParams,
+    /// TUM `T_world_lidar` at the sweep times, for ATE / drift.
+    pub ground_truth: Option<PathBuf>,
+}
+
+impl Stage for LidarMapStage {
+    fn name(&self) -> &'static str {
+        "lidar-map"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        crate::stages::json(&self.params)
+    }
+
+    fn upstream(&self) -> Vec<&'static str> {
+        vec!["ingest"]
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        Ok(self.ground_truth.iter().cloned().collect())
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let ingested = ctx.ingested()?;
+        run(
+            ctx.compute,
+            &ingested,
+            &self.params,
+            self.ground_truth.as_deref(),
+            writer,
+        )?;
+        Ok(())
+    }
+}
+
 pub struct LidarMapOutput {
     pub poses: Vec<(i64, Se3)>,
     pub error: Option<TrajectoryError>,
-    pub record: StageRecord,
 }
 
+/// The stage body, into `writer`.
 pub fn run(
     compute: &Compute,
     ingested: &IngestedLog,
     params: &OdometryParams,
     ground_truth: Option<&Path>,
-    mut writer: StageWriter,
+    writer: &mut StageWriter,
 ) -> Result<LidarMapOutput> {
     let scans = &ingested.log.scans;
     if scans.is_empty() {
@@ -161,12 +200,7 @@ pub fn run(
         }
         None => None,
     };
-    let record = writer.commit(compute)?;
-    Ok(LidarMapOutput {
-        poses,
-        error,
-        record,
-    })
+    Ok(LidarMapOutput { poses, error })
 }
 
 /// `trajectory.json` of a lidar-map stage folder: `T_world_lidar` at each

@@ -8,15 +8,16 @@
 //! `sweep` it also writes `prism_n<N>.ply` per listed n and `sweep.csv` /
 //! `sweep.md` (n, points kept, reduction ratio 1 - kept/raw, PLY bytes).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::artifacts::{digest_file, StageRecord, StageWriter};
+use crate::artifacts::{StageRecord, StageWriter};
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
 use crate::kernels::prism::{self, bin_lower_edges, ColourSpace, PrismOptions};
+use crate::stages::{run_stage, Context, Reuse, Stage};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PrismParams {
@@ -96,7 +97,6 @@ fn subset(cloud: &PointCloud, rgb: &[[u8; 3]], kept: &[u32]) -> PointCloud {
     }
 }
 
-/// Read `input`, downsample, and write the stage folder `out`.
 /// The parameters as `stage.json` records them (and the fingerprint hashes them).
 pub fn parameters_json(params: &PrismParams) -> serde_json::Value {
     serde_json::json!({
@@ -109,31 +109,107 @@ pub fn parameters_json(params: &PrismParams) -> serde_json::Value {
     })
 }
 
+/// PRISM over a coloured cloud given by path. In a run that is the
+/// colorize stage's `coloured_map.ply`, read by content (its digest) rather
+/// than as an upstream stage: PRISM reruns only when a colour or point changed.
+pub struct PrismStage {
+    pub params: PrismParams,
+    pub input: PathBuf,
+}
+
+impl Stage for PrismStage {
+    fn name(&self) -> &'static str {
+        "prism"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        parameters_json(&self.params)
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        Ok(vec![self.input.clone()])
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        run_into(ctx.compute, &self.params, &self.input, writer)?;
+        Ok(())
+    }
+}
+
+/// Read `input`, downsample, and write the stage folder `out` (always run,
+/// not reused).
 pub fn run(
     compute: &Compute,
     params: &PrismParams,
     input: &Path,
     out: &Path,
 ) -> Result<PrismReport> {
+    // Bad parameters fail before the input is read or digested.
     params.options().validate()?;
-    let writer = StageWriter::begin(
-        out,
-        "prism",
-        parameters_json(params),
-        vec![digest_file(input)?],
-        Vec::new(),
-    )?;
-    Ok(run_into(compute, params, input, writer)?.0)
+    let stage = PrismStage {
+        params: params.clone(),
+        input: input.to_path_buf(),
+    };
+    run_stage(&Context::beside(compute, out), &stage, out, Reuse::Never)?;
+    report(out)
 }
 
-/// The stage body, into a writer the caller opened (the pipeline opens it
-/// with the same parameters and input digest, so fingerprints agree).
+/// The report of a prism stage folder, from its `stage.json` counts and
+/// `sweep.csv` (what `omnisplat prism` prints, whether the stage ran or was
+/// up to date).
+pub fn report(stage_dir: &Path) -> Result<PrismReport> {
+    let path = stage_dir.join("stage.json");
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let record: StageRecord = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::bad_file(&path, format!("not a stage record: {e}")))?;
+    let count = |key: &str| {
+        record
+            .counts
+            .get(key)
+            .and_then(|v| v.as_u64())
+            .ok_or_else(|| Error::bad_file(&path, format!("no count {key}: not a prism stage")))
+    };
+    let raw = count("raw_points")?;
+    let kept = count("kept_points")?;
+    let mut sweep = Vec::new();
+    let csv_path = stage_dir.join("sweep.csv");
+    if csv_path.is_file() {
+        let bad = |e: &dyn std::fmt::Display| {
+            Error::bad_file(&csv_path, format!("not a PRISM sweep table: {e}"))
+        };
+        let mut reader = csv::Reader::from_path(&csv_path).map_err(|e| bad(&e))?;
+        for row in reader.records() {
+            let row = row.map_err(|e| bad(&e))?;
+            let field = |i: usize| row.get(i).ok_or_else(|| bad(&"a row is short"));
+            let number = |i: usize| -> Result<u64> { field(i)?.parse().map_err(|e| bad(&e)) };
+            let (n, kept) = (number(0)?, number(1)?);
+            sweep.push(SweepRow {
+                n: u32::try_from(n).map_err(|e| bad(&e))?,
+                kept,
+                // Recomputed exactly; the table rounds it to six digits.
+                reduction_ratio: reduction(raw, kept),
+                ply_bytes: number(3)?,
+                file: field(4)?.to_string(),
+            });
+        }
+    }
+    Ok(PrismReport {
+        raw_points: raw,
+        kept_points: kept,
+        bins_occupied: count("bins_occupied")?,
+        reduction_ratio: reduction(raw, kept),
+        dropped_non_finite: count("dropped_non_finite")?,
+        sweep,
+    })
+}
+
+/// The stage body, into `writer`.
 pub fn run_into(
     compute: &Compute,
     params: &PrismParams,
     input: &Path,
-    mut writer: StageWriter,
-) -> Result<(PrismReport, StageRecord)> {
+    writer: &mut StageWriter,
+) -> Result<PrismReport> {
     let options = params.options();
     options.validate()?;
     for &n in &params.sweep {
@@ -274,6 +350,5 @@ pub fn run_into(
         bins = report.bins_occupied,
         "prism done"
     );
-    let record = writer.commit(compute)?;
-    Ok((report, record))
+    Ok(report)
 }

@@ -47,6 +47,7 @@ use crate::sfm::matching::{
 };
 use crate::sfm::rig::{extract_rig, RigFeatures};
 use crate::sfm::tracks;
+use crate::stages::{Context, Stage};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SfmParams {
@@ -225,7 +226,96 @@ fn round(x: f64, digits: i32) -> f64 {
     (x * s).round() / s
 }
 
-/// The stage body. `times` maps frame names to timestamps (ns) when known.
+/// Where the sfm stage finds its cube faces.
+#[derive(Debug, Clone)]
+pub enum SfmSource {
+    /// The run's `cubemap` stage, timed by `ingest`; with a TUM trajectory
+    /// of `T_world_lidar` at the frame times, the pose accuracy.
+    Run {
+        ground_truth_frames: Option<PathBuf>,
+    },
+    /// A cubemap stage folder given by path (`omnisplat sfm --cubemap`),
+    /// whose `cameras.json` and faces are digested as inputs.
+    Cubemap(PathBuf),
+}
+
+pub struct SfmStage {
+    pub params: SfmParams,
+    pub source: SfmSource,
+}
+
+impl Stage for SfmStage {
+    fn name(&self) -> &'static str {
+        "sfm"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        crate::stages::json(&self.params)
+    }
+
+    fn upstream(&self) -> Vec<&'static str> {
+        match self.source {
+            SfmSource::Run { .. } => vec!["ingest", "cubemap"],
+            SfmSource::Cubemap(_) => Vec::new(),
+        }
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        Ok(match &self.source {
+            SfmSource::Run {
+                ground_truth_frames,
+            } => ground_truth_frames.iter().cloned().collect(),
+            SfmSource::Cubemap(dir) => {
+                let mut files = vec![dir.join("cameras.json")];
+                for k in read_cubemap(dir)? {
+                    files.extend(k.files);
+                }
+                files
+            }
+        })
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        match &self.source {
+            SfmSource::Run {
+                ground_truth_frames,
+            } => {
+                let ingested = ctx.ingested()?;
+                let truth = match ground_truth_frames {
+                    Some(p) => Some(crate::io::trajectory::read_tum(p)?),
+                    None => None,
+                };
+                let truth = truth.as_deref().map(|t| Truth {
+                    world_from_lidar: t,
+                    lidar_from_cam: ingested.log.t_cam_lidar.inverse(),
+                });
+                run_into(
+                    ctx.compute,
+                    &ctx.stage_dir("cubemap"),
+                    &frame_times(&ingested),
+                    truth,
+                    &self.params,
+                    writer,
+                )?;
+            }
+            SfmSource::Cubemap(dir) => {
+                run_into(
+                    ctx.compute,
+                    dir,
+                    &HashMap::new(),
+                    None,
+                    &self.params,
+                    writer,
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The stage body into a writer the caller opened, then committed. When
+/// no pair can initialise the model the failure is recorded in `stage.json`
+/// and returned as an error.
 pub fn run(
     compute: &Compute,
     cubemap_dir: &Path,
@@ -234,6 +324,22 @@ pub fn run(
     params: &SfmParams,
     mut writer: StageWriter,
 ) -> Result<(Option<Reconstruction>, StageRecord)> {
+    let rec = run_into(compute, cubemap_dir, times, truth, params, &mut writer)?;
+    let record = writer.commit(compute)?;
+    Ok((rec, record))
+}
+
+/// The stage body. `times` maps frame names to timestamps (ns) when known.
+/// None (and a recorded [`StageWriter::fail`]ure) when no pair can
+/// initialise the model.
+pub fn run_into(
+    compute: &Compute,
+    cubemap_dir: &Path,
+    times: &HashMap<String, i64>,
+    truth: Option<Truth>,
+    params: &SfmParams,
+    writer: &mut StageWriter,
+) -> Result<Option<Reconstruction>> {
     let keyframes = read_cubemap(cubemap_dir)?;
     let face_size = keyframes[0].size;
     let orb = OrbParams {
@@ -305,24 +411,14 @@ pub fn run(
             writer.count("sfm_rec_ratio", 0.0);
             writer.count("initialisation_failed", 1);
             writer.warn(format!("SfM could not initialise: {}", failure.0));
-            writer.commit(compute)?;
-            return Err(Error::Stage(format!(
-                "sfm on {}: {} (recorded in the stage's stage.json)",
-                cubemap_dir.display(),
-                failure.0
-            )));
+            writer.fail(failure.0);
+            return Ok(None);
         }
     };
     writer.count("initialisation_failed", 0);
     let frames: Vec<String> = keyframes.iter().map(|k| k.frame.clone()).collect();
     report(
-        &mut writer,
-        &rec,
-        &features,
-        &frames,
-        &textured,
-        face_size,
-        params,
+        writer, &rec, &features, &frames, &textured, face_size, params,
     )?;
     let registered: Vec<usize> = (0..rec.poses.len())
         .filter(|&k| rec.poses[k].is_some())
@@ -381,7 +477,7 @@ pub fn run(
     model
         .validate()
         .map_err(|e| Error::Stage(format!("sfm: exported model is inconsistent: {e}")))?;
-    write_model(&mut writer, &model)?;
+    write_model(writer, &model)?;
     let images = writer.dir().join("images");
     std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
     for &k in &registered {
@@ -410,8 +506,7 @@ pub fn run(
         points = rec.points.len(),
         "sfm done"
     );
-    let record = writer.commit(compute)?;
-    Ok((Some(rec), record))
+    Ok(Some(rec))
 }
 
 /// One registered keyframe in `poses.json`.
@@ -657,17 +752,70 @@ pub fn frame_times(ingested: &crate::stages::ingest::IngestedLog) -> HashMap<Str
         .collect()
 }
 
+/// The sfm stage as an import of an external COLMAP model (`omnisplat sfm
+/// --import MODEL [--images DIR]`): the model's files and the images it
+/// names are its inputs.
+pub struct SfmImportStage {
+    pub model: PathBuf,
+    pub images: Option<PathBuf>,
+}
+
+impl Stage for SfmImportStage {
+    fn name(&self) -> &'static str {
+        "sfm"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        serde_json::json!({ "import": self.model, "images": self.images })
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        let mut files = Vec::new();
+        for name in ["cameras", "images", "points3D"] {
+            for ext in ["bin", "txt"] {
+                let p = self.model.join(format!("{name}.{ext}"));
+                if p.is_file() {
+                    files.push(p);
+                }
+            }
+        }
+        if let Some(dir) = &self.images {
+            // Missing images are left to the stage body, which names them.
+            let model = crate::io::colmap::read(&self.model)?;
+            files.extend(
+                model
+                    .images
+                    .values()
+                    .map(|i| dir.join(&i.name))
+                    .filter(|p| p.is_file()),
+            );
+        }
+        Ok(files)
+    }
+
+    fn run(&self, _ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        import_into(&self.model, self.images.as_deref(), writer)
+    }
+}
+
 /// Bring an external SfM instead: read a COLMAP model (binary or text;
 /// PINHOLE / SIMPLE_PINHOLE cameras only, other models are refused by
 /// name), check its integrity, and write it as this stage's
 /// `sparse/0` (both formats), with `images/` copied from `images` when
-/// given (every image the model names must be there).
+/// given (every image the model names must be there). Into a writer the
+/// caller opened, then committed.
 pub fn import(
     compute: &Compute,
     model_dir: &Path,
     images: Option<&Path>,
     mut writer: StageWriter,
 ) -> Result<StageRecord> {
+    import_into(model_dir, images, &mut writer)?;
+    writer.commit(compute)
+}
+
+/// The import's body.
+fn import_into(model_dir: &Path, images: Option<&Path>, writer: &mut StageWriter) -> Result<()> {
     let model = crate::io::colmap::read(model_dir)?;
     model
         .validate()
@@ -688,7 +836,7 @@ pub fn import(
             copies.push((src, image.name.clone()));
         }
     }
-    write_model(&mut writer, &model)?;
+    write_model(writer, &model)?;
     if !copies.is_empty() {
         let dir = writer.dir().join("images");
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -705,5 +853,5 @@ pub fn import(
         "observations",
         model.points.values().map(|p| p.track.len()).sum::<usize>(),
     );
-    writer.commit(compute)
+    Ok(())
 }
