@@ -24,11 +24,14 @@ use crate::gpu::{Compute, CostModel, KernelTime, Traffic};
 use crate::io::atomic::{ensure_writable_dir, write_atomic};
 
 /// Bump when a stage's outputs change meaning, so old runs are recomputed.
-pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts2");
+/// (artifacts3: a stage that fails on valid input says so in `failure`,
+/// which a reused record must repeat.)
+pub const FORMAT_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+artifacts3");
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
 pub struct FileDigest {
-    /// Relative to the stage folder for outputs; as given for inputs.
+    /// Relative to the stage folder for outputs; absolute (canonical) for
+    /// inputs, so a run folder means the same from any current directory.
     pub path: String,
     pub bytes: u64,
     pub sha256: String,
@@ -62,15 +65,43 @@ pub struct StageRecord {
     pub kernel_device_seconds: std::collections::BTreeMap<String, KernelTime>,
     pub device: String,
     pub warnings: Vec<String>,
+    /// Why the stage could not produce its result on valid input (e.g. SfM
+    /// with no pair to initialise from). The record is published so the
+    /// failure is not recomputed, but committing it, or reusing it, is an
+    /// error that repeats this reason.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+}
+
+impl StageRecord {
+    /// The error a recorded failure stands for (None for a stage that succeeded).
+    pub fn failure_error(&self, stage_dir: &Path, reused: bool) -> Option<Error> {
+        self.failure.as_ref().map(|why| {
+            Error::Stage(format!(
+                "{}{}: {why} (recorded in {})",
+                self.stage,
+                if reused {
+                    " (up to date, unchanged input)"
+                } else {
+                    ""
+                },
+                stage_dir.join("stage.json").display()
+            ))
+        })
+    }
 }
 
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// SHA-256 of a file, streamed.
+/// SHA-256 of a file, streamed, under its canonical path: a stage's record
+/// of its inputs (and its fingerprint) must not depend on the directory the
+/// command was started from. ([`StageWriter::commit`] names outputs relative
+/// to the stage folder instead.)
 pub fn digest_file(path: &Path) -> Result<FileDigest> {
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let path = &std::fs::canonicalize(path).map_err(|e| Error::io(path, e))?;
     let mut hasher = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     let mut bytes = 0u64;
@@ -112,6 +143,23 @@ pub fn fingerprint(
         h.update(fp.as_bytes());
     }
     hex(&h.finalize())
+}
+
+/// A CSV table in memory: RFC 4180 quoting where a field needs it (a comma,
+/// a quote or a line break, as in a path or a failure reason), `\n` line
+/// ends, every row as wide as the header.
+pub fn csv_table(
+    header: &[&str],
+    rows: impl IntoIterator<Item = Vec<String>>,
+) -> std::result::Result<Vec<u8>, String> {
+    let mut w = csv::WriterBuilder::new()
+        .terminator(csv::Terminator::Any(b'\n'))
+        .from_writer(Vec::new());
+    w.write_record(header).map_err(|e| e.to_string())?;
+    for row in rows {
+        w.write_record(&row).map_err(|e| e.to_string())?;
+    }
+    w.into_inner().map_err(|e| e.to_string())
 }
 
 /// The record of a stage folder, if it is complete and matches `fingerprint`.
@@ -200,6 +248,7 @@ impl StageWriter {
                 kernel_device_seconds: Default::default(),
                 device: String::new(),
                 warnings: Vec::new(),
+                failure: None,
             },
             output_names: Vec::new(),
             started: Instant::now(),
@@ -245,17 +294,21 @@ impl StageWriter {
         header: &[&str],
         rows: impl IntoIterator<Item = Vec<String>>,
     ) -> Result<()> {
-        let mut text = header.join(",");
-        text.push('\n');
-        for row in rows {
-            text.push_str(&row.join(","));
-            text.push('\n');
-        }
-        self.write(name, text.as_bytes())
+        // A row of the wrong width is a bug in the stage, not bad input.
+        let bytes = csv_table(header, rows)
+            .map_err(|e| Error::Stage(format!("{}: {e}", self.work_dir.join(name).display())))?;
+        self.write(name, &bytes)
     }
 
     pub fn count(&mut self, key: &str, value: impl Into<serde_json::Value>) {
         self.record.counts.insert(key.to_string(), value.into());
+    }
+
+    /// Record that the stage cannot produce its result from this (valid)
+    /// input: [`StageWriter::commit`] still publishes the folder with its
+    /// counts and warnings, then returns the failure as an error.
+    pub fn fail(&mut self, reason: impl Into<String>) {
+        self.record.failure = Some(reason.into());
     }
 
     pub fn warn(&mut self, message: impl Into<String>) {
@@ -265,6 +318,8 @@ impl StageWriter {
     }
 
     /// Digest the outputs, write `stage.json`, and swap the folder into place.
+    /// A stage that recorded a [`StageWriter::fail`]ure is published, then
+    /// reported as an error.
     pub fn commit(mut self, compute: &Compute) -> Result<StageRecord> {
         let mut outputs = Vec::with_capacity(self.output_names.len());
         for name in &self.output_names {
@@ -309,6 +364,63 @@ impl StageWriter {
         if old.exists() {
             std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
         }
-        Ok(self.record.clone())
+        match self.record.failure_error(&self.final_dir, false) {
+            Some(e) => Err(e),
+            None => Ok(self.record.clone()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read_back(bytes: &[u8]) -> Vec<Vec<String>> {
+        csv::ReaderBuilder::new()
+            .has_headers(false)
+            .from_reader(bytes)
+            .records()
+            .map(|r| r.unwrap().iter().map(str::to_string).collect())
+            .collect()
+    }
+
+    #[test]
+    fn csv_fields_with_commas_quotes_and_newlines_round_trip() {
+        let awkward = vec![
+            "/logs/run 3, left/000001.png".to_string(),
+            "he said \"no\"".to_string(),
+            "two\nlines".to_string(),
+        ];
+        let bytes = csv_table(&["path", "reason", "note"], [awkward.clone()]).unwrap();
+        let text = String::from_utf8(bytes.clone()).unwrap();
+        assert!(
+            text.contains("\"/logs/run 3, left/000001.png\"")
+                && text.contains("\"he said \"\"no\"\"\""),
+            "{text}"
+        );
+        assert_eq!(
+            read_back(&bytes),
+            vec![
+                vec!["path".to_string(), "reason".into(), "note".into()],
+                awkward
+            ]
+        );
+    }
+
+    #[test]
+    fn plain_csv_fields_are_written_as_before() {
+        // Tables of numbers and simple names keep the bytes of a plain comma join.
+        let bytes = csv_table(
+            &["frame", "keyframe", "", "overlap"],
+            [vec!["0".into(), "true".into(), "".into(), "0.2500".into()]],
+        )
+        .unwrap();
+        assert_eq!(bytes, b"frame,keyframe,,overlap\n0,true,,0.2500\n");
+    }
+
+    #[test]
+    fn a_csv_row_of_the_wrong_width_is_refused() {
+        let e = csv_table(&["a", "b"], [vec!["1".into()]]).unwrap_err();
+        assert!(e.contains("fields"), "{e}");
     }
 }

@@ -48,12 +48,9 @@ fn record(stage_dir: &Path) -> StageRecord {
 
 fn ingest_err(log: &Path) -> String {
     let out = log.parent().unwrap().join("ingest-out");
-    match ingest::writer_for(log, &out, &IngestParams::default()) {
+    match ingest::run(&Compute::Cpu, log, &IngestParams::default(), &out) {
         Err(e) => e.to_string(),
-        Ok((l, w)) => match ingest::run(&Compute::Cpu, l, &IngestParams::default(), w) {
-            Err(e) => e.to_string(),
-            Ok(_) => panic!("ingest of a bad log succeeded"),
-        },
+        Ok(_) => panic!("ingest of a bad log succeeded"),
     }
 }
 
@@ -107,6 +104,28 @@ fn run_writes_every_stage_and_resumes_only_what_changed() {
             "up to date"
         ]
     );
+
+    // A changed map re-runs what reads it (colorize, and PRISM when the
+    // colours change), not the overlap keyframes or their cube faces.
+    let mut o = options(&log_dir, &run_dir);
+    o.face_size = Some(20);
+    o.odometry.max_points_per_voxel = 19;
+    let map = pipeline::run(&Compute::Cpu, &o).unwrap();
+    assert_eq!(
+        statuses(&map)[..5],
+        ["up to date", "ran", "up to date", "up to date", "ran"]
+    );
+    // Motion keyframes read the map: they, and the faces of the keyframes, re-run with it.
+    o.keyframes.method = omnisplat::stages::keyframes::KeyframeMethod::Motion;
+    pipeline::run(&Compute::Cpu, &o).unwrap();
+    o.odometry.max_points_per_voxel = 18;
+    let motion = pipeline::run(&Compute::Cpu, &o).unwrap();
+    assert_eq!(
+        statuses(&motion)[..5],
+        ["up to date", "ran", "ran", "ran", "ran"]
+    );
+    let mut o = options(&log_dir, &run_dir);
+    o.face_size = Some(20);
 
     // A changed input re-runs everything downstream of it.
     let frame = log_dir.join("stitching/000001.png");
@@ -226,6 +245,80 @@ fn a_run_killed_mid_stage_recovers_without_corrupt_artifacts() {
     );
 }
 
+/// Paths are written into the ingest tables as they are: a log folder whose
+/// name holds a comma and a quote gives quoted fields that read back whole.
+#[test]
+fn csv_tables_quote_paths_with_commas_and_quotes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log_dir = tmp.path().join("drive 3, \"left\"");
+    small_log(&log_dir, 2);
+    let out = tmp.path().join("ingest");
+    let (ingested, _) =
+        ingest::run(&Compute::Cpu, &log_dir, &IngestParams::default(), &out).unwrap();
+    let column = |file: &str, name: &str| -> Vec<String> {
+        let mut r = csv::Reader::from_path(out.join(file)).unwrap();
+        let at = r.headers().unwrap().iter().position(|h| h == name).unwrap();
+        r.records()
+            .map(|row| row.unwrap()[at].to_string())
+            .collect()
+    };
+    let want = |paths: Vec<&Path>| -> Vec<String> {
+        paths.iter().map(|p| p.display().to_string()).collect()
+    };
+    let frames = column("frames.csv", "path");
+    assert!(frames[0].contains("drive 3, \"left\""), "{frames:?}");
+    assert_eq!(
+        frames,
+        want(
+            ingested
+                .log
+                .frames
+                .iter()
+                .map(|f| f.path.as_path())
+                .collect()
+        )
+    );
+    assert_eq!(
+        column("scans.csv", "path"),
+        want(
+            ingested
+                .log
+                .scans
+                .iter()
+                .map(|s| s.path.as_path())
+                .collect()
+        )
+    );
+}
+
+/// What keyframes and colorize read of lidar-map: `trajectory.json` holds
+/// the poses of `trajectory.tum`; a damaged one is an error naming it.
+#[test]
+fn the_lidar_map_trajectory_reads_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log_dir = tmp.path().join("log");
+    small_log(&log_dir, 2);
+    let run_dir = tmp.path().join("run");
+    pipeline::run(&Compute::Cpu, &options(&log_dir, &run_dir)).unwrap();
+    let json = run_dir.join("lidar-map/trajectory.json");
+    let poses = omnisplat::stages::lidar_map::read_trajectory(&json).unwrap();
+    let tum =
+        omnisplat::io::trajectory::read_tum(&run_dir.join("lidar-map/trajectory.tum")).unwrap();
+    assert_eq!(poses.len(), 2);
+    for ((t, p), (t_tum, p_tum)) in poses.iter().zip(&tum) {
+        assert_eq!(t, t_tum);
+        assert!((p.translation - p_tum.translation).length() < 1e-8);
+    }
+    std::fs::write(&json, b"[{\"timestamp_ns\": 1}]").unwrap();
+    let e = omnisplat::stages::lidar_map::read_trajectory(&json)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("trajectory.json") && e.contains("not a lidar-map trajectory"),
+        "{e}"
+    );
+}
+
 #[test]
 fn manifest_logs_with_every_scan_format_ingest() {
     let tmp = tempfile::tempdir().unwrap();
@@ -268,9 +361,9 @@ fn manifest_logs_with_every_scan_format_ingest() {
     )
     .unwrap();
     let out = tmp.path().join("ingest");
-    let (l, w) = ingest::writer_for(&dst, &out, &IngestParams::default()).unwrap();
-    assert_eq!(l.layout, "manifest");
-    let (ingested, record) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, record) =
+        ingest::run(&Compute::Cpu, &dst, &IngestParams::default(), &out).unwrap();
+    assert_eq!(ingested.log.layout, "manifest");
     assert_eq!(ingested.pairing.pairs.len(), 4);
     assert!(ingested.scan_points.iter().all(|&n| n > 1000));
     assert!(record.warnings.is_empty(), "{:?}", record.warnings);
@@ -361,8 +454,7 @@ fn bad_logs_are_clear_errors_or_counted_warnings() {
     )
     .unwrap();
     let out = tmp.path().join("nan_out");
-    let (l, w) = ingest::writer_for(&d, &out, &IngestParams::default()).unwrap();
-    let (ingested, rec) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, rec) = ingest::run(&Compute::Cpu, &d, &IngestParams::default(), &out).unwrap();
     assert_eq!(rec.counts["dropped_non_finite_points"], 2);
     assert_eq!(rec.counts["empty_scans"], 1);
     assert_eq!(rec.warnings.len(), 3, "{:?}", rec.warnings);
@@ -373,8 +465,7 @@ fn bad_logs_are_clear_errors_or_counted_warnings() {
     std::fs::write(d.join("LIDAR.csv"), "0\n1000000000\n2000000000\n").unwrap();
     std::fs::write(d.join("CAM.csv"), "10000000\n1400000000\n2040000000\n").unwrap();
     let out = tmp.path().join("far_out");
-    let (l, w) = ingest::writer_for(&d, &out, &IngestParams::default()).unwrap();
-    let (ingested, _) = ingest::run(&Compute::Cpu, l, &IngestParams::default(), w).unwrap();
+    let (ingested, _) = ingest::run(&Compute::Cpu, &d, &IngestParams::default(), &out).unwrap();
     assert_eq!(ingested.pairing.unmatched_frames, vec![1]);
     assert_eq!(ingested.pairing.unused_scans, vec![1]);
 }
@@ -433,21 +524,18 @@ fn a_map_that_no_frame_sees_is_an_error_naming_the_calibration() {
     };
     let map_dir = run_dir.join("lidar-map");
     write_scan(&map_dir.join("map.ply"), &cloud, ScanFormat::Ply).unwrap();
-    let writer = omnisplat::artifacts::StageWriter::begin(
-        &tmp.path().join("c"),
-        "colorize",
-        serde_json::json!({}),
-        vec![],
-        vec![],
-    )
-    .unwrap();
-    let err = omnisplat::stages::colorize::run(
-        &Compute::Cpu,
-        &ingested,
-        &map_dir,
-        &Default::default(),
-        None,
-        writer,
+    // The colorize stage of that run, written beside it.
+    let stage = omnisplat::stages::colorize::ColorizeStage {
+        options: Default::default(),
+        gt_colours: None,
+        ground_truth: None,
+    };
+    let out = tmp.path().join("c");
+    let err = omnisplat::stages::run_stage(
+        &omnisplat::stages::Context::new(&Compute::Cpu, &run_dir),
+        &stage,
+        &out,
+        omnisplat::stages::Reuse::Never,
     )
     .unwrap_err()
     .to_string();
@@ -456,7 +544,7 @@ fn a_map_that_no_frame_sees_is_an_error_naming_the_calibration() {
         "{err}"
     );
     assert!(
-        !tmp.path().join("c").exists(),
+        !out.exists() && !tmp.path().join("c.partial").exists(),
         "a failed stage left an output folder"
     );
 }
