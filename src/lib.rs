@@ -10,6 +10,7 @@ pub mod gpu;
 pub mod io;
 pub mod kernels;
 pub mod lidar;
+pub mod linalg;
 pub mod log;
 pub mod pipeline;
 pub mod progress;

@@ -8,7 +8,7 @@
 use glam::{DMat3, DQuat, DVec3};
 use serde::Serialize;
 
-use crate::lidar::linalg::symmetric_eigen;
+use crate::linalg::symmetric_eigen;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Sim3 {

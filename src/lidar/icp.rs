@@ -22,10 +22,10 @@
 
 use glam::{DQuat, DVec3};
 
-use super::linalg::{solve_well_conditioned, Mat6, Vec6};
 use crate::error::Result;
 use crate::geometry::pose::Se3;
 use crate::kernels::voxel_grid::{NeighbourIndex, NONE};
+use crate::linalg::{solve_well_conditioned, Mat6, Vec6};
 
 #[derive(Debug, Clone, Copy)]
 pub struct IcpOptions {
@@ -232,9 +232,11 @@ pub fn register_cpu(
             break; // too few matches: keep the prior
         }
         let neg: Vec6 = eq.jtr.map(|v| -v);
-        let (dx, dropped, axes) = solve_well_conditioned(&eq.jtj, &neg, options.degeneracy_ratio);
-        result.degenerate_directions = result.degenerate_directions.max(dropped);
-        result.degenerate_axes |= axes;
+        let solved = solve_well_conditioned(&eq.jtj, &neg, options.degeneracy_ratio);
+        let dx = solved.x;
+        result.degenerate_directions = result.degenerate_directions.max(solved.dropped);
+        // Six unknowns: the mask has bits 0..6 only, so it fits the u8.
+        result.degenerate_axes |= solved.dropped_axes as u8;
         pose = apply_increment(&pose, &dx);
         result.pose = pose;
         let step: f64 = dx.iter().map(|v| v * v).sum::<f64>().sqrt();

@@ -3,7 +3,6 @@
 //! k-d tree reference (CPU), through `NeighbourIndex`.
 
 pub mod icp;
-pub mod linalg;
 pub mod odometry;
 pub mod outliers;
 pub mod voxel_map;

@@ -109,7 +109,7 @@ pub fn plane_normal(pts: &[DVec3]) -> Option<DVec3> {
             }
         }
     }
-    let (values, vectors) = super::linalg::symmetric_eigen(&c);
+    let (values, vectors) = crate::linalg::symmetric_eigen(&c);
     if values[0] > 0.05 * values[1] || values[1] <= 1e-12 {
         return None;
     }

@@ -17,11 +17,9 @@
 
 use glam::{DMat3, DQuat, DVec3};
 
-use super::ransac::{
-    levenberg_marquardt, ransac, rotation_from_correlation, skew, svd3, Normal, RansacParams,
-};
+use super::ransac::{levenberg_marquardt, ransac, skew, Normal, RansacParams};
 use crate::geometry::pose::Se3;
-use crate::lidar::linalg::symmetric_eigen;
+use crate::linalg::{rotation_from_correlation, svd3, symmetric_eigen};
 
 /// Linear 8-point estimate of `E` from `>= 8` bearing pairs, projected onto
 /// the essential manifold (singular values `1, 1, 0`, so `|E|_F = sqrt 2`).

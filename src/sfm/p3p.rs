@@ -22,10 +22,9 @@
 
 use glam::{DMat3, DQuat, DVec3};
 
-use super::ransac::{
-    angle_between, levenberg_marquardt, ransac, rotation_from_correlation, Normal, RansacParams,
-};
+use super::ransac::{angle_between, levenberg_marquardt, ransac, Normal, RansacParams};
 use crate::geometry::pose::Se3;
+use crate::linalg::rotation_from_correlation;
 
 /// Up to four `cam_from_world` poses mapping each `points[i]` onto the ray
 /// of `bearings[i]` with positive depth. Empty for degenerate input

@@ -1,8 +1,9 @@
 #![allow(clippy::needless_range_loop)] // matrix code reads best indexed
 
 //! Seeded, deterministic RANSAC shared by the spherical SfM solvers
-//! (essential matrix, P3P), plus the few small numerics they share
-//! (a 3x3 SVD with proper rotations, a symmetric solve, Levenberg-Marquardt).
+//! (essential matrix, P3P), plus the small refinement they share
+//! (Levenberg-Marquardt on a few unknowns; its linear algebra, and the SVD
+//! the solvers use, are in [`crate::linalg`]).
 //!
 //! Determinism: sample `j` of iteration `i` is drawn from
 //! `hash3(seed, i, j)`, hypotheses of a batch may be fitted and scored in
@@ -14,7 +15,7 @@
 use glam::{DMat3, DVec3};
 use rayon::prelude::*;
 
-use crate::lidar::linalg::symmetric_eigen;
+use crate::linalg::solve_well_conditioned;
 use crate::synth::rng::{hash3, unit};
 
 /// Parameters of a robust fit. All errors are angles in radians, measured on
@@ -233,108 +234,6 @@ pub(crate) fn skew(v: DVec3) -> DMat3 {
     )
 }
 
-/// SVD `m = U diag(s) V^T` with `U`, `V` proper rotations (det +1) and
-/// `s[0] >= s[1] >= |s[2]|`; the sign of `det(m)` is carried by `s[2]`.
-///
-/// One-sided (Hestenes) Jacobi: plane rotations on the right orthogonalise
-/// the columns of `m`, whose norms are then the singular values. Unlike an
-/// eigen decomposition of `m^T m` this does not square the condition
-/// number, which matters for thin triangles (a P3P sample of nearly
-/// collinear points) where `s[1] << s[0]`.
-pub(crate) fn svd3(m: &DMat3) -> (DMat3, [f64; 3], DMat3) {
-    let mut a = [m.x_axis, m.y_axis, m.z_axis];
-    let mut v = [DVec3::X, DVec3::Y, DVec3::Z];
-    for _sweep in 0..40 {
-        let mut rotated = false;
-        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
-            let alpha = a[p].length_squared();
-            let beta = a[q].length_squared();
-            let gamma = a[p].dot(a[q]);
-            if gamma.abs() <= 1e-17 * (alpha * beta).sqrt() || gamma == 0.0 {
-                continue;
-            }
-            rotated = true;
-            let zeta = (beta - alpha) / (2.0 * gamma);
-            let t = zeta.signum() / (zeta.abs() + (1.0 + zeta * zeta).sqrt());
-            let c = 1.0 / (1.0 + t * t).sqrt();
-            let s = c * t;
-            let (ap, aq) = (a[p], a[q]);
-            a[p] = ap * c - aq * s;
-            a[q] = ap * s + aq * c;
-            let (vp, vq) = (v[p], v[q]);
-            v[p] = vp * c - vq * s;
-            v[q] = vp * s + vq * c;
-        }
-        if !rotated {
-            break;
-        }
-    }
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&i, &j| a[j].length_squared().total_cmp(&a[i].length_squared()));
-    let [i1, i2, i3] = order;
-    let (s1, s2) = (a[i1].length(), a[i2].length());
-    let v1 = v[i1];
-    let v2 = v[i2];
-    // Keep V proper; the third singular value takes the sign instead.
-    let v3 = if v1.cross(v2).dot(v[i3]) < 0.0 {
-        -v[i3]
-    } else {
-        v[i3]
-    };
-    let u1 = if s1 > 1e-300 { a[i1] / s1 } else { DVec3::X };
-    let u2 = if s2 > 1e-300 * s1.max(1.0) && s2 > 1e-14 * s1 {
-        let w = a[i2] / s2;
-        (w - u1 * u1.dot(w)).normalize_or_zero()
-    } else {
-        DVec3::ZERO
-    };
-    let u2 = if u2 == DVec3::ZERO {
-        u1.any_orthonormal_vector()
-    } else {
-        u2
-    };
-    let u3 = u1.cross(u2);
-    let s3 = u3.dot(*m * v3);
-    (
-        DMat3::from_cols(u1, u2, u3),
-        [s1, s2, s3],
-        DMat3::from_cols(v1, v2, v3),
-    )
-}
-
-/// The rotation `R` maximising `sum dst_i . (R src_i)` given the correlation
-/// `m = sum dst_i src_i^T` (Kabsch / Wahba): `R = U V^T` of the proper SVD.
-pub(crate) fn rotation_from_correlation(m: &DMat3) -> DMat3 {
-    let (u, _, v) = svd3(m);
-    u * v.transpose()
-}
-
-/// Solve the symmetric positive semi-definite system `a x = b` in its eigen
-/// basis, leaving directions with eigenvalue below `1e-12 * max` at zero
-/// (gauge freedoms, unobservable directions). `None` if `a` is zero or not
-/// finite.
-pub(crate) fn solve_symmetric<const N: usize>(a: &[[f64; N]; N], b: &[f64; N]) -> Option<[f64; N]> {
-    if a.iter().flatten().chain(b.iter()).any(|v| !v.is_finite()) {
-        return None;
-    }
-    let (values, vectors) = symmetric_eigen::<N>(a);
-    let max = values[N - 1];
-    if max <= 0.0 {
-        return None;
-    }
-    let mut x = [0.0; N];
-    for k in 0..N {
-        if values[k] <= 1e-12 * max {
-            continue;
-        }
-        let proj: f64 = (0..N).map(|r| vectors[r][k] * b[r]).sum();
-        for r in 0..N {
-            x[r] += vectors[r][k] * proj / values[k];
-        }
-    }
-    Some(x)
-}
-
 /// Normal equations of a least-squares problem at one state.
 pub(crate) struct Normal<const N: usize> {
     /// Cost whose decrease decides whether a step is accepted.
@@ -371,9 +270,18 @@ pub(crate) fn levenberg_marquardt<const N: usize, S>(
                 a[k][k] += mu * current.jtj[k][k].max(1e-12);
             }
             let rhs = current.jtr.map(|v| -v);
-            let Some(step) = solve_symmetric(&a, &rhs) else {
+            // Solved in the eigen basis, so gauge freedoms and unobservable
+            // directions (eigenvalue below 1e-12 of the largest) stay put.
+            // Every direction dropped means `a` has no positive eigenvalue
+            // (not a damped JᵀJ, whose diagonal is at least 1e-24): no step.
+            if a.iter().flatten().chain(&rhs).any(|v| !v.is_finite()) {
                 return state;
-            };
+            }
+            let solved = solve_well_conditioned(&a, &rhs, 1e-12);
+            if solved.dropped == N {
+                return state;
+            }
+            let step = solved.x;
             let next_state = apply(&state, &step);
             match eval(&next_state) {
                 Some(next) if next.cost < current.cost => {
@@ -400,7 +308,6 @@ pub(crate) fn levenberg_marquardt<const N: usize, S>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::DQuat;
 
     #[test]
     fn samples_are_distinct_in_range_seeded_and_uniform() {
@@ -473,26 +380,6 @@ mod tests {
         assert_eq!(again.model.to_bits(), r.model.to_bits());
         assert_eq!(again.inliers, r.inliers);
         assert!(ransac(0, 1, &params, |_| vec![0.0], |_: &f64, _| 0.0).is_none());
-    }
-
-    #[test]
-    fn svd3_is_proper_and_reconstructs() {
-        let r1 = DMat3::from_quat(DQuat::from_scaled_axis(DVec3::new(0.3, -1.2, 0.5)));
-        let r2 = DMat3::from_quat(DQuat::from_scaled_axis(DVec3::new(-2.0, 0.1, 0.7)));
-        for s in [[3.0, 2.0, 1.0], [2.0, 2.0, 0.0], [5.0, 1.0, -0.5]] {
-            let m = r1 * DMat3::from_diagonal(DVec3::from_array(s)) * r2.transpose();
-            let (u, got, v) = svd3(&m);
-            assert!((u.determinant() - 1.0).abs() < 1e-12);
-            assert!((v.determinant() - 1.0).abs() < 1e-12);
-            let back = u * DMat3::from_diagonal(DVec3::from_array(got)) * v.transpose();
-            assert!((back - m).abs_diff_eq(DMat3::ZERO, 1e-9), "{s:?}");
-            for k in 0..3 {
-                assert!((got[k] - s[k]).abs() < 1e-9, "{s:?} {got:?}");
-            }
-        }
-        let fit =
-            rotation_from_correlation(&(r1 * DMat3::from_diagonal(DVec3::new(4.0, 3.0, 0.0))));
-        assert!(fit.abs_diff_eq(r1, 1e-9));
     }
 
     #[test]

@@ -13,7 +13,7 @@ use glam::DVec3;
 
 use super::ransac::{angle_between, levenberg_marquardt, Normal};
 use crate::geometry::pose::Se3;
-use crate::lidar::linalg::symmetric_eigen;
+use crate::linalg::symmetric_eigen;
 
 /// Rays closer than this to parallel (smallest over largest eigenvalue of
 /// the midpoint normal matrix, about `theta^2 / 4` for two rays `theta`

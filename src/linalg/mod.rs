@@ -1,0 +1,29 @@
+//! Dense linear algebra for the small, fixed-size systems of the geometry
+//! solvers.
+//!
+//! The solvers work on 3x3 to 9x9 matrices (Kabsch and essential-matrix
+//! SVDs, ICP and RANSAC-refinement normal equations, Horn's 4x4 quaternion
+//! matrix). They used to carry their own copies; this module is the one
+//! home, split by concern:
+//!
+//! * [`eigen`]: the symmetric eigen decomposition (cyclic Jacobi) and the
+//!   least-squares solve in its basis that leaves unconstrained directions
+//!   at zero (ICP degeneracy, LM gauge freedoms, triangulation).
+//! * [`svd`]: the 3x3 SVD with proper rotations, and the Kabsch rotation
+//!   from a correlation matrix built on it.
+//!
+//! Our own code rather than nalgebra or faer: the sizes are tiny and known at
+//! compile time (const-generic arrays, no allocation), and each routine's
+//! operation order is fixed, which the bit-identical artifacts rely on; a
+//! library's kernels may change their blocking or summation order between
+//! versions or with the CPU's vector width.
+
+pub mod eigen;
+pub mod svd;
+
+pub use eigen::{solve_well_conditioned, symmetric_eigen, EigenSolve};
+pub use svd::{rotation_from_correlation, svd3};
+
+/// The normal equations of a 6-DoF (SE(3)) Gauss-Newton step.
+pub type Mat6 = [[f64; 6]; 6];
+pub type Vec6 = [f64; 6];
