@@ -13,7 +13,7 @@ use glam::DVec3;
 
 use super::ransac::{angle_between, levenberg_marquardt, Normal};
 use crate::geometry::pose::Se3;
-use crate::linalg::symmetric_eigen;
+use crate::linalg::solve_well_conditioned;
 
 /// Rays closer than this to parallel (smallest over largest eigenvalue of
 /// the midpoint normal matrix, about `theta^2 / 4` for two rays `theta`
@@ -53,15 +53,14 @@ pub fn triangulate(views: &[(Se3, DVec3)]) -> Option<DVec3> {
         }
         rhs += c - d * d.dot(c);
     }
-    let (values, vectors) = symmetric_eigen::<3>(&a);
-    if !(values[0] > MIN_CONDITION * values[2]) {
+    // A dropped direction is the depth along (nearly) parallel rays. The
+    // largest eigenvalue is at least 4/3 (the trace is twice the number of
+    // rays), so the solver's 1e-300 floor never applies.
+    let solved = solve_well_conditioned(&a, &rhs.to_array(), MIN_CONDITION);
+    if solved.dropped > 0 {
         return None;
     }
-    let mut x = DVec3::ZERO;
-    for k in 0..3 {
-        let v = DVec3::new(vectors[0][k], vectors[1][k], vectors[2][k]);
-        x += v * (v.dot(rhs) / values[k]);
-    }
+    let x = DVec3::from_array(solved.x);
     let bases: Vec<(DVec3, DVec3, DVec3)> = views
         .iter()
         .map(|(_, b)| {
