@@ -3,7 +3,7 @@
 //!
 //! The solvers work on 3x3 to 9x9 matrices (Kabsch and essential-matrix
 //! SVDs, ICP and RANSAC-refinement normal equations, Horn's 4x4 quaternion
-//! matrix). They used to carry their own copies; this module is the one
+//! matrix, the 8x8 homography system). They used to carry their own copies; this module is the one
 //! home, split by concern:
 //!
 //! * [`eigen`]: the symmetric eigen decomposition (cyclic Jacobi) and the
@@ -11,6 +11,8 @@
 //!   at zero (ICP degeneracy, LM gauge freedoms, triangulation).
 //! * [`svd`]: the 3x3 SVD with proper rotations, and the Kabsch rotation
 //!   from a correlation matrix built on it.
+//! * [`gauss`]: Gauss-Jordan elimination with partial pivoting for a square
+//!   system that is not symmetric.
 //!
 //! Our own code rather than nalgebra or faer: the sizes are tiny and known at
 //! compile time (const-generic arrays, no allocation), and each routine's
@@ -19,9 +21,11 @@
 //! versions or with the CPU's vector width.
 
 pub mod eigen;
+pub mod gauss;
 pub mod svd;
 
 pub use eigen::{solve_well_conditioned, symmetric_eigen, EigenSolve};
+pub use gauss::solve_gauss_jordan;
 pub use svd::{rotation_from_correlation, svd3};
 
 /// The normal equations of a 6-DoF (SE(3)) Gauss-Newton step.

@@ -1,43 +1,28 @@
-#![allow(clippy::needless_range_loop)] // elimination reads best indexed
-
 //! Planar homographies: the 4-point direct linear solution and a seeded
 //! RANSAC over matched pixel pairs. Keyframe selection measures frame
 //! overlap with it (the share of matches a single homography explains).
 
 use glam::{DMat3, DVec2, DVec3};
 
+use crate::linalg::solve_gauss_jordan;
 use crate::synth::rng::{hash3, unit};
 
 /// H with h33 = 1 mapping the four `src` points onto `dst`, if they are in
 /// general position.
 pub fn from_four(src: &[DVec2; 4], dst: &[DVec2; 4]) -> Option<DMat3> {
     // Unknowns h11 h12 h13 h21 h22 h23 h31 h32; two equations per pair.
-    let mut a = [[0.0f64; 9]; 8];
+    let mut a = [[0.0f64; 8]; 8];
+    let mut b = [0.0f64; 8];
     for k in 0..4 {
         let (x, y, u, v) = (src[k].x, src[k].y, dst[k].x, dst[k].y);
-        a[2 * k] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
-        a[2 * k + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+        a[2 * k] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y];
+        a[2 * k + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y];
+        (b[2 * k], b[2 * k + 1]) = (u, v);
     }
-    // Gaussian elimination with partial pivoting.
-    for col in 0..8 {
-        let pivot = (col..8).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if a[pivot][col].abs() < 1e-12 {
-            return None;
-        }
-        a.swap(col, pivot);
-        for row in 0..8 {
-            if row != col {
-                let f = a[row][col] / a[col][col];
-                for c in col..9 {
-                    a[row][c] -= f * a[col][c];
-                }
-            }
-        }
-    }
-    let h: Vec<f64> = (0..8).map(|i| a[i][8] / a[i][i]).collect();
-    if h.iter().any(|v| !v.is_finite()) {
-        return None;
-    }
+    // An absolute pivot floor suits pixel coordinates (entries of 1 to about
+    // 1e6): a pivot below 1e-12 is a degenerate sample, such as three
+    // collinear points, not a small scale.
+    let h = solve_gauss_jordan(a, b, 1e-12)?;
     Some(DMat3::from_cols(
         DVec3::new(h[0], h[3], h[6]),
         DVec3::new(h[1], h[4], h[7]),
