@@ -1,10 +1,11 @@
 //! Dense linear algebra for the small, fixed-size systems of the geometry
-//! solvers.
+//! solvers, and the one dense factorisation bundle adjustment needs.
 //!
 //! The solvers work on 3x3 to 9x9 matrices (Kabsch and essential-matrix
 //! SVDs, ICP and RANSAC-refinement normal equations, Horn's 4x4 quaternion
-//! matrix, the 8x8 homography system). They used to carry their own copies; this module is the one
-//! home, split by concern:
+//! matrix, the 8x8 homography system), plus bundle adjustment's reduced
+//! camera system (dense, up to 12,000 unknowns). They used to carry their
+//! own copies; this module is the one home, split by concern:
 //!
 //! * [`eigen`]: the symmetric eigen decomposition (cyclic Jacobi) and the
 //!   least-squares solve in its basis that leaves unconstrained directions
@@ -13,6 +14,8 @@
 //!   from a correlation matrix built on it.
 //! * [`gauss`]: Gauss-Jordan elimination with partial pivoting for a square
 //!   system that is not symmetric.
+//! * [`cholesky`]: the blocked, thread-count-independent Cholesky of a
+//!   row-major n x n matrix, its solve, and the 3x3 SPD inverse.
 //!
 //! Our own code rather than nalgebra or faer: the sizes are tiny and known at
 //! compile time (const-generic arrays, no allocation), and each routine's
@@ -20,10 +23,12 @@
 //! library's kernels may change their blocking or summation order between
 //! versions or with the CPU's vector width.
 
+pub mod cholesky;
 pub mod eigen;
 pub mod gauss;
 pub mod svd;
 
+pub use cholesky::{cholesky, cholesky_solve, cholesky_unblocked, spd_inverse3};
 pub use eigen::{solve_well_conditioned, symmetric_eigen, EigenSolve};
 pub use gauss::solve_gauss_jordan;
 pub use svd::{rotation_from_correlation, svd3};

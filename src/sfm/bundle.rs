@@ -74,6 +74,7 @@
 //! count.
 
 use crate::geometry::pose::Se3;
+use crate::linalg::{cholesky, cholesky_solve, spd_inverse3};
 use glam::{DMat3, DQuat, DVec2, DVec3};
 use rayon::prelude::*;
 
@@ -1064,138 +1065,6 @@ pub fn adjust(problem: &mut Problem, options: &BundleOptions) -> Result<BundleRe
     Ok(report)
 }
 
-// ---------------------------------------------------------------------------
-// Dense linear algebra (row-major, lower triangle).
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0; 4];
-    let mut ca = a.chunks_exact(4);
-    let mut cb = b.chunks_exact(4);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        acc[0] += x[0] * y[0];
-        acc[1] += x[1] * y[1];
-        acc[2] += x[2] * y[2];
-        acc[3] += x[3] * y[3];
-    }
-    let mut tail = 0.0;
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
-        tail += x * y;
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
-}
-
-/// Unblocked in-place Cholesky of the lower triangle of a row-major n×n
-/// matrix; `Err(pivot)` when it is not numerically positive definite.
-fn cholesky_small(a: &mut [f64], n: usize) -> Result<(), usize> {
-    for i in 0..n {
-        for j in 0..=i {
-            let s = a[i * n + j] - dot(&a[i * n..i * n + j], &a[j * n..j * n + j]);
-            if i == j {
-                if !(s > 0.0 && s.is_finite()) {
-                    return Err(i);
-                }
-                a[i * n + i] = s.sqrt();
-            } else {
-                a[i * n + j] = s / a[j * n + j];
-            }
-        }
-    }
-    Ok(())
-}
-
-/// Blocked in-place Cholesky `A = L Lᵀ` of the lower triangle of a row-major
-/// n×n matrix (the strict upper triangle is ignored and left unspecified).
-/// Each entry is updated in a fixed order, so the result does not depend on
-/// the thread count. `Err(pivot)` when not numerically positive definite.
-fn cholesky(a: &mut [f64], n: usize) -> Result<(), usize> {
-    const NB: usize = 64;
-    const ROWS: usize = 8;
-    let mut diag = Vec::with_capacity(NB * NB);
-    let mut panel = Vec::new();
-    let mut k0 = 0;
-    while k0 < n {
-        let k1 = (k0 + NB).min(n);
-        let b = k1 - k0;
-        diag.clear();
-        for r in k0..k1 {
-            diag.extend_from_slice(&a[r * n + k0..r * n + k1]);
-        }
-        cholesky_small(&mut diag, b).map_err(|p| k0 + p)?;
-        for r in 0..b {
-            a[(k0 + r) * n + k0..(k0 + r) * n + k1].copy_from_slice(&diag[r * b..(r + 1) * b]);
-        }
-        if k1 == n {
-            break;
-        }
-        // Panel: rows below the block, solved against L_kkᵀ.
-        panel.clear();
-        for r in k1..n {
-            panel.extend_from_slice(&a[r * n + k0..r * n + k1]);
-        }
-        let l = &diag;
-        panel.par_chunks_mut(b).for_each(|row| {
-            for i in 0..b {
-                let s = row[i] - dot(&l[i * b..i * b + i], &row[..i]);
-                row[i] = s / l[i * b + i];
-            }
-        });
-        for (r, row) in panel.chunks(b).enumerate() {
-            a[(k1 + r) * n + k0..(k1 + r) * n + k1].copy_from_slice(row);
-        }
-        // Trailing update of the lower triangle: A_ij -= P_i · P_j.
-        let pn = &panel;
-        a[k1 * n..]
-            .par_chunks_mut(ROWS * n)
-            .enumerate()
-            .for_each(|(cb, rows)| {
-                let r0 = cb * ROWS;
-                let nr = rows.len() / n;
-                for jr in 0..r0 + nr {
-                    let pj = &pn[jr * b..(jr + 1) * b];
-                    for ir in jr.max(r0)..r0 + nr {
-                        let pi = &pn[ir * b..(ir + 1) * b];
-                        rows[(ir - r0) * n + k1 + jr] -= dot(pi, pj);
-                    }
-                }
-            });
-        k0 = k1;
-    }
-    Ok(())
-}
-
-/// Solve `L Lᵀ x = b` in place given the factor from [`cholesky`].
-fn cholesky_solve(l: &[f64], n: usize, x: &mut [f64]) {
-    for i in 0..n {
-        let s = x[i] - dot(&l[i * n..i * n + i], &x[..i]);
-        x[i] = s / l[i * n + i];
-    }
-    for i in (0..n).rev() {
-        x[i] /= l[i * n + i];
-        let xi = x[i];
-        for k in 0..i {
-            x[k] -= l[i * n + k] * xi;
-        }
-    }
-}
-
-/// Inverse of a symmetric positive-definite 3×3 (row-major) by Cholesky.
-fn spd_inverse3(m: &[f64; 9]) -> Option<[f64; 9]> {
-    let mut l = *m;
-    cholesky_small(&mut l, 3).ok()?;
-    let mut inv = [0.0; 9];
-    for c in 0..3 {
-        let mut e = [0.0; 3];
-        e[c] = 1.0;
-        cholesky_solve(&l, 3, &mut e);
-        for r in 0..3 {
-            inv[r * 3 + c] = e[r];
-        }
-    }
-    inv.iter().all(|v| v.is_finite()).then_some(inv)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1441,42 +1310,6 @@ mod tests {
         let (a, _) = Loss::Huber(1.5).evaluate(2.25 - 1e-12);
         let (b, _) = Loss::Huber(1.5).evaluate(2.25 + 1e-12);
         assert!((a - b).abs() < 1e-9);
-    }
-
-    #[test]
-    fn blocked_cholesky_matches_and_fails_cleanly() {
-        let n = 150; // crosses two block boundaries
-        let mut rng = Stream::new(3, 4);
-        let m: Vec<f64> = (0..n * n).map(|_| rng.uniform(-1.0, 1.0)).collect();
-        let mut a = vec![0.0; n * n];
-        for i in 0..n {
-            for j in 0..n {
-                a[i * n + j] = dot(&m[i * n..i * n + n], &m[j * n..j * n + n]);
-            }
-            a[i * n + i] += 1.0;
-        }
-        let x_true: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();
-        let b: Vec<f64> = (0..n).map(|i| dot(&a[i * n..i * n + n], &x_true)).collect();
-        let mut l = a.clone();
-        cholesky(&mut l, n).unwrap();
-        for i in 0..n {
-            for j in 0..=i {
-                let s = dot(&l[i * n..i * n + j + 1], &l[j * n..j * n + j + 1]);
-                assert!((s - a[i * n + j]).abs() < 1e-9 * (1.0 + a[i * n + j].abs()));
-            }
-        }
-        let mut x = b.clone();
-        cholesky_solve(&l, n, &mut x);
-        for i in 0..n {
-            assert!((x[i] - x_true[i]).abs() < 1e-8);
-        }
-        // Indefinite in the second block.
-        let mut bad = a.clone();
-        bad[100 * n + 100] = -1e6;
-        assert_eq!(cholesky(&mut bad, n), Err(100));
-        let mut nan = a;
-        nan[5 * n + 2] = f64::NAN;
-        assert!(cholesky(&mut nan, n).is_err());
     }
 
     #[test]
