@@ -14,8 +14,9 @@
 //!   from a correlation matrix built on it.
 //! * [`gauss`]: Gauss-Jordan elimination with partial pivoting for a square
 //!   system that is not symmetric.
-//! * [`cholesky`]: the blocked, thread-count-independent Cholesky of a
-//!   row-major n x n matrix, its solve, and the 3x3 SPD inverse.
+//! * [`cholesky`](mod@cholesky): the blocked, thread-count-independent
+//!   Cholesky of a row-major n x n matrix, its solve, and the 3x3 SPD
+//!   inverse.
 //!
 //! Our own code rather than nalgebra or faer: the sizes are tiny and known at
 //! compile time (const-generic arrays, no allocation), and each routine's
