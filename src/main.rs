@@ -80,6 +80,10 @@ enum Command {
         /// Probability that a LiDAR return is lost.
         #[arg(long, default_value_t = 0.01)]
         dropout: f64,
+        /// Write the sweeps, LIDAR.csv, calibration and ground truth only, no ERP
+        /// frames (the same sweeps as a full synthesis): paper-length logs in seconds.
+        #[arg(long)]
+        lidar_only: bool,
     },
     /// Read a log (PAIR-360 layout or manifest.json), check its scans, pair frames with scans.
     Ingest {
@@ -381,11 +385,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             range_sigma,
             max_range,
             dropout,
+            lidar_only,
         } => {
             let mut params = omnisplat::synth::SynthParams {
                 frames,
                 erp_width,
                 seed,
+                lidar_only,
                 ..Default::default()
             };
             params.lidar.range_sigma_m = range_sigma;

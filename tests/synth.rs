@@ -219,3 +219,58 @@ fn bad_parameters_are_errors() {
     p.erp_width = 101;
     assert!(synth::run(&p, dir.path()).is_err());
 }
+
+/// `lidar_only` skips the ERP frames and writes everything else a LiDAR
+/// pipeline reads as the same bytes as a full synthesis with the same seed.
+#[test]
+fn a_lidar_only_log_has_the_full_logs_sweeps_and_no_frames() {
+    let full = tempfile::tempdir().unwrap();
+    let lidar = tempfile::tempdir().unwrap();
+    synth::run(&small_params(5), full.path()).unwrap();
+    let params = SynthParams {
+        lidar_only: true,
+        ..small_params(5)
+    };
+    let report = synth::run(&params, lidar.path()).unwrap();
+    assert_eq!((report.frames, report.scans), (0, 3));
+    let (ff, fl) = (files_of(full.path()), files_of(lidar.path()));
+    let shared = [
+        "pcd/000000.pcd",
+        "pcd/000001.pcd",
+        "pcd/000002.pcd",
+        "LIDAR.csv",
+        "calibration.json",
+        "gt/rig_scans.csv",
+        "gt/rig_scans.tum",
+        "gt/T_cam_lidar.json",
+        "gt/surface_samples.ply",
+    ];
+    for name in shared {
+        let k = Path::new(name);
+        assert!(fl.contains_key(k), "{name} missing from the LiDAR-only log");
+        assert!(
+            fl[k] == ff[k],
+            "{name} differs between the full and the LiDAR-only log"
+        );
+    }
+    // Nothing of the frames: no images, no CAM.csv, no frame ground truth.
+    for k in fl.keys() {
+        let name = k.to_string_lossy();
+        assert!(
+            shared.contains(&name.as_ref()) || name == "gt/synth.json",
+            "unexpected file {name} in the LiDAR-only log"
+        );
+    }
+    assert!(!lidar.path().join("stitching").exists());
+    // It reads back as a log with sweeps and no frames.
+    let log = log::open(lidar.path()).unwrap();
+    assert_eq!((log.frames.len(), log.scans.len()), (0, 3));
+    let times = |l: &log::Log| l.scans.iter().map(|s| s.timestamp_ns).collect::<Vec<_>>();
+    assert_eq!(times(&log), times(&log::open(full.path()).unwrap()));
+    // Complete for its own parameters only.
+    assert!(synth::is_complete(lidar.path(), &params));
+    assert!(!synth::is_complete(lidar.path(), &small_params(5)));
+    // Without LIDAR.csv nothing would time the sweeps: an error, not a panic.
+    std::fs::remove_file(lidar.path().join("LIDAR.csv")).unwrap();
+    assert!(log::open(lidar.path()).is_err());
+}

@@ -2,6 +2,10 @@
 //! (sweeps), `CAM.csv` (frame timestamps), a calibration JSON, and
 //! optionally `LIDAR.csv` (sweep timestamps; without it sweep i is taken to
 //! share frame i's timestamp, so the counts must match).
+//!
+//! A LiDAR-only log (`omnisplat synth --lidar-only`) has no `stitching/`
+//! folder: it has no frames, needs no `CAM.csv`, and must time its sweeps
+//! with `LIDAR.csv`.
 
 use std::path::Path;
 
@@ -13,10 +17,25 @@ use crate::error::{Error, Result};
 pub const CALIBRATION_NAMES: [&str; 2] = ["calibration.json", "calib.json"];
 
 pub fn open(root: &Path) -> Result<Log> {
-    let images = list_files(&root.join("stitching"), &["png", "jpg", "jpeg"])?;
+    let stitching = root.join("stitching");
     let scans = list_files(&root.join("pcd"), &["pcd"])?;
     let cam_csv = root.join("CAM.csv");
-    let cam_times = read_timestamps(&cam_csv)?;
+    let lidar_csv = root.join("LIDAR.csv");
+    let lidar_only = !stitching.exists() && !cam_csv.exists();
+    if lidar_only && !lidar_csv.exists() {
+        return Err(Error::bad_file(
+            root,
+            "a log without stitching/ and CAM.csv (LiDAR only) needs LIDAR.csv to time its scans",
+        ));
+    }
+    let (images, cam_times) = if lidar_only {
+        (Vec::new(), Vec::new())
+    } else {
+        (
+            list_files(&stitching, &["png", "jpg", "jpeg"])?,
+            read_timestamps(&cam_csv)?,
+        )
+    };
     if cam_times.len() != images.len() {
         return Err(Error::bad_file(
             &cam_csv,
@@ -27,7 +46,6 @@ pub fn open(root: &Path) -> Result<Log> {
             ),
         ));
     }
-    let lidar_csv = root.join("LIDAR.csv");
     let scan_times = if lidar_csv.exists() {
         let t = read_timestamps(&lidar_csv)?;
         if t.len() != scans.len() {

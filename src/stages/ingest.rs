@@ -123,7 +123,9 @@ pub fn run(
     pairing.unused_scans = (0..log.scans.len())
         .filter(|s| !pairing.pairs.iter().any(|p| p.scan == *s))
         .collect();
-    if pairing.pairs.is_empty() {
+    if log.frames.is_empty() {
+        writer.warn("a LiDAR-only log: no frames to pair with the scans");
+    } else if pairing.pairs.is_empty() {
         return Err(Error::bad_file(
             &log.root,
             format!(

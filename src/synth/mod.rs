@@ -9,6 +9,12 @@
 //! calibration.json      T_cam_lidar (LiDAR -> panorama frame) and the camera model
 //! gt/                   ground truth the pipeline never reads
 //! ```
+//!
+//! With [`SynthParams::lidar_only`] the ERP frames are not rendered: the log
+//! has no `stitching/` and no `CAM.csv` (nor the frames' ground truth), and
+//! its sweeps, `LIDAR.csv`, calibration and the sweeps' ground truth are the
+//! same bytes as a full synthesis with the same parameters would write. That
+//! makes paper-length logs for odometry cheap.
 
 pub mod lidar;
 pub mod render;
@@ -34,12 +40,17 @@ pub const EPOCH_NS: i64 = 1_700_000_000_000_000_000;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SynthParams {
+    /// Frames, and as many sweeps (one per 100 ms).
     pub frames: u32,
     pub erp_width: u32,
     pub seed: u64,
     pub lidar: lidar::LidarModel,
     /// Ground-truth surface samples per square metre.
     pub gt_samples_per_m2: f64,
+    /// Sweeps, timestamps, calibration and ground truth only: no ERP frames.
+    /// Left out of `synth.json` when false, so full logs record what they did.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub lidar_only: bool,
 }
 
 impl Default for SynthParams {
@@ -50,6 +61,7 @@ impl Default for SynthParams {
             seed: 1,
             lidar: lidar::LidarModel::default(),
             gt_samples_per_m2: 4.0,
+            lidar_only: false,
         }
     }
 }
@@ -150,6 +162,7 @@ fn pose_csv_line(index: u32, t_ns: i64, pose: &Se3) -> String {
 #[derive(Debug, Clone, Serialize)]
 pub struct SynthReport {
     pub params: SynthParams,
+    /// ERP frames written (none for a LiDAR-only log).
     pub frames: u32,
     pub scans: u32,
     pub lidar_points: u64,
@@ -174,7 +187,12 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
             params.erp_width
         )));
     }
-    for dir in ["", "stitching", "pcd", "gt"] {
+    let dirs: &[&str] = if params.lidar_only {
+        &["", "pcd", "gt"]
+    } else {
+        &["", "stitching", "pcd", "gt"]
+    };
+    for dir in dirs {
         ensure_writable_dir(&out.join(dir))?;
     }
     let scene = scene::Scene::campus(params.seed);
@@ -194,8 +212,10 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     for i in 0..params.frames {
         let t_frame = frame_time_ns(params.seed, i);
         let rig = trajectory::rig_pose(t_frame);
-        let (image, _) = render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
-        save_png(&out.join("stitching").join(format!("{i:06}.png")), &image)?;
+        if !params.lidar_only {
+            let (image, _) = render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
+            save_png(&out.join("stitching").join(format!("{i:06}.png")), &image)?;
+        }
 
         let t_scan = scan_time_ns(&params.lidar, i);
         let cloud = lidar::sweep(&scene, &params.lidar, params.seed, i as u64, t_scan);
@@ -217,7 +237,9 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     }
     bar.finish_and_clear();
 
-    write_atomic(&out.join("CAM.csv"), cam_csv.as_bytes())?;
+    if !params.lidar_only {
+        write_atomic(&out.join("CAM.csv"), cam_csv.as_bytes())?;
+    }
     write_atomic(&out.join("LIDAR.csv"), lidar_csv.as_bytes())?;
     let calibration = Calibration {
         description: "T_cam_lidar maps points from the LiDAR frame into the panorama frame (x right, y down, z forward)",
@@ -234,9 +256,11 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     )?;
 
     let gt = out.join("gt");
-    write_atomic(&gt.join("rig_frames.csv"), gt_frames.as_bytes())?;
+    if !params.lidar_only {
+        write_atomic(&gt.join("rig_frames.csv"), gt_frames.as_bytes())?;
+        write_atomic(&gt.join("rig_frames.tum"), tum_frames.as_bytes())?;
+    }
     write_atomic(&gt.join("rig_scans.csv"), gt_scans.as_bytes())?;
-    write_atomic(&gt.join("rig_frames.tum"), tum_frames.as_bytes())?;
     write_atomic(&gt.join("rig_scans.tum"), tum_scans.as_bytes())?;
     write_atomic(
         &gt.join("T_cam_lidar.json"),
@@ -263,7 +287,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
         trajectory::distance(frame_time_ns(params.seed, params.frames - 1) as f64 * 1e-9);
     let report = SynthReport {
         params: params.clone(),
-        frames: params.frames,
+        frames: if params.lidar_only { 0 } else { params.frames },
         scans: params.frames,
         lidar_points,
         gt_surface_samples: samples.len() as u64,
