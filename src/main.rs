@@ -61,7 +61,7 @@ enum Command {
         #[arg(long, default_value = "runs/demo")]
         out: PathBuf,
     },
-    /// Write a synthetic campus log (PAIR-360 layout) with ground truth in gt/.
+    /// Write a synthetic log (PAIR-360 layout: the campus, or a tunnel) with ground truth in gt/.
     Synth {
         #[arg(long)]
         out: PathBuf,
@@ -84,6 +84,10 @@ enum Command {
         /// frames (the same sweeps as a full synthesis): paper-length logs in seconds.
         #[arg(long)]
         lidar_only: bool,
+        /// The world: the campus streets, or a featureless tunnel (a straight smooth
+        /// tube: the degenerate case for LiDAR odometry).
+        #[arg(long, value_enum, default_value_t = omnisplat::synth::scene::SceneKind::Campus)]
+        scene: omnisplat::synth::scene::SceneKind,
     },
     /// Read a log (PAIR-360 layout or manifest.json), check its scans, pair frames with scans.
     Ingest {
@@ -386,12 +390,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             max_range,
             dropout,
             lidar_only,
+            scene,
         } => {
             let mut params = omnisplat::synth::SynthParams {
                 frames,
                 erp_width,
                 seed,
                 lidar_only,
+                scene,
                 ..Default::default()
             };
             params.lidar.range_sigma_m = range_sigma;

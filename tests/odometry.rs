@@ -295,3 +295,97 @@ fn real_scan_pair_registers_close_to_its_ground_truth() {
         "real pair off by {t_err} m, {r_err} deg"
     );
 }
+
+/// `lidar-map` on a LiDAR-only synthetic log of `scene`: ingest, then the
+/// stage, as `omnisplat run` would; returns its record and its scans.csv.
+fn lidar_map_on(
+    scene: synth::scene::SceneKind,
+    frames: u32,
+) -> (omnisplat::artifacts::StageRecord, String) {
+    use omnisplat::artifacts::StageWriter;
+    use omnisplat::stages::{ingest, lidar_map};
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("log");
+    let mut params = synth::SynthParams {
+        frames,
+        seed: 2,
+        lidar_only: true,
+        scene,
+        gt_samples_per_m2: 0.1,
+        ..Default::default()
+    };
+    params.lidar.azimuth_steps = 900;
+    synth::run(&params, &log).unwrap();
+    let run = dir.path().join("run");
+    let ingest_params = ingest::IngestParams::default();
+    let (opened, writer) = ingest::writer_for(&log, &run.join("ingest"), &ingest_params).unwrap();
+    let (ingested, ingest_record) =
+        ingest::run(&Compute::Cpu, opened, &ingest_params, writer).unwrap();
+    assert_eq!(
+        ingested.log.frames.len(),
+        0,
+        "a LiDAR-only log has no frames"
+    );
+    let odometry = OdometryParams::default();
+    let writer = StageWriter::begin(
+        &run.join("lidar-map"),
+        "lidar-map",
+        serde_json::to_value(&odometry).unwrap(),
+        vec![],
+        vec![("ingest".into(), ingest_record.fingerprint)],
+    )
+    .unwrap();
+    let out = lidar_map::run(
+        &Compute::Cpu,
+        &ingested,
+        &odometry,
+        Some(&log.join("gt/rig_scans.tum")),
+        writer,
+    )
+    .unwrap();
+    assert_eq!(out.poses.len(), frames as usize);
+    let csv = std::fs::read_to_string(run.join("lidar-map/scans.csv")).unwrap();
+    (out.record, csv)
+}
+
+/// The featureless tunnel: the stage completes, every sweep that coasted
+/// along the axis is counted with its direction, and stage.json says the
+/// map is prior-dominated. The campus street, with the same code and
+/// sweeps as dense, gets no such warning.
+#[test]
+fn a_featureless_tunnel_is_reported_as_prior_dominated_and_the_street_is_not() {
+    let dominated = |r: &omnisplat::artifacts::StageRecord| {
+        r.warnings.iter().any(|w| w.contains("prior-dominated"))
+    };
+    let frames = 10;
+    let (tunnel, csv) = lidar_map_on(synth::scene::SceneKind::Tunnel, frames);
+    let along = tunnel.counts["coasting_scans_tx"].as_u64().unwrap();
+    // The CSV names the direction of every sweep counted.
+    let rows_tx = csv.lines().skip(1).filter(|l| l.contains(",tx,")).count() as u64;
+    eprintln!(
+        "tunnel: {along} of {frames} sweeps coasted along the axis; counts {:?}",
+        tunnel.counts
+    );
+    assert_eq!(rows_tx, along, "{csv}");
+    assert!(
+        along as f64 > omnisplat::stages::lidar_map::PRIOR_DOMINATED_SHARE * frames as f64,
+        "{csv}"
+    );
+    for other in ["rx", "ry", "rz", "ty", "tz"] {
+        assert_eq!(
+            tunnel.counts[&format!("coasting_scans_{other}")],
+            0,
+            "{other} is constrained in the tunnel: {csv}"
+        );
+    }
+    assert_eq!(tunnel.counts["prior_dominated"], true);
+    assert!(dominated(&tunnel), "{:?}", tunnel.warnings);
+
+    let (street, csv) = lidar_map_on(synth::scene::SceneKind::Campus, frames);
+    eprintln!("street: counts {:?}", street.counts);
+    assert_eq!(street.counts["prior_dominated"], false, "{csv}");
+    assert!(!dominated(&street), "{:?}", street.warnings);
+    // And it is measured, not coasted: the ground truth agrees (measured:
+    // 0.052 m over the 4.3 m of these 10 sweeps).
+    assert!(street.counts["ate_rmse_m"].as_f64().unwrap() < 0.1, "{csv}");
+}

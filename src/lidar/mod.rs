@@ -4,6 +4,7 @@
 
 pub mod icp;
 pub mod linalg;
+pub mod localizability;
 pub mod odometry;
 pub mod outliers;
 pub mod voxel_map;

@@ -15,6 +15,7 @@ use glam::DVec3;
 use serde::Serialize;
 
 use super::icp::{register, IcpOptions, MapView};
+use super::localizability::{keep_prior_along, Localizability};
 use super::voxel_map::{voxel_downsample, VoxelMap};
 use crate::error::Result;
 use crate::geometry::pose::Se3;
@@ -64,9 +65,19 @@ pub struct ScanResult {
     pub correspondences: usize,
     pub rmse_m: f64,
     pub threshold_m: f64,
+    /// Directions kept from the motion prior: the most the ICP dropped in
+    /// any iteration, or the ones the sweep's surfaces leave unconstrained
+    /// at the solution ([`Localizability`]), whichever are more.
     pub degenerate_directions: usize,
-    /// Which unknowns they were, as [`super::icp::axis_names`] spells them.
+    /// Which unknowns they were, as [`super::icp::axis_names`] spells them
+    /// (both tests' directions together).
     pub degenerate_axes: String,
+    /// The same as a mask over [rx, ry, rz, tx, ty, tz].
+    #[serde(skip)]
+    pub degenerate_mask: u8,
+    /// The weakest rotation and translation shares of the sweep's
+    /// [`Localizability`] at the solution (NaN when not measured).
+    pub weakest_share: (f64, f64),
     /// Why the motion prior was used instead of ICP, if it was.
     pub used_prior: Option<String>,
     /// Mid-sweep pose in the internal frame (see [`Odometry::trajectory`]).
@@ -199,6 +210,8 @@ impl Odometry {
             threshold_m: max_distance,
             degenerate_directions: 0,
             degenerate_axes: String::new(),
+            degenerate_mask: 0,
+            weakest_share: (f64::NAN, f64::NAN),
             used_prior: None,
             pose: prediction,
         };
@@ -231,12 +244,31 @@ impl Odometry {
             result.correspondences = icp.correspondences;
             result.rmse_m = icp.rmse;
             result.degenerate_directions = icp.degenerate_directions;
-            result.degenerate_axes = super::icp::axis_names(icp.degenerate_axes);
+            result.degenerate_mask = icp.degenerate_axes;
             if icp.correspondences < p.min_source_points / 2 {
                 result.used_prior = Some(format!("only {} correspondences", icp.correspondences));
             } else {
                 result.pose = icp.pose;
+                // Directions the surfaces under the registered sweep do not
+                // pin keep the prior, whatever the ICP's rows made of them.
+                let moved: Vec<DVec3> = source
+                    .iter()
+                    .map(|&q| icp.pose.transform_point(q))
+                    .collect();
+                if let Some(l) = Localizability::measure(&moved, icp.pose.translation, &self.map) {
+                    let (rotations, translations) = l.unconstrained();
+                    if !rotations.is_empty() || !translations.is_empty() {
+                        result.pose =
+                            keep_prior_along(&prediction, &icp.pose, &rotations, &translations);
+                    }
+                    result.degenerate_directions = result
+                        .degenerate_directions
+                        .max(rotations.len() + translations.len());
+                    result.degenerate_mask |= l.unconstrained_axes();
+                    result.weakest_share = l.weakest();
+                }
             }
+            result.degenerate_axes = super::icp::axis_names(result.degenerate_mask);
         }
 
         // Adaptive threshold: how far the prediction was from the estimate,

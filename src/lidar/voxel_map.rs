@@ -93,11 +93,19 @@ impl VoxelMap {
     }
 }
 
-/// Normal of the best-fit plane of `pts`, if they are many and flat enough.
-pub fn plane_normal(pts: &[DVec3]) -> Option<DVec3> {
-    if pts.len() < 6 {
-        return None;
+impl VoxelMap {
+    /// The plane normal of `p`'s voxel, if it is planar (see
+    /// [`super::localizability`]).
+    pub fn plane_normal_at(&self, p: DVec3) -> Option<DVec3> {
+        plane_normal(self.cells.get(&voxel_key(p, self.voxel))?)
     }
+}
+
+/// Fewer points than this in a voxel give no plane (nor direction).
+const MIN_PLANE_POINTS: usize = 6;
+
+/// The (unnormalised) covariance of `pts` about their mean.
+fn covariance(pts: &[DVec3]) -> [[f64; 3]; 3] {
     let mean = pts.iter().copied().sum::<DVec3>() / pts.len() as f64;
     let mut c = [[0.0f64; 3]; 3];
     for p in pts {
@@ -109,7 +117,15 @@ pub fn plane_normal(pts: &[DVec3]) -> Option<DVec3> {
             }
         }
     }
-    let (values, vectors) = super::linalg::symmetric_eigen(&c);
+    c
+}
+
+/// Normal of the best-fit plane of `pts`, if they are many and flat enough.
+pub fn plane_normal(pts: &[DVec3]) -> Option<DVec3> {
+    if pts.len() < MIN_PLANE_POINTS {
+        return None;
+    }
+    let (values, vectors) = super::linalg::symmetric_eigen(&covariance(pts));
     if values[0] > 0.05 * values[1] || values[1] <= 1e-12 {
         return None;
     }

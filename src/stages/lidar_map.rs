@@ -27,6 +27,35 @@ struct PoseRow {
     pose: Se3,
 }
 
+/// The map is called prior-dominated when more than this share of its
+/// sweeps kept some direction from the motion prior (`stage.json` then
+/// carries a warning that says which).
+pub const PRIOR_DOMINATED_SHARE: f64 = 0.5;
+
+/// Per-direction counts of the sweeps that coasted on the motion prior
+/// (`coasting_scans_<rx|ry|rz|tx|ty|tz>`; a sweep registered on the prior
+/// alone counts in all six), and the prior-dominated warning.
+fn record_coasting(writer: &mut StageWriter, per_axis: &[usize; 6], any: usize, scans: usize) {
+    writer.count("coasting_scans", any);
+    let mut dominated = Vec::new();
+    for (k, &n) in per_axis.iter().enumerate() {
+        let name = crate::lidar::icp::axis_names(1 << k);
+        writer.count(&format!("coasting_scans_{name}"), n);
+        if n as f64 > PRIOR_DOMINATED_SHARE * scans as f64 {
+            dominated.push(format!("{name} in {n}"));
+        }
+    }
+    writer.count("prior_dominated", !dominated.is_empty());
+    if !dominated.is_empty() {
+        writer.warn(format!(
+            "the map is prior-dominated: more than {:.0} % of the {scans} sweeps kept a direction \
+             from the motion prior ({}); the trajectory there is extrapolated, not measured",
+            100.0 * PRIOR_DOMINATED_SHARE,
+            dominated.join(", ")
+        ));
+    }
+}
+
 pub struct LidarMapOutput {
     pub poses: Vec<(i64, Se3)>,
     pub error: Option<TrajectoryError>,
@@ -58,6 +87,7 @@ pub fn run(
     let mut rows = Vec::new();
     let mut prior_used = 0;
     let mut degenerate = 0;
+    let (mut coasting, mut coasting_any) = ([0usize; 6], 0);
     let bar = crate::progress::bar(scans.len() as u64, "lidar-map");
     for scan in scans {
         let loaded = read_scan(&scan.path)?;
@@ -69,6 +99,15 @@ pub fn run(
                 scan.path.display()
             ));
         }
+        let mask = if r.used_prior.is_some() {
+            0x3f
+        } else {
+            r.degenerate_mask
+        };
+        for (k, n) in coasting.iter_mut().enumerate() {
+            *n += (mask >> k & 1) as usize;
+        }
+        coasting_any += (mask != 0) as usize;
         if r.degenerate_directions > 0 {
             degenerate += 1;
             writer.warn(format!(
@@ -89,6 +128,8 @@ pub fn run(
             format!("{:.4}", r.threshold_m),
             r.degenerate_directions.to_string(),
             r.degenerate_axes.clone(),
+            format!("{:.5}", r.weakest_share.0),
+            format!("{:.5}", r.weakest_share.1),
             r.used_prior.is_some().to_string(),
         ]);
         bar.inc(1);
@@ -127,6 +168,8 @@ pub fn run(
             "threshold_m",
             "degenerate_directions",
             "degenerate_axes",
+            "weakest_rotation_share",
+            "weakest_translation_share",
             "used_prior",
         ],
         rows,
@@ -142,6 +185,7 @@ pub fn run(
     writer.count("map_points", map.len());
     writer.count("prior_used", prior_used);
     writer.count("degenerate_scans", degenerate);
+    record_coasting(&mut writer, &coasting, coasting_any, scans.len());
     let error = match ground_truth {
         Some(path) => {
             let truth = read_tum(path)?;

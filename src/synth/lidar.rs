@@ -8,7 +8,6 @@ use glam::DVec3;
 
 use super::rng::{hash3, normal, unit};
 use super::scene::Scene;
-use super::trajectory::rig_pose;
 use crate::io::pointcloud::PointCloud;
 
 /// Elevation angles of the 32 beams, degrees (VLP-32C datasheet order sorted).
@@ -42,7 +41,8 @@ impl Default for LidarModel {
     }
 }
 
-/// Simulate the sweep that starts at `start_ns` (ns from the log start).
+/// Simulate the sweep that starts at `start_ns` (ns from the log start),
+/// along the scene's drive ([`Scene::rig_pose`]).
 pub fn sweep(
     scene: &Scene,
     model: &LidarModel,
@@ -59,7 +59,7 @@ pub fn sweep(
         .into_par_iter()
         .map(|step| {
             let offset_ns = step * model.sweep_ns / steps;
-            let pose = rig_pose(start_ns + offset_ns);
+            let pose = scene.rig_pose(start_ns + offset_ns);
             // Clockwise seen from above, starting behind the sensor.
             let azimuth = std::f64::consts::PI - std::f64::consts::TAU * step as f64 / steps as f64;
             let mut returns = Vec::with_capacity(VLP32C_ELEVATIONS_DEG.len());

@@ -1,4 +1,5 @@
-//! `omnisplat synth`: a synthetic campus log with ground truth.
+//! `omnisplat synth`: a synthetic log with ground truth, of the campus or
+//! of a featureless tunnel ([`scene::SceneKind`]).
 //!
 //! Output layout (the PAIR-360 dataset's):
 //! ```text
@@ -51,6 +52,13 @@ pub struct SynthParams {
     /// Left out of `synth.json` when false, so full logs record what they did.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub lidar_only: bool,
+    /// The world and its drive; left out of `synth.json` for the campus.
+    #[serde(skip_serializing_if = "is_campus")]
+    pub scene: scene::SceneKind,
+}
+
+fn is_campus(kind: &scene::SceneKind) -> bool {
+    *kind == scene::SceneKind::Campus
 }
 
 impl Default for SynthParams {
@@ -62,6 +70,7 @@ impl Default for SynthParams {
             lidar: lidar::LidarModel::default(),
             gt_samples_per_m2: 4.0,
             lidar_only: false,
+            scene: scene::SceneKind::Campus,
         }
     }
 }
@@ -175,9 +184,12 @@ pub struct SynthReport {
 
 pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     let start = Instant::now();
-    if params.frames == 0 || params.frames > 300 {
+    let max_frames = params.scene.max_frames();
+    if params.frames == 0 || params.frames > max_frames {
         return Err(Error::InvalidArgument(format!(
-            "--frames must be in 1..=300 (the campus ends after about 30 s of driving), got {}",
+            "--frames must be in 1..={max_frames} (the {:?} drive ends after {} s), got {}",
+            params.scene,
+            max_frames / 10,
             params.frames
         )));
     }
@@ -195,7 +207,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     for dir in dirs {
         ensure_writable_dir(&out.join(dir))?;
     }
-    let scene = scene::Scene::campus(params.seed);
+    let scene = scene::Scene::new(params.scene, params.seed);
     let extrinsic = true_extrinsic();
     let lidar_from_cam = extrinsic.inverse();
 
@@ -211,7 +223,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     let bar = crate::progress::bar(params.frames as u64, "synth");
     for i in 0..params.frames {
         let t_frame = frame_time_ns(params.seed, i);
-        let rig = trajectory::rig_pose(t_frame);
+        let rig = scene.rig_pose(t_frame);
         if !params.lidar_only {
             let (image, _) = render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
             save_png(&out.join("stitching").join(format!("{i:06}.png")), &image)?;
@@ -230,7 +242,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
         let _ = writeln!(lidar_csv, "{i},{}", EPOCH_NS + t_scan);
         gt_frames.push_str(&pose_csv_line(i, EPOCH_NS + t_frame, &rig));
         tum_frames.push_str(&tum_line(EPOCH_NS + t_frame, &rig));
-        let scan_pose = trajectory::rig_pose(t_scan);
+        let scan_pose = scene.rig_pose(t_scan);
         gt_scans.push_str(&pose_csv_line(i, EPOCH_NS + t_scan, &scan_pose));
         tum_scans.push_str(&tum_line(EPOCH_NS + t_scan, &scan_pose));
         bar.inc(1);
@@ -268,8 +280,10 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     )?;
 
     // Surface samples around the driven part of the campus.
-    let end = trajectory::rig_pose(frame_time_ns(params.seed, params.frames - 1)).translation;
-    let first = trajectory::rig_pose(0).translation;
+    let end = scene
+        .rig_pose(frame_time_ns(params.seed, params.frames - 1))
+        .translation;
+    let first = scene.rig_pose(0).translation;
     let centre = (first + end) * 0.5;
     let radius = (end - first).truncate().length() * 0.5 + 40.0;
     let samples = scene.surface_samples(centre, radius, params.gt_samples_per_m2);

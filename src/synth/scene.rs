@@ -3,8 +3,14 @@
 //! lawns, trees, lamp poles and parked cars. World frame: metres, x east,
 //! y north, z up; the ground is z = 0.
 //!
+//! The other scene, [`SceneKind::Tunnel`], is the degenerate case for
+//! LiDAR odometry: a straight bored tube along +x with smooth walls and a
+//! flat road, longer than the sensor's range ahead of and behind the drive,
+//! so nothing the sensor sees constrains translation along the axis.
+//!
 //! Everything visible is an analytic primitive (the ground plane, axis-
-//! aligned boxes, vertical cylinders, spheres) in a small BVH. Surface
+//! aligned boxes, vertical cylinders, spheres, the tunnel's bore) in a small
+//! BVH. Surface
 //! colour is a function of the surface point alone (albedo under a fixed
 //! sun, no shadows), so the colour a camera sees and the ground-truth colour
 //! of a LiDAR point on the same surface are the same number.
@@ -12,6 +18,46 @@
 use glam::DVec3;
 
 use super::rng::{fbm, hash3, unit, value_noise, Stream};
+use crate::geometry::pose::Se3;
+
+/// Which world `synth` lays out, and the drive through it.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneKind {
+    /// Two streets, a stop and a left turn (the default).
+    #[default]
+    Campus,
+    /// A straight featureless tube: translation along it is unobservable.
+    Tunnel,
+}
+
+impl SceneKind {
+    /// The most frames (10 Hz) the drive stays inside the scene for.
+    pub fn max_frames(self) -> u32 {
+        match self {
+            // The campus ends after about 30 s of driving.
+            SceneKind::Campus => 300,
+            // 60 s (347 m) and the 100 m range still end inside the tube.
+            SceneKind::Tunnel => 600,
+        }
+    }
+}
+
+/// The tunnel's bore: radius, height of its axis above the road, and the
+/// extent along x (the drive starts at x = 0 and heads along +x).
+pub const TUNNEL_RADIUS: f64 = 5.5;
+pub const TUNNEL_AXIS_Z: f64 = 2.5;
+pub const TUNNEL_X: (f64, f64) = (-150.0, 650.0);
 
 /// Street A runs along +x at y in [-ROAD_HALF, ROAD_HALF]; street B runs
 /// along +y at x in [B_X - ROAD_HALF, B_X + ROAD_HALF]; they meet at the corner.
@@ -37,6 +83,14 @@ pub enum Shape {
         centre: DVec3,
         radius: f64,
     },
+    /// A horizontal bore along x, seen from inside: the cylinder surface of
+    /// `radius` about the line (y, z) = `axis`, for x in `x_range`. Its solid
+    /// is the rock around the bore.
+    Tube {
+        axis: (f64, f64),
+        radius: f64,
+        x_range: (f64, f64),
+    },
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -49,6 +103,8 @@ pub enum Material {
     LampHead,
     Trunk,
     Foliage(u64),
+    /// The tunnel's smooth concrete lining.
+    Lining,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -101,6 +157,14 @@ impl Aabb {
                 min: centre - DVec3::splat(radius),
                 max: centre + DVec3::splat(radius),
             },
+            Shape::Tube {
+                axis: (y, z),
+                radius,
+                x_range: (x0, x1),
+            } => Aabb {
+                min: DVec3::new(x0, y - radius, z - radius),
+                max: DVec3::new(x1, y + radius, z + radius),
+            },
         }
     }
 
@@ -139,6 +203,7 @@ pub struct Scene {
     nodes: Vec<Node>,
     order: Vec<usize>,
     pub seed: u64,
+    pub kind: SceneKind,
 }
 
 /// Sun direction (towards the sun) for the fixed Lambertian shading.
@@ -147,6 +212,44 @@ fn sun() -> DVec3 {
 }
 
 impl Scene {
+    /// Lay out the scene of `kind` from `seed`.
+    pub fn new(kind: SceneKind, seed: u64) -> Scene {
+        match kind {
+            SceneKind::Campus => Scene::campus(seed),
+            SceneKind::Tunnel => Scene::tunnel(seed),
+        }
+    }
+
+    /// `T_world_lidar` of the drive through this scene at `t_ns` (ns from
+    /// the log start).
+    pub fn rig_pose(&self, t_ns: i64) -> Se3 {
+        match self.kind {
+            SceneKind::Campus => super::trajectory::rig_pose(t_ns),
+            SceneKind::Tunnel => super::trajectory::tunnel_pose(t_ns),
+        }
+    }
+
+    /// The tunnel: one smooth bore over a flat road, nothing else. The seed
+    /// only varies the lining's and the road's colour texture.
+    pub fn tunnel(seed: u64) -> Scene {
+        let mut scene = Scene {
+            prims: vec![Prim {
+                shape: Shape::Tube {
+                    axis: (0.0, TUNNEL_AXIS_Z),
+                    radius: TUNNEL_RADIUS,
+                    x_range: TUNNEL_X,
+                },
+                material: Material::Lining,
+            }],
+            nodes: Vec::new(),
+            order: Vec::new(),
+            seed,
+            kind: SceneKind::Tunnel,
+        };
+        scene.build_bvh();
+        scene
+    }
+
     /// Lay out the campus from `seed`.
     pub fn campus(seed: u64) -> Scene {
         let mut prims = Vec::new();
@@ -261,6 +364,7 @@ impl Scene {
             nodes: Vec::new(),
             order: Vec::new(),
             seed,
+            kind: SceneKind::Campus,
         };
         scene.build_bvh();
         scene
@@ -394,7 +498,7 @@ impl Scene {
     /// LiDAR reflectivity in [0, 1] of the surface at a hit.
     pub fn reflectivity(&self, hit: &Hit) -> f64 {
         if hit.prim == GROUND {
-            return match ground_kind(hit.point.x, hit.point.y) {
+            return match self.ground_kind(hit.point.x, hit.point.y) {
                 Ground::Marking => 0.85,
                 Ground::Road => 0.12,
                 Ground::Sidewalk => 0.3,
@@ -410,13 +514,23 @@ impl Scene {
             Material::LampHead => 0.7,
             Material::Trunk => 0.3,
             Material::Foliage(_) => 0.4,
+            Material::Lining => 0.35,
+        }
+    }
+
+    fn ground_kind(&self, x: f64, y: f64) -> Ground {
+        match self.kind {
+            SceneKind::Campus => ground_kind(x, y),
+            // A dashed centre line on the tunnel's road.
+            SceneKind::Tunnel if y.abs() < 0.08 && x.rem_euclid(6.0) < 3.0 => Ground::Marking,
+            SceneKind::Tunnel => Ground::Road,
         }
     }
 
     fn albedo(&self, hit: &Hit) -> [f64; 3] {
         let p = hit.point;
         if hit.prim == GROUND {
-            return ground_albedo(self.seed, p.x, p.y);
+            return ground_albedo(self.seed, self.ground_kind(p.x, p.y), p.x, p.y);
         }
         match self.prims[hit.prim as usize].material {
             Material::Facade(style) => facade_albedo(&style, p, hit.normal),
@@ -433,6 +547,11 @@ impl Scene {
                 let n = fbm(s, p.x * 2.3 + p.z * 1.7, p.y * 2.3 - p.z * 1.1);
                 let m = value_noise(s ^ 5, p.x * 7.0 + p.z * 5.0, p.y * 7.0);
                 [40.0 + 50.0 * n, 85.0 + 70.0 * n + 25.0 * m, 35.0 + 25.0 * m]
+            }
+            Material::Lining => {
+                // Smooth concrete: colour texture only, no geometry.
+                let n = fbm(self.seed ^ 21, p.x * 0.4, (p.y + p.z) * 0.4);
+                grey(125.0 + 35.0 * n)
             }
         }
     }
@@ -533,6 +652,14 @@ fn contains(shape: &Shape, p: DVec3) -> bool {
                 && p.z < base.z + height
         }
         Shape::Sphere { centre, radius } => (p - centre).length() < radius,
+        Shape::Tube {
+            axis: (y, z),
+            radius,
+            x_range: (x0, x1),
+        } => {
+            let (dy, dz) = (p.y - y, p.z - z);
+            p.x > x0 && p.x < x1 && dy * dy + dz * dz > radius * radius
+        }
     }
 }
 
@@ -610,6 +737,33 @@ fn intersect_shape(shape: &Shape, o: DVec3, d: DVec3, t_max: f64) -> Option<(f64
             let t = (-b - disc.sqrt()) / a;
             (t > EPS && t < t_max).then(|| (t, (oc + d * t) / radius))
         }
+        Shape::Tube {
+            axis: (y, z),
+            radius,
+            x_range: (x0, x1),
+        } => {
+            let (oy, oz) = (o.y - y, o.z - z);
+            let a = d.y * d.y + d.z * d.z;
+            if a <= 1e-18 {
+                return None; // parallel to the axis: never reaches the wall
+            }
+            let b = oy * d.y + oz * d.z;
+            let c = oy * oy + oz * oz - radius * radius;
+            let disc = b * b - a * c;
+            if disc < 0.0 {
+                return None;
+            }
+            let root = disc.sqrt();
+            for t in [(-b - root) / a, (-b + root) / a] {
+                let x = o.x + d.x * t;
+                if t > EPS && t < t_max && x >= x0 && x <= x1 {
+                    let n = DVec3::new(0.0, oy + d.y * t, oz + d.z * t) / radius;
+                    // Facing the ray: inwards from inside the bore.
+                    return Some((t, if n.dot(d) > 0.0 { -n } else { n }));
+                }
+            }
+            None
+        }
     }
 }
 
@@ -648,6 +802,22 @@ fn sample_shape(shape: &Shape, rng: &mut Stream, per_m2: f64) -> Vec<(DVec3, DVe
                 let a = rng.uniform(0.0, std::f64::consts::TAU);
                 let n = DVec3::new(a.cos(), a.sin(), 0.0);
                 out.push((base + n * radius + DVec3::Z * rng.uniform(0.0, height), n));
+            }
+        }
+        Shape::Tube {
+            axis: (y, z),
+            radius,
+            x_range: (x0, x1),
+        } => {
+            // The inner surface above the road (below it is buried).
+            for _ in 0..count(std::f64::consts::TAU * radius * (x1 - x0), rng) {
+                let a = rng.uniform(0.0, std::f64::consts::TAU);
+                let x = rng.uniform(x0, x1);
+                let outward = DVec3::new(0.0, a.cos(), a.sin());
+                let p = DVec3::new(x, y, z) + outward * radius;
+                if p.z > 0.0 {
+                    out.push((p, -outward));
+                }
             }
         }
         Shape::Sphere { centre, radius } => {
@@ -711,10 +881,10 @@ fn ground_kind(x: f64, y: f64) -> Ground {
     }
 }
 
-fn ground_albedo(seed: u64, x: f64, y: f64) -> [f64; 3] {
+fn ground_albedo(seed: u64, kind: Ground, x: f64, y: f64) -> [f64; 3] {
     let fine = value_noise(seed ^ 11, x * 9.0, y * 9.0);
     let coarse = fbm(seed ^ 12, x * 0.7, y * 0.7);
-    match ground_kind(x, y) {
+    match kind {
         Ground::Marking => [228.0 + 10.0 * fine, 228.0 + 10.0 * fine, 215.0],
         Ground::Road => grey(55.0 + 22.0 * coarse + 14.0 * fine),
         Ground::Sidewalk => {
@@ -958,6 +1128,48 @@ mod tests {
         let hit = scene.intersect(DVec3::new(0.0, 0.0, 2.0), DVec3::Y, 100.0);
         if let Some(h) = hit {
             assert!(h.point.y > ROAD_HALF, "hit at {:?}", h.point);
+        }
+    }
+
+    #[test]
+    fn the_tunnel_is_a_smooth_bore_with_open_ends_beyond_the_range() {
+        let scene = Scene::tunnel(1);
+        let o = DVec3::new(20.0, 0.0, 1.9);
+        // Sideways and up: the lining, at its radius from the axis.
+        for d in [DVec3::Y, DVec3::NEG_Y, DVec3::Z, DVec3::new(0.3, 0.8, 0.5)] {
+            let hit = scene.intersect(o, d, 100.0).expect("the lining");
+            let r = (hit.point.truncate().y.powi(2) + (hit.point.z - TUNNEL_AXIS_Z).powi(2)).sqrt();
+            assert!((r - TUNNEL_RADIUS).abs() < 1e-9, "hit at radius {r}");
+            assert!(
+                hit.normal.dot(d) < 0.0,
+                "the normal faces away from the ray"
+            );
+            assert_eq!(hit.normal.x, 0.0, "the wall has no slope along the axis");
+        }
+        // Down: the road.
+        assert_eq!(
+            scene.intersect(o, DVec3::NEG_Z, 100.0).unwrap().prim,
+            GROUND
+        );
+        // Along the axis, level: nothing within the sensor's range either way.
+        assert!(scene.intersect(o, DVec3::X, 100.0).is_none());
+        assert!(scene.intersect(o, DVec3::NEG_X, 100.0).is_none());
+        // The drive stays on the axis, inside the bore, for all its frames.
+        let end = scene.rig_pose(SceneKind::Tunnel.max_frames() as i64 * 100_000_000);
+        assert!(end.translation.x + 100.0 < TUNNEL_X.1 && TUNNEL_X.0 < -100.0);
+        assert!(end.translation.y.abs() < 1e-12);
+        // The road outside the bore is buried; the lining's samples are not.
+        assert!(!scene.is_exposed(DVec3::new(10.0, 8.0, 0.0), DVec3::Z));
+        assert!(scene.is_exposed(DVec3::new(10.0, 1.0, 0.0), DVec3::Z));
+        let samples = scene.surface_samples(DVec3::new(20.0, 0.0, 0.0), 30.0, 1.0);
+        assert!(samples.len() > 1000);
+        for (p, _) in &samples {
+            let r = (p.y.powi(2) + (p.z - TUNNEL_AXIS_Z).powi(2)).sqrt();
+            // (a road sample at the foot of the wall may sit a probe's 2 cm out)
+            assert!(
+                p.z >= 0.0 && r <= TUNNEL_RADIUS + 0.02,
+                "sample {p:?} outside the bore"
+            );
         }
     }
 

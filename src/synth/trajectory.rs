@@ -112,6 +112,18 @@ pub fn path(s: f64) -> (f64, f64, f64) {
 pub fn rig_pose(t_ns: i64) -> Se3 {
     let t = t_ns as f64 * 1e-9;
     let (x, y, yaw) = path(distance(t));
+    swaying(t, x, y, yaw)
+}
+
+/// `T_world_lidar` of the tunnel drive: the same speed profile (and stop)
+/// and sway as [`rig_pose`], straight along +x from the origin.
+pub fn tunnel_pose(t_ns: i64) -> Se3 {
+    let t = t_ns as f64 * 1e-9;
+    swaying(t, distance(t), 0.0, 0.0)
+}
+
+/// The pose at (x, y, yaw) at time `t` s, with the sway while moving.
+fn swaying(t: f64, x: f64, y: f64, yaw: f64) -> Se3 {
     let moving = distance(t + 0.05) - distance(t - 0.05).max(0.0) > 1e-6;
     let sway = if moving { 1.0 } else { 0.0 };
     let pitch = sway * 0.004 * (t * 7.3).sin();
