@@ -46,6 +46,35 @@ impl Sim3 {
 /// symmetric matrix: no SVD and no reflection case to patch), then
 /// Umeyama's scale `s = Σ d'·R s' / Σ |s'|²` and `t = d̄ − s R s̄`.
 pub fn align_points(src: &[DVec3], dst: &[DVec3]) -> Option<Sim3> {
+    let (q, cs, cd, var_src) = horn_rotation(src, dst)?;
+    let r = DMat3::from_quat(q);
+    let mut num = 0.0;
+    for (s, d) in src.iter().zip(dst) {
+        num += (*d - cd).dot(r * (*s - cs));
+    }
+    let scale = num / var_src;
+    if !(scale > 0.0 && scale.is_finite()) {
+        return None;
+    }
+    Some(Sim3 {
+        scale,
+        rotation: q,
+        translation: cd - scale * (r * cs),
+    })
+}
+
+/// The rigid motion (no scale: Umeyama's with `s = 1`) minimising
+/// `Σ |dst_i − (R src_i + t)|²`; None where [`align_points`] is. The
+/// rotation is the similarity's (the best rotation does not depend on the
+/// scale), so this is the SE(3) alignment of trajectory evaluation.
+pub fn align_points_rigid(src: &[DVec3], dst: &[DVec3]) -> Option<crate::geometry::pose::Se3> {
+    let (q, cs, cd, _) = horn_rotation(src, dst)?;
+    Some(crate::geometry::pose::Se3::new(q, cd - q * cs))
+}
+
+/// Horn's rotation of `src` onto `dst` about their centroids, the
+/// centroids, and the spread of `src` (see [`align_points`]).
+fn horn_rotation(src: &[DVec3], dst: &[DVec3]) -> Option<(DQuat, DVec3, DVec3, f64)> {
     if src.len() != dst.len() || src.len() < 3 {
         return None;
     }
@@ -86,20 +115,7 @@ pub fn align_points(src: &[DVec3], dst: &[DVec3]) -> Option<Sim3> {
     }
     let q =
         DQuat::from_xyzw(vectors[1][3], vectors[2][3], vectors[3][3], vectors[0][3]).normalize();
-    let r = DMat3::from_quat(q);
-    let mut num = 0.0;
-    for (s, d) in src.iter().zip(dst) {
-        num += (*d - cd).dot(r * (*s - cs));
-    }
-    let scale = num / var_src;
-    if !(scale > 0.0 && scale.is_finite()) {
-        return None;
-    }
-    Some(Sim3 {
-        scale,
-        rotation: q,
-        translation: cd - scale * (r * cs),
-    })
+    Some((q, cs, cd, var_src))
 }
 
 /// The similarity mapping camera poses `src` (`T_a_cam`) onto `dst`
@@ -177,6 +193,38 @@ mod tests {
         for (a, b) in src.iter().zip(&dst) {
             assert!((back.transform_point(*b) - *a).length() < 1e-9);
         }
+    }
+
+    #[test]
+    fn recovers_a_known_rigid_motion_and_fits_the_rest_in_least_squares() {
+        use crate::geometry::pose::Se3;
+        let truth = Se3::new(
+            DQuat::from_euler(glam::EulerRot::ZYX, 0.7, -0.2, 0.4),
+            DVec3::new(-3.0, 2.0, 1.0),
+        );
+        let src = cloud();
+        let dst: Vec<DVec3> = src.iter().map(|p| truth.transform_point(*p)).collect();
+        let t = align_points_rigid(&src, &dst).unwrap();
+        assert!(t.rotation.angle_between(truth.rotation) < 1e-6);
+        assert!((t.translation - truth.translation).length() < 1e-9);
+        // A scaled copy is not a rigid motion: no scale is fitted, and the
+        // rigid fit leaves residuals that a similarity would not.
+        let scaled: Vec<DVec3> = dst.iter().map(|p| *p * 1.5).collect();
+        let t = align_points_rigid(&src, &scaled).unwrap();
+        let rss = |f: &dyn Fn(DVec3) -> DVec3| -> f64 {
+            src.iter()
+                .zip(&scaled)
+                .map(|(a, b)| (f(*a) - *b).length_squared())
+                .sum()
+        };
+        let s = align_points(&src, &scaled).unwrap();
+        assert!((s.scale - 1.5).abs() < 1e-9);
+        assert!(rss(&|p| s.transform_point(p)) < 1e-12);
+        assert!(rss(&|p| t.transform_point(p)) > 1.0);
+        // The centroids still map onto each other.
+        let mean = |v: &[DVec3]| v.iter().sum::<DVec3>() / v.len() as f64;
+        assert!((t.transform_point(mean(&src)) - mean(&scaled)).length() < 1e-9);
+        assert!(align_points_rigid(&src[..2], &scaled[..2]).is_none());
     }
 
     #[test]

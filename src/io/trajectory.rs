@@ -133,6 +133,37 @@ pub fn evaluate(estimate: &[(i64, Se3)], truth: &[(i64, Se3)]) -> Option<Traject
     })
 }
 
+/// Absolute trajectory error after the SE(3) alignment (rotation and
+/// translation, no scale) of the estimated positions onto the true ones, the
+/// usual figure for odometry (evo's `ape --align`).
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct AlignedError {
+    pub matched: usize,
+    pub rmse_m: f64,
+    pub max_m: f64,
+}
+
+/// [`AlignedError`] of `estimate` against `truth`, matched by timestamp;
+/// None for fewer than three matches or positions that span no plane.
+pub fn evaluate_aligned(estimate: &[(i64, Se3)], truth: &[(i64, Se3)]) -> Option<AlignedError> {
+    let lookup: std::collections::HashMap<i64, Se3> = truth.iter().copied().collect();
+    let (est, gt): (Vec<DVec3>, Vec<DVec3>) = estimate
+        .iter()
+        .filter_map(|(t, e)| lookup.get(t).map(|g| (e.translation, g.translation)))
+        .unzip();
+    let fit = crate::geometry::similarity::align_points_rigid(&est, &gt)?;
+    let errors: Vec<f64> = est
+        .iter()
+        .zip(&gt)
+        .map(|(e, g)| (fit.transform_point(*e) - *g).length())
+        .collect();
+    Some(AlignedError {
+        matched: errors.len(),
+        rmse_m: (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt(),
+        max_m: errors.iter().copied().fold(0.0, f64::max),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,5 +183,40 @@ mod tests {
         assert!((back[1].1.translation - DVec3::X).length() < 1e-9);
         let e = evaluate(&back, &poses).unwrap();
         assert!(e.ate_rmse_m < 1e-6 && e.matched == 2);
+    }
+
+    #[test]
+    fn aligned_error_ignores_the_frame_and_measures_the_shape() {
+        // A turning drive, and the same drive seen from another frame with
+        // one pose pushed 0.3 m off.
+        let truth: Vec<(i64, Se3)> = (0..20)
+            .map(|i| {
+                let a = i as f64 * 0.1;
+                (
+                    i,
+                    Se3::new(
+                        DQuat::from_rotation_z(a),
+                        DVec3::new(5.0 * a.sin(), 5.0 * (1.0 - a.cos()), 0.1 * a),
+                    ),
+                )
+            })
+            .collect();
+        let frame = Se3::new(DQuat::from_rotation_z(1.0), DVec3::new(10.0, -4.0, 2.0));
+        let mut estimate: Vec<(i64, Se3)> = truth.iter().map(|(t, p)| (*t, frame * *p)).collect();
+        let e = evaluate_aligned(&estimate, &truth).unwrap();
+        assert!(
+            e.rmse_m < 1e-9 && e.max_m < 1e-9 && e.matched == 20,
+            "{e:?}"
+        );
+        estimate[7].1.translation += DVec3::new(0.0, 0.0, 0.3);
+        let e = evaluate_aligned(&estimate, &truth).unwrap();
+        assert!(
+            e.max_m > 0.25 && e.max_m < 0.3 && e.rmse_m < e.max_m,
+            "{e:?}"
+        );
+        // Unmatched timestamps are left out; too few matches: None.
+        assert!(evaluate_aligned(&estimate[..2], &truth).is_none());
+        let shifted: Vec<(i64, Se3)> = estimate.iter().map(|(t, p)| (t + 1000, *p)).collect();
+        assert!(evaluate_aligned(&shifted, &truth).is_none());
     }
 }
