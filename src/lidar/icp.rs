@@ -206,6 +206,41 @@ pub fn register_cpu(
     kernel: f64,
     options: &IcpOptions,
 ) -> Result<IcpResult> {
+    let nearest = |queries: &[[f32; 3]]| -> Result<Vec<u32>> {
+        Ok(view.index.knn(queries, 1, max_distance as f32)?.index)
+    };
+    register_cpu_with(
+        &nearest,
+        view.points,
+        view.normals,
+        source,
+        initial,
+        max_distance,
+        kernel,
+        options,
+    )
+}
+
+/// A nearest-neighbour search over a map: each query's nearest point.
+pub type NearestFn<'a> = dyn Fn(&[[f32; 3]]) -> Result<Vec<u32>> + 'a;
+
+/// [`register_cpu`] with another nearest-neighbour search: `nearest` gives
+/// each query's nearest map point within `max_distance` (`NONE` if none),
+/// as the [`NeighbourIndex`] would, so the result is the same wherever it
+/// agrees with the index (odometry on the CPU searches its voxel map,
+/// [`super::voxel_map::NearestInMap`], and builds no tree).
+#[allow(clippy::too_many_arguments)]
+pub fn register_cpu_with(
+    nearest: &NearestFn<'_>,
+    points: &[DVec3],
+    normals: Option<&[Option<DVec3>]>,
+    source: &[DVec3],
+    initial: Se3,
+    max_distance: f64,
+    kernel: f64,
+    options: &IcpOptions,
+) -> Result<IcpResult> {
+    let _ = max_distance; // the search's radius; `nearest` applies it
     let mut pose = initial;
     let mut result = IcpResult {
         pose,
@@ -219,8 +254,8 @@ pub fn register_cpu(
     for it in 0..options.max_iterations {
         let moved: Vec<DVec3> = source.iter().map(|&p| pose.transform_point(p)).collect();
         let queries: Vec<[f32; 3]> = moved.iter().map(|p| p.as_vec3().to_array()).collect();
-        let nn = view.index.knn(&queries, 1, max_distance as f32)?;
-        let eq = normal_equations(&pose, &moved, &nn.index, view.points, view.normals, kernel);
+        let nn = nearest(&queries)?;
+        let eq = normal_equations(&pose, &moved, &nn, points, normals, kernel);
         result.iterations = it + 1;
         result.correspondences = eq.count;
         result.rmse = if eq.count > 0 {

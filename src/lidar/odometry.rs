@@ -14,7 +14,7 @@
 use glam::DVec3;
 use serde::Serialize;
 
-use super::icp::{register, IcpOptions, MapView};
+use super::icp::{register, register_cpu_with, IcpOptions, MapView};
 use super::localizability::{keep_prior_along, Localizability};
 use super::voxel_map::{voxel_downsample, VoxelMap};
 use crate::error::Result;
@@ -223,23 +223,38 @@ impl Odometry {
         } else if self.map.is_empty() {
             result.used_prior = Some("the map is empty".into());
         } else {
-            let (map, normals) = self.map.points_with_normals();
-            let map_f32: Vec<[f32; 3]> = map.iter().map(|q| q.as_vec3().to_array()).collect();
-            let index = NeighbourIndex::build(compute, &map_f32, max_distance as f32)?;
+            let (map, normals, near) = self.map.points_with_normals_indexed();
             let normals = p.point_to_plane.then_some(normals.as_slice());
-            let view = MapView {
-                index: &index,
-                points: &map,
-                normals,
+            let icp = match compute {
+                // The map's voxels are the CPU path's index: the same
+                // neighbours as a k-d tree over the map, without building one.
+                Compute::Cpu => register_cpu_with(
+                    &|queries| Ok(near.nearest(queries, max_distance as f32)),
+                    &map,
+                    normals,
+                    &source,
+                    prediction,
+                    max_distance,
+                    sigma / 3.0,
+                    &IcpOptions::default(),
+                )?,
+                Compute::Gpu(_) => {
+                    let index = NeighbourIndex::build(compute, &near.points, max_distance as f32)?;
+                    let view = MapView {
+                        index: &index,
+                        points: &map,
+                        normals,
+                    };
+                    register(
+                        &view,
+                        &source,
+                        prediction,
+                        max_distance,
+                        sigma / 3.0,
+                        &IcpOptions::default(),
+                    )?
+                }
             };
-            let icp = register(
-                &view,
-                &source,
-                prediction,
-                max_distance,
-                sigma / 3.0,
-                &IcpOptions::default(),
-            )?;
             result.iterations = icp.iterations;
             result.correspondences = icp.correspondences;
             result.rmse_m = icp.rmse;
