@@ -92,6 +92,8 @@ pub struct Odometry {
     mid_poses: Vec<Se3>,
     model_sse: f64,
     model_samples: usize,
+    /// The first sweep, kept until the second reveals how to deskew it.
+    first_sweep: Option<PointCloud>,
 }
 
 impl Odometry {
@@ -102,6 +104,7 @@ impl Odometry {
             mid_poses: Vec::new(),
             model_sse: 0.0,
             model_samples: 0,
+            first_sweep: None,
         }
     }
 
@@ -155,31 +158,24 @@ impl Odometry {
         }
     }
 
-    /// Register one sweep. `sweep_ns` is the sweep period (for deskewing).
-    pub fn register_scan(
-        &mut self,
-        compute: &Compute,
+    /// The sweep's points within range, deskewed to its middle by `delta`
+    /// (the motion over one sweep, spread over the firing times), then the
+    /// map-resolution frame and the coarser registration source.
+    fn preprocess(
+        &self,
         cloud: &PointCloud,
+        delta: &Se3,
         sweep_ns: i64,
-    ) -> Result<ScanResult> {
+    ) -> (Vec<DVec3>, Vec<DVec3>) {
         let p = &self.params;
-        let delta = match self.mid_poses.len() {
-            0 | 1 => Se3::IDENTITY,
-            n => self.mid_poses[n - 2].inverse() * self.mid_poses[n - 1],
-        };
-        let prediction = self
-            .mid_poses
-            .last()
-            .map_or(Se3::IDENTITY, |last| *last * delta);
         // Motion from mid-sweep to the point's firing time, s in [-0.5, 0.5] sweeps.
         let motion = |s: f64| {
             if s >= 0.0 {
-                Se3::IDENTITY.interpolate(&delta, s)
+                Se3::IDENTITY.interpolate(delta, s)
             } else {
                 Se3::IDENTITY.interpolate(&delta.inverse(), -s)
             }
         };
-
         let times = cloud.time_offset_ns.as_ref();
         let mut points = Vec::with_capacity(cloud.len());
         for (i, q) in cloud.points.iter().enumerate() {
@@ -199,26 +195,24 @@ impl Odometry {
         }
         let frame = voxel_downsample(&points, 0.5 * p.voxel_m);
         let source = voxel_downsample(&frame, 1.5 * p.voxel_m);
-        let sigma = self.threshold();
-        let max_distance = 3.0 * sigma;
-        let mut result = ScanResult {
-            points_in: cloud.len(),
-            points_source: source.len(),
-            iterations: 0,
-            correspondences: 0,
-            rmse_m: 0.0,
-            threshold_m: max_distance,
-            degenerate_directions: 0,
-            degenerate_axes: String::new(),
-            degenerate_mask: 0,
-            weakest_share: (f64::NAN, f64::NAN),
-            used_prior: None,
-            pose: prediction,
-        };
+        (frame, source)
+    }
 
-        if self.mid_poses.is_empty() {
-            result.pose = Se3::IDENTITY;
-        } else if source.len() < p.min_source_points {
+    /// Register `source` on the map from `prediction` into `result`.
+    fn solve(
+        &self,
+        compute: &Compute,
+        source: &[DVec3],
+        prediction: Se3,
+        sigma: f64,
+        result: &mut ScanResult,
+    ) -> Result<()> {
+        let p = &self.params;
+        let max_distance = 3.0 * sigma;
+        result.pose = prediction;
+        result.points_source = source.len();
+        result.threshold_m = max_distance;
+        if source.len() < p.min_source_points {
             result.used_prior = Some(format!("only {} points after downsampling", source.len()));
         } else if self.map.is_empty() {
             result.used_prior = Some("the map is empty".into());
@@ -232,7 +226,7 @@ impl Odometry {
                     &|queries| Ok(near.nearest(queries, max_distance as f32)),
                     &map,
                     normals,
-                    &source,
+                    source,
                     prediction,
                     max_distance,
                     sigma / 3.0,
@@ -247,7 +241,7 @@ impl Odometry {
                     };
                     register(
                         &view,
-                        &source,
+                        source,
                         prediction,
                         max_distance,
                         sigma / 3.0,
@@ -285,6 +279,78 @@ impl Odometry {
             }
             result.degenerate_axes = super::icp::axis_names(result.degenerate_mask);
         }
+
+        Ok(())
+    }
+
+    /// Register one sweep. `sweep_ns` is the sweep period (for deskewing).
+    ///
+    /// The first two sweeps come before any motion is known, so they cannot
+    /// be deskewed; once the second is registered, both are deskewed with
+    /// the motion it revealed, the map is made again from the first, and
+    /// the second is registered once more. (Left as they were, the first
+    /// sweep's distortion — the rig sways by milliradians within a sweep —
+    /// tilts the map every later sweep is registered on.)
+    pub fn register_scan(
+        &mut self,
+        compute: &Compute,
+        cloud: &PointCloud,
+        sweep_ns: i64,
+    ) -> Result<ScanResult> {
+        let delta = match self.mid_poses.len() {
+            0 | 1 => Se3::IDENTITY,
+            n => self.mid_poses[n - 2].inverse() * self.mid_poses[n - 1],
+        };
+        let prediction = self
+            .mid_poses
+            .last()
+            .map_or(Se3::IDENTITY, |last| *last * delta);
+        let (mut frame, source) = self.preprocess(cloud, &delta, sweep_ns);
+        let sigma = self.threshold();
+        let mut result = ScanResult {
+            points_in: cloud.len(),
+            points_source: source.len(),
+            iterations: 0,
+            correspondences: 0,
+            rmse_m: 0.0,
+            threshold_m: 3.0 * sigma,
+            degenerate_directions: 0,
+            degenerate_axes: String::new(),
+            degenerate_mask: 0,
+            weakest_share: (f64::NAN, f64::NAN),
+            used_prior: None,
+            pose: prediction,
+        };
+        if self.mid_poses.is_empty() {
+            result.pose = Se3::IDENTITY;
+            if self.params.deskew && cloud.time_offset_ns.is_some() && sweep_ns > 0 {
+                self.first_sweep = Some(cloud.clone());
+            }
+        } else {
+            self.solve(compute, &source, prediction, sigma, &mut result)?;
+        }
+        if self.mid_poses.len() == 1 && result.used_prior.is_none() {
+            if let Some(first) = self.first_sweep.take() {
+                let first_pose = self.mid_poses[0];
+                let motion = first_pose.inverse() * result.pose;
+                let (first_frame, _) = self.preprocess(&first, &motion, sweep_ns);
+                self.map = VoxelMap::new(self.params.voxel_m, self.params.max_points_per_voxel);
+                let world: Vec<DVec3> = first_frame
+                    .iter()
+                    .map(|&q| first_pose.transform_point(q))
+                    .collect();
+                self.map.add(&world);
+                let (again_frame, again_source) = self.preprocess(cloud, &motion, sweep_ns);
+                let first_pass = result.clone();
+                self.solve(compute, &again_source, first_pass.pose, sigma, &mut result)?;
+                if result.used_prior.is_some() {
+                    result = first_pass; // the deskewed sweep did not register: keep the first
+                } else {
+                    frame = again_frame;
+                }
+            }
+        }
+        let p = &self.params;
 
         // Adaptive threshold: how far the prediction was from the estimate,
         // as the displacement of a point at max range.
