@@ -3,6 +3,7 @@
 //! k-d tree reference (CPU), through `NeighbourIndex`.
 
 pub mod icp;
+pub mod localizability;
 pub mod odometry;
 pub mod outliers;
 pub mod voxel_map;

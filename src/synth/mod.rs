@@ -1,4 +1,5 @@
-//! `omnisplat synth`: a synthetic campus log with ground truth.
+//! `omnisplat synth`: a synthetic log with ground truth, of the campus or
+//! of a featureless tunnel ([`scene::SceneKind`]).
 //!
 //! Output layout (the PAIR-360 dataset's):
 //! ```text
@@ -9,6 +10,12 @@
 //! calibration.json      T_cam_lidar (LiDAR -> panorama frame) and the camera model
 //! gt/                   ground truth the pipeline never reads
 //! ```
+//!
+//! With [`SynthParams::lidar_only`] the ERP frames are not rendered: the log
+//! has no `stitching/` and no `CAM.csv` (nor the frames' ground truth), and
+//! its sweeps, `LIDAR.csv`, calibration and the sweeps' ground truth are the
+//! same bytes as a full synthesis with the same parameters would write. That
+//! makes paper-length logs for odometry cheap.
 
 pub mod lidar;
 pub mod render;
@@ -34,12 +41,24 @@ pub const EPOCH_NS: i64 = 1_700_000_000_000_000_000;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SynthParams {
+    /// Frames, and as many sweeps (one per 100 ms).
     pub frames: u32,
     pub erp_width: u32,
     pub seed: u64,
     pub lidar: lidar::LidarModel,
     /// Ground-truth surface samples per square metre.
     pub gt_samples_per_m2: f64,
+    /// Sweeps, timestamps, calibration and ground truth only: no ERP frames.
+    /// Left out of `synth.json` when false, so full logs record what they did.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub lidar_only: bool,
+    /// The world and its drive; left out of `synth.json` for the campus.
+    #[serde(skip_serializing_if = "is_campus")]
+    pub scene: scene::SceneKind,
+}
+
+fn is_campus(kind: &scene::SceneKind) -> bool {
+    *kind == scene::SceneKind::Campus
 }
 
 impl Default for SynthParams {
@@ -50,6 +69,8 @@ impl Default for SynthParams {
             seed: 1,
             lidar: lidar::LidarModel::default(),
             gt_samples_per_m2: 4.0,
+            lidar_only: false,
+            scene: scene::SceneKind::Campus,
         }
     }
 }
@@ -150,6 +171,7 @@ fn pose_csv_line(index: u32, t_ns: i64, pose: &Se3) -> String {
 #[derive(Debug, Clone, Serialize)]
 pub struct SynthReport {
     pub params: SynthParams,
+    /// ERP frames written (none for a LiDAR-only log).
     pub frames: u32,
     pub scans: u32,
     pub lidar_points: u64,
@@ -162,9 +184,12 @@ pub struct SynthReport {
 
 pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     let start = Instant::now();
-    if params.frames == 0 || params.frames > 300 {
+    let max_frames = params.scene.max_frames();
+    if params.frames == 0 || params.frames > max_frames {
         return Err(Error::InvalidArgument(format!(
-            "--frames must be in 1..=300 (the campus ends after about 30 s of driving), got {}",
+            "--frames must be in 1..={max_frames} (the {:?} drive ends after {} s), got {}",
+            params.scene,
+            max_frames / 10,
             params.frames
         )));
     }
@@ -174,10 +199,15 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
             params.erp_width
         )));
     }
-    for dir in ["", "stitching", "pcd", "gt"] {
+    let dirs: &[&str] = if params.lidar_only {
+        &["", "pcd", "gt"]
+    } else {
+        &["", "stitching", "pcd", "gt"]
+    };
+    for dir in dirs {
         ensure_writable_dir(&out.join(dir))?;
     }
-    let scene = scene::Scene::campus(params.seed);
+    let scene = scene::Scene::new(params.scene, params.seed);
     let extrinsic = true_extrinsic();
     let lidar_from_cam = extrinsic.inverse();
 
@@ -193,9 +223,11 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     let bar = crate::progress::bar(params.frames as u64, "synth");
     for i in 0..params.frames {
         let t_frame = frame_time_ns(params.seed, i);
-        let rig = trajectory::rig_pose(t_frame);
-        let (image, _) = render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
-        save_png(&out.join("stitching").join(format!("{i:06}.png")), &image)?;
+        let rig = scene.rig_pose(t_frame);
+        if !params.lidar_only {
+            let (image, _) = render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
+            save_png(&out.join("stitching").join(format!("{i:06}.png")), &image)?;
+        }
 
         let t_scan = scan_time_ns(&params.lidar, i);
         let cloud = lidar::sweep(&scene, &params.lidar, params.seed, i as u64, t_scan);
@@ -210,14 +242,16 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
         let _ = writeln!(lidar_csv, "{i},{}", EPOCH_NS + t_scan);
         gt_frames.push_str(&pose_csv_line(i, EPOCH_NS + t_frame, &rig));
         tum_frames.push_str(&tum_line(EPOCH_NS + t_frame, &rig));
-        let scan_pose = trajectory::rig_pose(t_scan);
+        let scan_pose = scene.rig_pose(t_scan);
         gt_scans.push_str(&pose_csv_line(i, EPOCH_NS + t_scan, &scan_pose));
         tum_scans.push_str(&tum_line(EPOCH_NS + t_scan, &scan_pose));
         bar.inc(1);
     }
     bar.finish_and_clear();
 
-    write_atomic(&out.join("CAM.csv"), cam_csv.as_bytes())?;
+    if !params.lidar_only {
+        write_atomic(&out.join("CAM.csv"), cam_csv.as_bytes())?;
+    }
     write_atomic(&out.join("LIDAR.csv"), lidar_csv.as_bytes())?;
     let calibration = Calibration {
         description: "T_cam_lidar maps points from the LiDAR frame into the panorama frame (x right, y down, z forward)",
@@ -234,9 +268,11 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     )?;
 
     let gt = out.join("gt");
-    write_atomic(&gt.join("rig_frames.csv"), gt_frames.as_bytes())?;
+    if !params.lidar_only {
+        write_atomic(&gt.join("rig_frames.csv"), gt_frames.as_bytes())?;
+        write_atomic(&gt.join("rig_frames.tum"), tum_frames.as_bytes())?;
+    }
     write_atomic(&gt.join("rig_scans.csv"), gt_scans.as_bytes())?;
-    write_atomic(&gt.join("rig_frames.tum"), tum_frames.as_bytes())?;
     write_atomic(&gt.join("rig_scans.tum"), tum_scans.as_bytes())?;
     write_atomic(
         &gt.join("T_cam_lidar.json"),
@@ -244,8 +280,10 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     )?;
 
     // Surface samples around the driven part of the campus.
-    let end = trajectory::rig_pose(frame_time_ns(params.seed, params.frames - 1)).translation;
-    let first = trajectory::rig_pose(0).translation;
+    let end = scene
+        .rig_pose(frame_time_ns(params.seed, params.frames - 1))
+        .translation;
+    let first = scene.rig_pose(0).translation;
     let centre = (first + end) * 0.5;
     let radius = (end - first).truncate().length() * 0.5 + 40.0;
     let samples = scene.surface_samples(centre, radius, params.gt_samples_per_m2);
@@ -263,7 +301,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
         trajectory::distance(frame_time_ns(params.seed, params.frames - 1) as f64 * 1e-9);
     let report = SynthReport {
         params: params.clone(),
-        frames: params.frames,
+        frames: if params.lidar_only { 0 } else { params.frames },
         scans: params.frames,
         lidar_points,
         gt_surface_samples: samples.len() as u64,
