@@ -558,6 +558,53 @@ fn the_cpu_and_gpu_extractors_find_the_same_keypoints() {
     }
 }
 
+/// A face is one batch with one wait when its pyramid's survivors fit one
+/// binding (the selection runs on the device); otherwise the extractor
+/// selects on the host between three waits. Both give the CPU's keypoints.
+#[test]
+fn the_device_selection_and_its_host_fallback_agree_with_the_cpu() {
+    let Some(gpu) = common::gpu_or_skip("orb selection fallback") else {
+        return;
+    };
+    let img = campus_face();
+    let params = OrbParams::default();
+    let cpu = extract(&Compute::Cpu, &img, FACE, FACE, &params).unwrap();
+    // One level's f32 arrays fit a binding here, all levels' survivors do not.
+    let capped = Compute::open_with(
+        omnisplat::gpu::DeviceChoice::Gpu,
+        omnisplat::gpu::GpuOptions {
+            binding_cap_bytes: Some(FACE as u64 * FACE as u64 * 4),
+            sentinel: Some(0xDEAD_BEEF),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut waits = Vec::new();
+    for compute in [&gpu, &capped] {
+        let before = compute.traffic().host_waits;
+        let got = extract(compute, &img, FACE, FACE, &params).unwrap();
+        waits.push(compute.traffic().host_waits - before);
+        let key = |f: &Features| -> Vec<(u8, u32, u32)> {
+            f.keypoints
+                .iter()
+                .map(|k| (k.level, k.x.to_bits(), k.y.to_bits()))
+                .collect()
+        };
+        assert_eq!(
+            key(&cpu),
+            key(&got),
+            "keypoints differ ({} waits)",
+            waits.last().unwrap()
+        );
+    }
+    // The pyramid itself is submitted without a wait.
+    assert_eq!(
+        waits,
+        vec![1, 3],
+        "device selection, then the host fallback"
+    );
+}
+
 #[test]
 fn the_extractor_rejects_bad_input_and_handles_tiny_images() {
     let c = Compute::Cpu;
