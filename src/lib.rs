@@ -3,6 +3,7 @@
 //! (`shaders/`, specified in `kernels-spec/`) launched by thin hosts in
 //! [`kernels`], each beside the CPU reference it is checked against.
 
+pub mod align;
 pub mod artifacts;
 pub mod error;
 pub mod geometry;
