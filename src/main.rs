@@ -516,6 +516,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::LidarMap { run, ground_truth } => {
             let stage = stages::lidar_map::LidarMapStage {
                 params: Default::default(),
+                dense_map: Default::default(),
                 ground_truth,
             };
             let record =

@@ -111,6 +111,7 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
         Box::new(IngestStage::open(&options.log, options.ingest.clone())?),
         Box::new(LidarMapStage {
             params: options.odometry.clone(),
+            dense_map: Default::default(),
             ground_truth: options.ground_truth.clone(),
         }),
         Box::new(KeyframesStage {

@@ -330,6 +330,7 @@ fn lidar_map_on(
     );
     let stage = lidar_map::LidarMapStage {
         params: OdometryParams::default(),
+        dense_map: Default::default(),
         ground_truth: Some(log.join("gt/rig_scans.tum")),
     };
     let out = run_stage(

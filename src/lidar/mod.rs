@@ -2,6 +2,7 @@
 //! metric map. The neighbour search is `kernels::voxel_grid` (GPU) or its
 //! k-d tree reference (CPU), through `NeighbourIndex`.
 
+pub mod dense_map;
 pub mod icp;
 pub mod localizability;
 pub mod odometry;

@@ -16,6 +16,7 @@ use crate::geometry::pose::Se3;
 use crate::gpu::Compute;
 use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
 use crate::io::trajectory::{evaluate, read_tum, to_tum, TrajectoryError};
+use crate::lidar::dense_map::{DenseMap, DenseMapParams};
 use crate::lidar::odometry::{Odometry, OdometryParams};
 use crate::stages::ingest::IngestedLog;
 use crate::stages::{Context, Stage};
@@ -33,6 +34,8 @@ struct PoseRow {
 /// trajectory when one is given.
 pub struct LidarMapStage {
     pub params: OdometryParams,
+    /// The dense map for fusion (`dense_map.ply`).
+    pub dense_map: DenseMapParams,
     /// TUM `T_world_lidar` at the sweep times, for ATE / drift.
     pub ground_truth: Option<PathBuf>,
 }
@@ -43,7 +46,9 @@ impl Stage for LidarMapStage {
     }
 
     fn parameters(&self) -> serde_json::Value {
-        crate::stages::json(&self.params)
+        let mut p = crate::stages::json(&self.params);
+        p["dense_map"] = crate::stages::json(&self.dense_map);
+        p
     }
 
     fn upstream(&self) -> Vec<&'static str> {
@@ -60,6 +65,7 @@ impl Stage for LidarMapStage {
             ctx.compute,
             &ingested,
             &self.params,
+            &self.dense_map,
             self.ground_truth.as_deref(),
             writer,
         )?;
@@ -106,6 +112,7 @@ pub fn run(
     compute: &Compute,
     ingested: &IngestedLog,
     params: &OdometryParams,
+    dense_map: &DenseMapParams,
     ground_truth: Option<&Path>,
     writer: &mut StageWriter,
 ) -> Result<LidarMapOutput> {
@@ -221,6 +228,24 @@ pub fn run(
     };
     write_scan(&writer.dir().join("map.ply"), &cloud, ScanFormat::Ply)?;
     writer.record_output("map.ply");
+    // The dense map needs the final poses (the first sweeps are re-deskewed
+    // once the motion is known), so the sweeps are read a second time.
+    let mut dense = DenseMap::new(dense_map.clone())?;
+    let mut with_intensity = true;
+    for scan in scans {
+        let loaded = read_scan(&scan.path)?;
+        with_intensity &= loaded.cloud.intensity.is_some();
+        dense.add_sweep(&loaded.cloud, scan.timestamp_ns, &poses);
+    }
+    let dense_cloud = dense.cloud(with_intensity);
+    write_scan(
+        &writer.dir().join("dense_map.ply"),
+        &dense_cloud,
+        ScanFormat::Ply,
+    )?;
+    writer.record_output("dense_map.ply");
+    writer.count("dense_map_points", dense_cloud.len());
+    writer.count("dense_map_points_in", dense.points_in());
     writer.count("scans", scans.len());
     writer.count("map_points", map.len());
     writer.count("prior_used", prior_used);
