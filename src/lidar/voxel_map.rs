@@ -56,7 +56,8 @@ impl std::hash::Hasher for KeyHasher {
 
 pub type KeyMap<V> = HashMap<VoxelKey, V, std::hash::BuildHasherDefault<KeyHasher>>;
 
-/// A voxel's points and, while they are unchanged, their plane normal.
+/// A voxel's points and, while they and their neighbours' are unchanged,
+/// their plane normal (see [`VoxelMap::add`]).
 #[derive(Default)]
 struct Cell {
     points: Vec<DVec3>,
@@ -83,8 +84,14 @@ impl VoxelMap {
     }
 
     /// Add points (each to its voxel, while it has room); the plane normal
-    /// of every voxel that changed is computed again, the others keep
-    /// theirs (a full voxel never changes again).
+    /// of every voxel that changed, and of its 26 neighbours, is computed
+    /// again, the others keep theirs. A voxel whose own points give no plane
+    /// takes the plane of its 3×3×3 neighbourhood's points when that is
+    /// planar: far from the sensor a ground voxel holds a piece of a single
+    /// scan ring (too few points, or a line), and without a normal its
+    /// point-to-point residuals pull the next sweep's rings onto the map's,
+    /// which the ICP can best do by pitching (a pitch δ moves a ground ring
+    /// at range r by r²δ/h), the pitch bias of issue 11.
     pub fn add(&mut self, points: &[DVec3]) {
         let mut touched = Vec::new();
         for &p in points {
@@ -97,9 +104,47 @@ impl VoxelMap {
         }
         touched.sort_unstable();
         touched.dedup();
-        for key in touched {
+        // A voxel too sparse or too thin for a plane of its own (on the
+        // ground far from the sensor it holds a piece of one scan ring)
+        // takes the plane of its neighbourhood, so a neighbour's change
+        // can change its normal too.
+        let mut affected: Vec<VoxelKey> = Vec::with_capacity(touched.len() * 27);
+        for &(x, y, z) in &touched {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        affected.push((x + dx, y + dy, z + dz));
+                    }
+                }
+            }
+        }
+        affected.sort_unstable();
+        affected.dedup();
+        let mut normals = Vec::with_capacity(affected.len());
+        for &key in &affected {
+            let Some(cell) = self.cells.get(&key) else {
+                continue;
+            };
+            let own = plane_normal(&cell.points);
+            let normal = own.or_else(|| {
+                let mut near = Vec::new();
+                let (x, y, z) = key;
+                for dx in -1..=1 {
+                    for dy in -1..=1 {
+                        for dz in -1..=1 {
+                            if let Some(c) = self.cells.get(&(x + dx, y + dy, z + dz)) {
+                                near.extend_from_slice(&c.points);
+                            }
+                        }
+                    }
+                }
+                plane_normal(&near)
+            });
+            normals.push((key, normal));
+        }
+        for (key, normal) in normals {
             if let Some(cell) = self.cells.get_mut(&key) {
-                cell.normal = plane_normal(&cell.points);
+                cell.normal = normal;
             }
         }
     }
@@ -115,8 +160,9 @@ impl VoxelMap {
     }
 
     /// All points with, where their voxel is planar, the plane's unit normal
-    /// (from the voxel's covariance: the smallest eigenvalue well below the
-    /// middle one). Same order as [`VoxelMap::points`].
+    /// (from the voxel's covariance, or its neighbourhood's where its own
+    /// gives none: the smallest eigenvalue well below the middle one; see
+    /// [`VoxelMap::add`]). Same order as [`VoxelMap::points`].
     pub fn points_with_normals(&self) -> (Vec<DVec3>, Vec<Option<DVec3>>) {
         let mut keys: Vec<&VoxelKey> = self.cells.keys().collect();
         keys.sort();
