@@ -115,7 +115,13 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
         .fold(0.0, f64::max);
     eprintln!("lidar-map: worst position difference {worst:.2e} m");
     assert!(worst < 1e-4, "lidar-map poses differ by {worst} m");
-    assert_eq!(count(&c, "map_points"), count(&g, "map_points"));
+    // A pose 1e-5 m apart can move a point across a voxel boundary, where
+    // the capped map keeps or drops it: the maps agree to a few points.
+    let (mc, mg) = (count(&c, "map_points"), count(&g, "map_points"));
+    assert!(
+        (mc - mg).abs() <= (1e-4 * mc).max(2.0),
+        "lidar-map points: cpu {mc}, gpu {mg}"
+    );
     // The whole ICP loop of a scan runs on the device: one wait per scan
     // (none for the first, which only seeds the map), and only the final
     // state of each registration comes back (96 bytes).
