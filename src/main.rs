@@ -133,6 +133,9 @@ enum Command {
         /// Ground-truth TUM trajectory of the LiDAR at sweep times, for ATE / drift.
         #[arg(long)]
         ground_truth: Option<PathBuf>,
+        /// Voxel of the dense map for fusion (`dense_map.ply`), metres.
+        #[arg(long, default_value_t = 0.05)]
+        dense_voxel: f64,
     },
     /// Choose keyframes of an ingested run: ORB + homography overlap, or LiDAR motion.
     Keyframes {
@@ -513,10 +516,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{row:?}");
             }
         }
-        Command::LidarMap { run, ground_truth } => {
+        Command::LidarMap {
+            run,
+            ground_truth,
+            dense_voxel,
+        } => {
             let stage = stages::lidar_map::LidarMapStage {
                 params: Default::default(),
-                dense_map: Default::default(),
+                dense_map: omnisplat::lidar::dense_map::DenseMapParams {
+                    voxel_m: dense_voxel,
+                    ..Default::default()
+                },
                 ground_truth,
             };
             let record =

@@ -256,6 +256,53 @@ fn a_run_folder_made_with_relative_paths_works_from_another_directory() {
         serde_json::from_slice(&std::fs::read(work.join("run/lidar-map/stage.json")).unwrap())
             .unwrap();
     assert_eq!(record.counts["scans"], 2);
+    // The dense map's voxel is a flag: coarser gives fewer points, and a
+    // voxel that is not a positive length is a clear error.
+    let dense =
+        |r: &omnisplat::artifacts::StageRecord| r.counts["dense_map_points"].as_u64().unwrap();
+    let fine = dense(&record);
+    at(
+        &elsewhere,
+        &["lidar-map", "--run", "../work/run", "--dense-voxel", "0.5"],
+    );
+    let coarse: omnisplat::artifacts::StageRecord =
+        serde_json::from_slice(&std::fs::read(work.join("run/lidar-map/stage.json")).unwrap())
+            .unwrap();
+    assert!(
+        dense(&coarse) > 0 && dense(&coarse) < fine,
+        "{} vs {fine}",
+        dense(&coarse)
+    );
+    let bad = omnisplat()
+        .current_dir(&elsewhere)
+        .args([
+            "--device",
+            "cpu",
+            "lidar-map",
+            "--run",
+            "../work/run",
+            "--dense-voxel",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("dense map voxel"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    // Restore the default map for the stages below.
+    at(
+        &elsewhere,
+        &[
+            "lidar-map",
+            "--run",
+            "../work/run",
+            "--ground-truth",
+            "../work/log/gt/rig_scans.tum",
+        ],
+    );
     assert_eq!(
         record.inputs[0].path,
         log.join("gt/rig_scans.tum").display().to_string()

@@ -130,6 +130,8 @@ pub fn run(
     } else {
         100_000_000
     };
+    // Bad dense-map parameters fail before the odometry's work, not after.
+    let mut dense = DenseMap::new(dense_map.clone())?;
     let mut odo = Odometry::new(params.clone());
     let mut rows = Vec::new();
     let mut prior_used = 0;
@@ -230,7 +232,6 @@ pub fn run(
     writer.record_output("map.ply");
     // The dense map needs the final poses (the first sweeps are re-deskewed
     // once the motion is known), so the sweeps are read a second time.
-    let mut dense = DenseMap::new(dense_map.clone())?;
     let mut with_intensity = true;
     for scan in scans {
         let loaded = read_scan(&scan.path)?;
