@@ -242,19 +242,14 @@ fn a_run_folder_made_with_relative_paths_works_from_another_directory() {
     assert_eq!(ingested.log.root, log);
     assert!(ingested.log.scans.iter().all(|s| s.path.is_absolute()));
 
-    at(
-        &elsewhere,
-        &[
-            "lidar-map",
-            "--run",
-            "../work/run",
-            "--ground-truth",
-            "../work/log/gt/rig_scans.tum",
-        ],
-    );
-    let record: omnisplat::artifacts::StageRecord =
+    let lidar_map = ["lidar-map", "--run", "../work/run"];
+    let with_truth = ["--ground-truth", "../work/log/gt/rig_scans.tum"];
+    let lidar_map_record = || -> omnisplat::artifacts::StageRecord {
         serde_json::from_slice(&std::fs::read(work.join("run/lidar-map/stage.json")).unwrap())
-            .unwrap();
+            .unwrap()
+    };
+    at(&elsewhere, &[&lidar_map[..], &with_truth[..]].concat());
+    let record = lidar_map_record();
     assert_eq!(record.counts["scans"], 2);
     // The dense map's voxel is a flag: coarser gives fewer points, and a
     // voxel that is not a positive length is a clear error.
@@ -263,11 +258,9 @@ fn a_run_folder_made_with_relative_paths_works_from_another_directory() {
     let fine = dense(&record);
     at(
         &elsewhere,
-        &["lidar-map", "--run", "../work/run", "--dense-voxel", "0.5"],
+        &[&lidar_map[..], &["--dense-voxel", "0.5"]].concat(),
     );
-    let coarse: omnisplat::artifacts::StageRecord =
-        serde_json::from_slice(&std::fs::read(work.join("run/lidar-map/stage.json")).unwrap())
-            .unwrap();
+    let coarse = lidar_map_record();
     assert!(
         dense(&coarse) > 0 && dense(&coarse) < fine,
         "{} vs {fine}",
@@ -275,15 +268,9 @@ fn a_run_folder_made_with_relative_paths_works_from_another_directory() {
     );
     let bad = omnisplat()
         .current_dir(&elsewhere)
-        .args([
-            "--device",
-            "cpu",
-            "lidar-map",
-            "--run",
-            "../work/run",
-            "--dense-voxel",
-            "0",
-        ])
+        .args(["--device", "cpu"])
+        .args(lidar_map)
+        .args(["--dense-voxel", "0"])
         .output()
         .unwrap();
     assert!(!bad.status.success());
@@ -293,16 +280,7 @@ fn a_run_folder_made_with_relative_paths_works_from_another_directory() {
         String::from_utf8_lossy(&bad.stderr)
     );
     // Restore the default map for the stages below.
-    at(
-        &elsewhere,
-        &[
-            "lidar-map",
-            "--run",
-            "../work/run",
-            "--ground-truth",
-            "../work/log/gt/rig_scans.tum",
-        ],
-    );
+    at(&elsewhere, &[&lidar_map[..], &with_truth[..]].concat());
     assert_eq!(
         record.inputs[0].path,
         log.join("gt/rig_scans.tum").display().to_string()
