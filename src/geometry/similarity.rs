@@ -6,15 +6,60 @@
 //! through one of these.
 
 use glam::{DMat3, DQuat, DVec3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::linalg::symmetric_eigen;
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// In files a similarity is `{"scale": s, "rotation_wxyz": [w, x, y, z],
+/// "translation": [x, y, z]}`, the pose's form with its scale.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(into = "Sim3File", try_from = "Sim3File")]
 pub struct Sim3 {
     pub scale: f64,
     pub rotation: DQuat,
     pub translation: DVec3,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Sim3File {
+    scale: f64,
+    rotation_wxyz: [f64; 4],
+    translation: [f64; 3],
+}
+
+impl From<Sim3> for Sim3File {
+    fn from(s: Sim3) -> Self {
+        let q = s.rotation;
+        Sim3File {
+            scale: s.scale,
+            rotation_wxyz: [q.w, q.x, q.y, q.z],
+            translation: s.translation.to_array(),
+        }
+    }
+}
+
+impl TryFrom<Sim3File> for Sim3 {
+    type Error = String;
+    fn try_from(f: Sim3File) -> Result<Self, String> {
+        if !(f.scale.is_finite() && f.scale > 0.0) {
+            return Err(format!("scale {} is not a positive number", f.scale));
+        }
+        if !f.translation.iter().all(|v| v.is_finite()) {
+            return Err("translation is not finite".into());
+        }
+        let [w, x, y, z] = f.rotation_wxyz;
+        let norm = (w * w + x * x + y * y + z * z).sqrt();
+        if !(norm.is_finite() && (norm - 1.0).abs() < 1e-3) {
+            return Err(format!(
+                "rotation_wxyz has norm {norm}, not a unit quaternion"
+            ));
+        }
+        Ok(Sim3 {
+            scale: f.scale,
+            rotation: DQuat::from_xyzw(x, y, z, w).normalize(),
+            translation: DVec3::from_array(f.translation),
+        })
+    }
 }
 
 impl Sim3 {
@@ -26,6 +71,24 @@ impl Sim3 {
 
     pub fn transform_point(&self, p: DVec3) -> DVec3 {
         self.scale * (self.rotation * p) + self.translation
+    }
+
+    /// The rigid transform as a similarity of scale 1.
+    pub fn from_se3(t: &crate::geometry::pose::Se3) -> Sim3 {
+        Sim3 {
+            scale: 1.0,
+            rotation: t.rotation,
+            translation: t.translation,
+        }
+    }
+
+    /// `self * other`: first `other`, then `self` (`S_a_c = S_a_b * S_b_c`).
+    pub fn compose(&self, other: &Sim3) -> Sim3 {
+        Sim3 {
+            scale: self.scale * other.scale,
+            rotation: (self.rotation * other.rotation).normalize(),
+            translation: self.scale * (self.rotation * other.translation) + self.translation,
+        }
     }
 
     pub fn inverse(&self) -> Sim3 {
@@ -174,6 +237,30 @@ mod tests {
                 DVec3::new((f * 0.7).sin() * 3.0, (f * 1.3).cos() * 2.0, f * 0.25 - 1.0)
             })
             .collect()
+    }
+
+    #[test]
+    fn compose_applies_right_then_left_and_file_form_round_trips() {
+        let a = Sim3 {
+            scale: 0.5,
+            rotation: DQuat::from_rotation_z(0.7),
+            translation: DVec3::new(1.0, 2.0, 3.0),
+        };
+        let b = Sim3 {
+            scale: 3.0,
+            rotation: DQuat::from_rotation_x(-1.2),
+            translation: DVec3::new(-4.0, 0.5, 2.0),
+        };
+        let p = DVec3::new(0.3, -0.8, 1.7);
+        let ab = a.compose(&b);
+        assert!((ab.transform_point(p) - a.transform_point(b.transform_point(p))).length() < 1e-12);
+        assert!((ab.compose(&ab.inverse()).transform_point(p) - p).length() < 1e-12);
+        let json = serde_json::to_string(&ab).unwrap();
+        assert!(json.contains("rotation_wxyz"), "{json}");
+        let back: Sim3 = serde_json::from_str(&json).unwrap();
+        assert!((back.transform_point(p) - ab.transform_point(p)).length() < 1e-12);
+        let bad = json.replace(&format!("{}", ab.scale), "-1.0");
+        assert!(serde_json::from_str::<Sim3>(&bad).is_err(), "{bad}");
     }
 
     #[test]
