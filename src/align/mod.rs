@@ -5,7 +5,9 @@
 //! fusion may trust (`gate`).
 
 pub mod gate;
+pub mod metrics;
 pub mod ransac;
+pub mod refine;
 pub mod trajectory;
 
 pub use gate::{read_alignment, Alignment, Decision, GateParams};
