@@ -49,6 +49,7 @@ fn bench(c: &mut Criterion) {
         prism: Default::default(),
         keyframes: Default::default(),
         sfm: None,
+        align: Default::default(),
         ground_truth_frames: None,
     };
     pipeline::run(&Compute::Cpu, &options).expect("run up to the cubemap stage");

@@ -181,6 +181,30 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         window: usize,
     },
+    /// Place the SfM model in the LiDAR world: trajectory similarity, FPFH + RANSAC, ICP, and the gate.
+    Align {
+        /// The run folder: reads RUN/ingest, RUN/lidar-map and RUN/sfm, writes RUN/align.
+        #[arg(long)]
+        run: PathBuf,
+        /// Ground-truth TUM trajectory of the LiDAR at sweep times (with --ground-truth-frames: the accuracy).
+        #[arg(long, requires = "ground_truth_frames")]
+        ground_truth: Option<PathBuf>,
+        /// Ground-truth TUM trajectory of the LiDAR at frame times.
+        #[arg(long, requires = "ground_truth")]
+        ground_truth_frames: Option<PathBuf>,
+        /// Skip global registration (FPFH + RANSAC): ICP starts from the trajectory similarity.
+        #[arg(long)]
+        no_global: bool,
+        /// Point-to-point ICP instead of point-to-plane.
+        #[arg(long)]
+        point_to_point: bool,
+        /// Gate: least fitness a registration needs to be used.
+        #[arg(long, default_value_t = omnisplat::align::GateParams::default().min_fitness)]
+        min_fitness: f64,
+        /// Gate: largest inlier RMSE a registration may have, metres.
+        #[arg(long, default_value_t = omnisplat::align::GateParams::default().max_rmse_m)]
+        max_rmse: f64,
+    },
     /// Run the pipeline on a log into a run folder, redoing only stages whose inputs changed.
     Run {
         #[arg(long)]
@@ -478,6 +502,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     ..Default::default()
                 },
                 sfm: (!no_sfm).then(Default::default),
+                align: Default::default(),
                 ground_truth_frames,
             };
             let run = omnisplat::pipeline::run(&compute, &options)?;
@@ -617,6 +642,40 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 show("points"),
                 show("sfm_rec_ratio"),
                 show("reprojection_error_median_px"),
+            );
+        }
+        Command::Align {
+            run,
+            ground_truth,
+            ground_truth_frames,
+            no_global,
+            point_to_point,
+            min_fitness,
+            max_rmse,
+        } => {
+            let mut params = stages::align::AlignParams::default();
+            if no_global {
+                params.register.global = None;
+            }
+            params.register.refine.point_to_plane = !point_to_point;
+            params.gate.min_fitness = min_fitness;
+            params.gate.max_rmse_m = max_rmse;
+            let stage = stages::align::AlignStage {
+                params,
+                ground_truth,
+                ground_truth_frames,
+            };
+            let dir = run.join("align");
+            let record = stage_command(Context::new(&compute, &run), &stage, &dir)?;
+            let c = &record.counts;
+            let show = |k: &str| c.get(k).map_or("-".to_string(), |v| v.to_string());
+            println!(
+                "align: {} (scale {}, ICP fitness {} RMSE {} m) -> {}",
+                show("decision"),
+                show("scale"),
+                show("icp_fitness"),
+                show("icp_inlier_rmse_m"),
+                dir.display()
             );
         }
         Command::Demo { out } => {

@@ -12,6 +12,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::atomic::{ensure_writable_dir, write_atomic};
 use crate::kernels::erp_cubemap::Filter;
+use crate::stages::align::AlignStage;
 use crate::stages::colorize::ColorizeStage;
 use crate::stages::cubemap::CubemapStage;
 use crate::stages::ingest::{self, IngestStage};
@@ -39,6 +40,8 @@ pub struct RunOptions {
     /// SfM on the keyframes' faces; None skips the stage (e.g. for logs
     /// whose faces are too small to hold features).
     pub sfm: Option<crate::stages::sfm::SfmParams>,
+    /// Alignment of SfM to the LiDAR map (runs when SfM does).
+    pub align: crate::stages::align::AlignParams,
     /// A TUM trajectory of `T_world_lidar` at the frame times, for the SfM pose accuracy.
     pub ground_truth_frames: Option<PathBuf>,
 }
@@ -125,6 +128,17 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
             source: SfmSource::Run {
                 ground_truth_frames: options.ground_truth_frames.clone(),
             },
+        }));
+        stages.push(Box::new(AlignStage {
+            params: options.align.clone(),
+            ground_truth: options
+                .ground_truth_frames
+                .as_ref()
+                .and(options.ground_truth.clone()),
+            ground_truth_frames: options
+                .ground_truth
+                .as_ref()
+                .and(options.ground_truth_frames.clone()),
         }));
     }
     stages.push(Box::new(ColorizeStage {

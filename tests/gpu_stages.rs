@@ -70,6 +70,7 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
         prism: Default::default(),
         keyframes: Default::default(),
         sfm: Some(SfmParams::default()),
+        align: Default::default(),
         ground_truth_frames: Some(log.join("gt/rig_frames.tum")),
     };
     let (cpu_run, gpu_run) = (tmp.path().join("cpu"), tmp.path().join("gpu"));

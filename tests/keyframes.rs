@@ -36,6 +36,7 @@ fn keyframes_of(method: KeyframeMethod) -> Vec<u32> {
             ..Default::default()
         },
         sfm: None,
+        align: Default::default(),
         ground_truth_frames: None,
     };
     pipeline::run(&Compute::Cpu, &options).unwrap();

@@ -38,6 +38,7 @@ fn options(log: &Path, out: &Path) -> RunOptions {
         prism: Default::default(),
         keyframes: Default::default(),
         sfm: None,
+        align: Default::default(),
         ground_truth_frames: None,
     }
 }

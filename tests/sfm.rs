@@ -45,6 +45,7 @@ fn drive(dir: &Path) -> (PathBuf, PathBuf) {
         prism: Default::default(),
         keyframes: Default::default(),
         sfm: Some(SfmParams::default()),
+        align: Default::default(),
         ground_truth_frames: Some(log.join("gt/rig_frames.tum")),
     };
     pipeline::run(&Compute::Cpu, &options).unwrap();

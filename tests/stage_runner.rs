@@ -227,6 +227,7 @@ fn the_pipeline_lists_every_stage_after_its_upstream() {
             ..Default::default()
         },
         sfm: sfm.then(Default::default),
+        align: Default::default(),
         ground_truth_frames: None,
     };
     use omnisplat::stages::keyframes::KeyframeMethod;

@@ -59,7 +59,7 @@ impl Default for GateParams {
             // them within the evaluation distance already means the clouds
             // lie on one another.
             min_fitness: 0.5,
-            max_rmse_m: 0.1,
+            max_rmse_m: 0.15,
             max_trajectory_rmse_m: 0.25,
         }
     }
@@ -70,11 +70,17 @@ impl Default for GateParams {
 pub struct Quality {
     pub fitness: f64,
     pub inlier_rmse_m: f64,
+    /// Directions of the motion the correspondences left unconstrained (a
+    /// plane leaves three, a corridor one): a registration that could not
+    /// see them is not trusted, however well its points lie.
+    pub degenerate_directions: usize,
 }
 
 impl Quality {
     pub fn passes(&self, gate: &GateParams) -> bool {
-        self.fitness >= gate.min_fitness && self.inlier_rmse_m <= gate.max_rmse_m
+        self.fitness >= gate.min_fitness
+            && self.inlier_rmse_m <= gate.max_rmse_m
+            && self.degenerate_directions == 0
     }
 }
 
@@ -121,6 +127,10 @@ pub fn decide(
     trajectory_rmse_m: Option<f64>,
 ) -> (Decision, String) {
     let describe = |q: &Option<Quality>| match q {
+        Some(q) if q.degenerate_directions > 0 => format!(
+            "fitness {:.3}, RMSE {:.4} m, {} directions unconstrained: degenerate geometry",
+            q.fitness, q.inlier_rmse_m, q.degenerate_directions
+        ),
         Some(q) => format!("fitness {:.3}, RMSE {:.4} m", q.fitness, q.inlier_rmse_m),
         None => "did not run".to_string(),
     };
@@ -175,10 +185,12 @@ mod tests {
     const GOOD: Quality = Quality {
         fitness: 0.9,
         inlier_rmse_m: 0.02,
+        degenerate_directions: 0,
     };
     const BAD: Quality = Quality {
         fitness: 0.2,
         inlier_rmse_m: 0.02,
+        degenerate_directions: 0,
     };
 
     #[test]
@@ -204,8 +216,17 @@ mod tests {
         let loose = Quality {
             fitness: 0.95,
             inlier_rmse_m: 0.3,
+            ..GOOD
         };
         assert_eq!(decide(&g, Some(loose), None, None).0, Decision::Vanilla);
+        // A plane fits perfectly and says nothing about three directions.
+        let plane = Quality {
+            degenerate_directions: 3,
+            ..GOOD
+        };
+        let (d, why) = decide(&g, Some(plane), None, Some(0.01));
+        assert_eq!(d, Decision::Similarity);
+        assert!(why.contains("degenerate"), "{why}");
     }
 
     #[test]

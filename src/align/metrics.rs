@@ -35,6 +35,7 @@ impl Evaluation {
         Quality {
             fitness: self.fitness,
             inlier_rmse_m: self.inlier_rmse_m,
+            degenerate_directions: 0,
         }
     }
 
@@ -80,6 +81,19 @@ impl Evaluator {
             index: NeighbourIndex::build(compute, target, max_distance as f32)?,
             max_distance,
         })
+    }
+
+    /// Per source point (moved by `transform`): whether a target point lies
+    /// within the distance.
+    pub fn within(&self, source: &[DVec3], transform: &Se3) -> Result<Vec<bool>> {
+        let queries: Vec<[f32; 3]> = source
+            .iter()
+            .map(|p| transform.transform_point(*p).as_vec3().to_array())
+            .collect();
+        let nn = self.index.knn(&queries, 1, self.max_distance as f32)?;
+        Ok((0..queries.len())
+            .map(|q| nn.of(q).next().is_some())
+            .collect())
     }
 
     /// Fitness and inlier RMSE of `source` moved by `transform` (`T_target_source`).

@@ -5,9 +5,12 @@
 //! fusion may trust (`gate`).
 
 pub mod gate;
+pub mod global;
 pub mod metrics;
 pub mod ransac;
 pub mod refine;
+pub mod register;
+pub mod source;
 pub mod trajectory;
 
 pub use gate::{read_alignment, Alignment, Decision, GateParams};

@@ -30,6 +30,10 @@ pub struct RefineParams {
     /// Point-to-plane where the target has a normal (false: point-to-point).
     pub point_to_plane: bool,
     pub max_iterations: usize,
+    /// A level ends when the update is below this (radians + metres). A
+    /// registration is run once, not per sweep, so it can afford to
+    /// converge far tighter than odometry's 1e-4.
+    pub convergence: f64,
 }
 
 impl Default for RefineParams {
@@ -42,6 +46,7 @@ impl Default for RefineParams {
             kernel_share: 0.3,
             point_to_plane: true,
             max_iterations: 30,
+            convergence: 1e-6,
         }
     }
 }
@@ -142,6 +147,7 @@ pub fn refine(
     };
     let options = IcpOptions {
         max_iterations: params.max_iterations,
+        convergence: params.convergence,
         ..Default::default()
     };
     let mut pose = *initial * to_centroid;

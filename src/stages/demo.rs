@@ -35,6 +35,7 @@ pub fn run(compute: &Compute, out: &Path) -> Result<String> {
             gt_colours: Some(log_dir.join("gt").join("surface_samples.ply")),
             keyframes: Default::default(),
             sfm: Some(Default::default()),
+            align: Default::default(),
             ground_truth_frames: Some(log_dir.join("gt").join("rig_frames.tum")),
             prism: crate::stages::prism::PrismParams {
                 sweep: vec![1, 5, 10, 20, 30, 50, 100],

@@ -5,6 +5,7 @@
 //! fingerprint, reuse when up to date, otherwise run into `<stage>.partial/`
 //! and commit atomically.
 
+pub mod align;
 pub mod colorize;
 pub mod cubemap;
 pub mod demo;

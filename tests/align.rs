@@ -1,0 +1,230 @@
+//! Cloud registration (FPFH + RANSAC, then ICP, measured by Open3D's fitness
+//! and inlier RMSE) on both devices: a known motion recovered through
+//! partial overlap, noise and outliers; a single plane refused by the gate;
+//! too few points refused with the reason; and the real scan pair in
+//! `../shared` registered from the identity to its ground truth.
+
+use glam::{DQuat, DVec3};
+
+mod common;
+
+use omnisplat::align::gate::{decide, Decision, GateParams, Quality};
+use omnisplat::align::register::{register_clouds, RegisterParams, Registration};
+use omnisplat::geometry::pose::Se3;
+use omnisplat::gpu::Compute;
+use omnisplat::synth::rng::{hash3, normal, unit};
+
+/// A street corner: ground, two facades at right angles, a row of boxes of
+/// different sizes and a slanted roof, sampled every ~7 cm (non-degenerate
+/// in every direction, with the repetitive structure real streets have).
+fn street(seed: u64) -> Vec<DVec3> {
+    let r = |part: u64, j: u64, k: u64| unit(hash3(seed, part * 1_000_000 + j, k));
+    let mut p = Vec::new();
+    for j in 0..9000 {
+        p.push(DVec3::new(r(0, j, 0) * 20.0, r(0, j, 1) * 12.0, 0.0));
+    }
+    for j in 0..5000 {
+        p.push(DVec3::new(r(1, j, 0) * 20.0, 12.0, r(1, j, 1) * 6.0));
+    }
+    for j in 0..3000 {
+        p.push(DVec3::new(0.0, r(2, j, 0) * 12.0, r(2, j, 1) * 6.0));
+    }
+    for b in 0..5u64 {
+        let (x0, y0) = (3.0 + 3.2 * b as f64, 2.0 + (b % 3) as f64 * 2.5);
+        let (w, h) = (0.6 + 0.3 * b as f64, 0.8 + 0.4 * (b % 2) as f64);
+        for j in 0..700 {
+            let (u, v) = (r(3 + b, j, 0), r(3 + b, j, 1));
+            p.push(match j % 3 {
+                0 => DVec3::new(x0 + u * w, y0 + v * w, h),
+                1 => DVec3::new(x0 + u * w, y0, v * h),
+                _ => DVec3::new(x0, y0 + u * w, v * h),
+            });
+        }
+    }
+    for j in 0..2000 {
+        let (u, v) = (r(9, j, 0), r(9, j, 1));
+        p.push(DVec3::new(14.0 + u * 6.0, 6.0 + v * 4.0, 3.0 + 0.5 * u));
+    }
+    p
+}
+
+fn truth() -> Se3 {
+    Se3::new(
+        DQuat::from_euler(glam::EulerRot::ZYX, 0.35, 0.02, -0.03),
+        DVec3::new(1.2, -0.8, 0.1),
+    )
+}
+
+fn errors(estimate: &Se3, truth: &Se3) -> (f64, f64) {
+    let e = estimate.inverse() * *truth;
+    (
+        e.translation.length(),
+        e.rotation.angle_between(DQuat::IDENTITY).to_degrees(),
+    )
+}
+
+fn icp_quality(r: &Registration) -> Option<Quality> {
+    r.icp.as_ref().ok().map(|(s, refined)| Quality {
+        degenerate_directions: refined.degenerate_directions,
+        ..s.evaluation.quality()
+    })
+}
+
+#[test]
+fn recovers_a_known_motion_through_partial_overlap_noise_and_outliers() {
+    let target = street(1);
+    let t = truth();
+    let inv = t.inverse();
+    // The source sees 70 % of the street (x < 14), 1 cm noise, 5 % clutter.
+    let mut source: Vec<DVec3> = street(2)
+        .into_iter()
+        .filter(|p| p.x < 14.0)
+        .enumerate()
+        .map(|(i, p)| {
+            let e = DVec3::new(
+                normal(hash3(5, i as u64, 0)),
+                normal(hash3(5, i as u64, 1)),
+                normal(hash3(5, i as u64, 2)),
+            ) * 0.01;
+            inv.transform_point(p + e)
+        })
+        .collect();
+    let clutter = source.len() / 20;
+    for i in 0..clutter as u64 {
+        source.push(DVec3::new(
+            unit(hash3(6, i, 0)) * 20.0,
+            unit(hash3(6, i, 1)) * 12.0,
+            unit(hash3(6, i, 2)) * 6.0,
+        ));
+    }
+    let mut params = RegisterParams::default();
+    // The two samplings of the street are independent, ~7 cm apart.
+    params.eval_distance_m = 0.15;
+    params.refine.distances_m = vec![0.5, 0.2, 0.05];
+    params.icp_voxel_m = 0.05;
+    for compute in common::all_devices("recovers_a_known_motion_through_partial_overlap") {
+        let r = register_clouds(&compute, &source, &target, &params).unwrap();
+        let (global, report) = r.global.clone().expect("global ran").unwrap();
+        let (gt, gr) = errors(&global.transform, &t);
+        eprintln!(
+            "{}: global {gt:.4} m {gr:.3} deg, {} matches, RANSAC {} inliers in {} hypotheses",
+            compute.device_name(),
+            report.matches,
+            report.ransac.inliers,
+            report.ransac.hypotheses
+        );
+        // RANSAC alone lands within its inlier distance (1.5 voxels).
+        assert!(gt < 0.3 && gr < 2.0, "global {gt} m {gr} deg: {report:?}");
+        let (icp, refined) = r.icp.clone().unwrap();
+        let (it, ir) = errors(&icp.transform, &t);
+        eprintln!("  icp {it:.4} m {ir:.4} deg, {:?}", icp.evaluation);
+        assert!(it < 0.005 && ir < 0.05, "icp {it} m {ir} deg: {refined:?}");
+        // Fitness counts the clutter as unmatched: at most 1/1.05 of the source.
+        assert!(
+            icp.evaluation.fitness > 0.85 && icp.evaluation.fitness < 0.96,
+            "{:?}",
+            icp.evaluation
+        );
+        // The RMSE is the two samplings' spacing, not the registration's error.
+        assert!(icp.evaluation.inlier_rmse_m < 0.09, "{:?}", icp.evaluation);
+        assert!(icp.evaluation.fitness > r.initial.fitness);
+        let (d, _) = decide(&GateParams::default(), icp_quality(&r), None, None);
+        assert_eq!(d, Decision::Icp);
+    }
+}
+
+#[test]
+fn a_single_plane_is_not_trusted_and_tiny_clouds_are_refused() {
+    // Dense enough that every point has a normal (point-to-plane throughout).
+    let plane: Vec<DVec3> = (0..20000u64)
+        .map(|i| {
+            DVec3::new(
+                unit(hash3(8, i, 0)) * 10.0,
+                unit(hash3(8, i, 1)) * 10.0,
+                0.0,
+            )
+        })
+        .collect();
+    let moved: Vec<DVec3> = plane
+        .iter()
+        .map(|p| *p + DVec3::new(0.3, 0.2, 0.05))
+        .collect();
+    let r = register_clouds(&Compute::Cpu, &moved, &plane, &RegisterParams::default()).unwrap();
+    let q = icp_quality(&r).expect("ICP runs on a plane");
+    assert!(q.degenerate_directions >= 3, "{q:?}");
+    let (d, why) = decide(&GateParams::default(), Some(q), None, None);
+    assert_eq!(d, Decision::Vanilla, "{why}");
+    assert!(why.contains("degenerate"), "{why}");
+
+    let e = register_clouds(
+        &Compute::Cpu,
+        &plane[..5],
+        &plane,
+        &RegisterParams::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("at least 10 source points"), "{e}");
+    let mut bad = plane.clone();
+    bad[7].x = f64::NAN;
+    let e = register_clouds(&Compute::Cpu, &bad, &plane, &RegisterParams::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("source point 7"), "{e}");
+}
+
+/// The real scan pair: FPFH + RANSAC + ICP from the identity.
+#[test]
+fn real_scan_pair_registers_from_the_identity() {
+    let Some(dir) = common::shared_data_or_skip(
+        "real_scan_pair_registers_from_the_identity",
+        "real-lidar-pair",
+    ) else {
+        return;
+    };
+    let read = |n: &str| -> Vec<DVec3> {
+        omnisplat::io::pointcloud::read_scan(&dir.join(n))
+            .unwrap()
+            .cloud
+            .points
+            .iter()
+            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+            .collect()
+    };
+    let (source, target) = (read("source.ply"), read("target.ply"));
+    let text = std::fs::read_to_string(dir.join("T_target_source.txt")).unwrap();
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let truth = Se3::from_rows([
+        [v[0], v[1], v[2], v[3]],
+        [v[4], v[5], v[6], v[7]],
+        [v[8], v[9], v[10], v[11]],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    .unwrap();
+    let params = omnisplat::align::register::RegisterParams::scan_to_scan();
+    // The CPU path only: the kernels' GPU agreement is the conformance
+    // suite's, and FPFH of the full pair takes minutes on lavapipe.
+    {
+        let compute = Compute::Cpu;
+        let r = register_clouds(&compute, &source, &target, &params).unwrap();
+        let (global, report) = r.global.clone().unwrap().unwrap();
+        let (gt, gr) = errors(&global.transform, &truth);
+        let (icp, _) = r.icp.clone().unwrap();
+        let (it, ir) = errors(&icp.transform, &truth);
+        eprintln!(
+            "{}: global {gt:.4} m {gr:.3} deg ({} matches, {} inliers); icp {it:.4} m {ir:.4} deg, {:?}",
+            compute.device_name(),
+            report.matches,
+            report.ransac.inliers,
+            icp.evaluation
+        );
+        // Measured: global 3.7 cm 0.22 deg, ICP 1.6 mm 0.236 deg (Open3D's
+        // point-to-plane ICP from its own RANSAC: 1.7 cm, 0.19 deg).
+        assert!(gt < 0.375 && gr < 3.0, "global {gt} m {gr} deg");
+        assert!(it < 0.01 && ir < 0.3, "icp {it} m {ir} deg");
+        assert!(icp.evaluation.fitness > 0.8, "{:?}", icp.evaluation);
+    }
+}
