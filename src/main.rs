@@ -181,6 +181,18 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         window: usize,
     },
+    /// Fuse SfM and LiDAR into 3DGS datasets (vanilla, no-prism, ours_n<N>: images/, sparse/0, init.ply).
+    Fuse {
+        /// The run folder: reads RUN/{sfm,colorize,prism,align}, writes RUN/fuse.
+        #[arg(long)]
+        run: PathBuf,
+        /// PRISM n of the ours_n<N> datasets, e.g. 5,10 (default: every n the prism stage wrote).
+        #[arg(long, value_delimiter = ',')]
+        prism_n: Vec<u32>,
+        /// SH degree of init.ply (0 to 3).
+        #[arg(long, default_value_t = 3)]
+        sh_degree: u32,
+    },
     /// Run the pipeline on a log into a run folder, redoing only stages whose inputs changed.
     Run {
         #[arg(long)]
@@ -618,6 +630,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 show("sfm_rec_ratio"),
                 show("reprojection_error_median_px"),
             );
+        }
+        Command::Fuse {
+            run,
+            prism_n,
+            sh_degree,
+        } => {
+            let stage = stages::fuse::FuseStage {
+                params: stages::fuse::FuseParams {
+                    prism_ns: (!prism_n.is_empty()).then_some(prism_n),
+                    sh_degree,
+                },
+            };
+            let dir = run.join("fuse");
+            let record = stage_command(Context::new(&compute, &run), &stage, &dir)?;
+            println!(
+                "fuse: gate decision {}, datasets in {}",
+                record.counts["gate_decision"],
+                dir.display()
+            );
+            for r in stages::fuse::read_table(&dir)? {
+                println!(
+                    "  {:<12} {:>9} SfM + {:>9} LiDAR points, init.ply {} bytes",
+                    r.variant, r.points_sfm, r.points_lidar, r.ply_bytes
+                );
+            }
         }
         Command::Demo { out } => {
             let summary = stages::demo::run(&compute, &out)?;

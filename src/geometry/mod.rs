@@ -3,5 +3,6 @@
 pub mod cubemap;
 pub mod erp;
 pub mod kdtree;
+pub mod nearest;
 pub mod pose;
 pub mod similarity;

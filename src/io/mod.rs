@@ -2,6 +2,7 @@
 
 pub mod atomic;
 pub mod colmap;
+pub mod gaussian_ply;
 pub mod image;
 pub mod pointcloud;
 pub mod trajectory;

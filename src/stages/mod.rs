@@ -8,6 +8,7 @@
 pub mod colorize;
 pub mod cubemap;
 pub mod demo;
+pub mod fuse;
 pub mod ingest;
 pub mod keyframes;
 pub mod lidar_map;
