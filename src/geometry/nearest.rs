@@ -79,11 +79,16 @@ pub fn nearest_others(compute: &Compute, points: &[[f32; 3]], k: usize) -> Resul
         .sum::<f64>()
         .sqrt() as f32;
     // Points on surfaces (what LiDAR and SfM see) are spaced about
-    // diagonal / sqrt(n); start at half that and grow.
+    // diagonal / sqrt(n); start at half that and grow. The diagonal here
+    // leaves out the farthest 0.5 % on each side of each axis: a few far
+    // points (an SfM cloud's sky) would otherwise set a start radius that
+    // puts hundreds of points in every cell of the dense part.
     let floor = (magnitude * MIN_VOXEL_OVER_MAGNITUDE).max(f32::MIN_POSITIVE);
     // Every pairwise distance (rounded in f32) is within `cover`.
     let cover = diagonal * 1.001 + floor;
-    let mut radius = (diagonal / (2.0 * (n as f32).sqrt())).max(floor).min(cover);
+    let mut radius = (robust_diagonal(points) / (2.0 * (n as f32).sqrt()))
+        .max(floor)
+        .min(cover);
     let mut pending: Vec<u32> = (0..n as u32).collect();
     loop {
         // The last round: every point lies within the radius of every other.
@@ -113,9 +118,30 @@ pub fn nearest_others(compute: &Compute, points: &[[f32; 3]], k: usize) -> Resul
         if still.is_empty() {
             return Ok(out);
         }
+        // While many points are open, double (each round's queries cost
+        // about the points within the radius); once only stragglers are
+        // left, the index build dominates a round, so grow faster.
+        let growth = if still.len() * 256 > n { 2.0 } else { 8.0 };
         pending = still;
-        radius = (radius * 2.0).min(cover);
+        radius = (radius * growth).min(cover);
     }
+}
+
+/// The diagonal of the box between the 0.5 % and 99.5 % quantiles of each
+/// coordinate (the whole box for small clouds).
+fn robust_diagonal(points: &[[f32; 3]]) -> f32 {
+    let n = points.len();
+    let cut = n / 200;
+    let mut sum = 0f64;
+    let mut values = Vec::with_capacity(n);
+    for a in 0..3 {
+        values.clear();
+        values.extend(points.iter().map(|p| p[a]));
+        let (_, &mut lo, _) = values.select_nth_unstable_by(cut, f32::total_cmp);
+        let (_, &mut hi, _) = values.select_nth_unstable_by(n - 1 - cut, f32::total_cmp);
+        sum += ((hi - lo) as f64).powi(2);
+    }
+    sum.sqrt() as f32
 }
 
 #[cfg(test)]

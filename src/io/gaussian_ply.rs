@@ -296,9 +296,11 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud> {
                     if vertices.is_some() {
                         return Err(bad("two vertex elements".into()));
                     }
-                    vertices = Some(count.parse().map_err(|_| {
-                        bad(format!("vertex count '{count}' is not a number"))
-                    })?);
+                    vertices = Some(
+                        count
+                            .parse()
+                            .map_err(|_| bad(format!("vertex count '{count}' is not a number")))?,
+                    );
                 } else if vertices.is_none() {
                     elements_before += 1;
                 }
@@ -317,12 +319,7 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud> {
                 stride += size;
             }
             ["property", ..] => {}
-            _ => {
-                return Err(bad(format!(
-                    "header line {} is not PLY: '{line}'",
-                    no + 1
-                )))
-            }
+            _ => return Err(bad(format!("header line {} is not PLY: '{line}'", no + 1))),
         }
     }
     match format.as_deref() {
@@ -356,24 +353,26 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud> {
                 "{rest_count} f_rest properties: not the 0, 9, 24 or 45 of SH degree 0 to 3"
             ))
         })?;
-    let xyz = ["x", "y", "z"].map(required);
-    let dc = ["f_dc_0", "f_dc_1", "f_dc_2"].map(required);
-    let scale = ["scale_0", "scale_1", "scale_2"].map(required);
-    let rot = ["rot_0", "rot_1", "rot_2", "rot_3"].map(required);
+    // Offsets of a group of properties, all required.
+    fn all<const N: usize>(
+        names: [&str; N],
+        required: impl Fn(&str) -> Result<usize>,
+    ) -> Result<[usize; N]> {
+        let mut out = [0; N];
+        for (o, name) in out.iter_mut().zip(names) {
+            *o = required(name)?;
+        }
+        Ok(out)
+    }
+    let xyz = all(["x", "y", "z"], required)?;
+    let dc = all(["f_dc_0", "f_dc_1", "f_dc_2"], required)?;
+    let scale = all(["scale_0", "scale_1", "scale_2"], required)?;
+    let rot = all(["rot_0", "rot_1", "rot_2", "rot_3"], required)?;
     let opacity = required("opacity")?;
-    let normal = ["nx", "ny", "nz"].map(|p| offset_of(p));
     let rest: Vec<usize> = (0..rest_count)
         .map(|i| required(&format!("f_rest_{i}")))
         .collect::<Result<_>>()?;
-    let unpack3 = |a: [Result<usize>; 3]| -> Result<[usize; 3]> {
-        let [x, y, z] = a;
-        Ok([x?, y?, z?])
-    };
-    let (xyz, dc, scale) = (unpack3(xyz)?, unpack3(dc)?, unpack3(scale)?);
-    let [r0, r1, r2, r3] = rot;
-    let rot = [r0?, r1?, r2?, r3?];
-    let [n0, n1, n2] = normal;
-    let normal = match (n0?, n1?, n2?) {
+    let normal = match (offset_of("nx")?, offset_of("ny")?, offset_of("nz")?) {
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         (None, None, None) => None,
         _ => return Err(bad("only some of nx ny nz are present".into())),
@@ -468,7 +467,11 @@ mod tests {
         let c = GaussianCloud::from_coloured_points(&Compute::Cpu, &with_dup, &rgb, 3).unwrap();
         c.validate().unwrap();
         let want = ((1.0f32 + 1.0 + 4.0) / 3.0).sqrt().ln();
-        assert!((c.log_scale[2][0] - want).abs() < 1e-6, "{:?}", c.log_scale[2]);
+        assert!(
+            (c.log_scale[2][0] - want).abs() < 1e-6,
+            "{:?}",
+            c.log_scale[2]
+        );
         // End point: 1, 2, 3 away.
         let end = ((1.0f32 + 4.0 + 9.0) / 3.0).sqrt().ln();
         assert!((c.log_scale[0][2] - end).abs() < 1e-6);
@@ -480,8 +483,8 @@ mod tests {
         assert_eq!(c.sh_rest.len(), 45 * with_dup.len());
         assert!(c.sh_rest.iter().all(|&v| v == 0.0));
         assert_eq!(c.sh_dc[0], rgb_to_sh_dc([255, 0, 128]));
-        let lone = GaussianCloud::from_coloured_points(&Compute::Cpu, &[[1.0; 3]], &[[0; 3]], 0)
-            .unwrap();
+        let lone =
+            GaussianCloud::from_coloured_points(&Compute::Cpu, &[[1.0; 3]], &[[0; 3]], 0).unwrap();
         assert_eq!(lone.log_scale[0], [floor; 3]);
         assert!(GaussianCloud::from_coloured_points(&Compute::Cpu, &points, &rgb[..2], 3).is_err());
         assert!(GaussianCloud::from_coloured_points(&Compute::Cpu, &points, &rgb[..5], 4).is_err());
@@ -517,7 +520,10 @@ mod tests {
         assert!(err(b"ply\nformat binary_little_endian 1.0\n").contains("end_header"));
         // Normals may be absent; an extra property is skipped by its size.
         let mut b = header(0, 1)
-            .replace("property float nx\nproperty float ny\nproperty float nz\n", "")
+            .replace(
+                "property float nx\nproperty float ny\nproperty float nz\n",
+                "",
+            )
             .replace("end_header", "property uchar flag\nend_header")
             .into_bytes();
         let values: Vec<f32> = (0..14).map(|i| i as f32).collect();

@@ -342,10 +342,7 @@ pub fn run_into(
     let align_dir = run.join("align");
     let alignment: Alignment = read_alignment(&align_dir).map_err(|e| match e {
         Error::Io { path, source } if source.kind() == std::io::ErrorKind::NotFound => {
-            Error::bad_file(
-                path,
-                "missing: the align stage has not written it",
-            )
+            Error::bad_file(path, "missing: the align stage has not written it")
         }
         other => other,
     })?;
@@ -458,7 +455,11 @@ const CSV_HEADER: [&str; 6] = [
     "dataset",
 ];
 
-fn write_tables(writer: &mut StageWriter, rows: &[VariantRow], alignment: &Alignment) -> Result<()> {
+fn write_tables(
+    writer: &mut StageWriter,
+    rows: &[VariantRow],
+    alignment: &Alignment,
+) -> Result<()> {
     let n_field = |r: &VariantRow| r.prism_n.map_or(String::new(), |n| n.to_string());
     writer.write_csv(
         "fusion.csv",
@@ -504,7 +505,8 @@ fn write_tables(writer: &mut StageWriter, rows: &[VariantRow], alignment: &Align
 /// prints, whether the stage ran or was up to date).
 pub fn read_table(stage_dir: &Path) -> Result<Vec<VariantRow>> {
     let path = stage_dir.join("fusion.csv");
-    let bad = |e: &dyn std::fmt::Display| Error::bad_file(&path, format!("not a fusion table: {e}"));
+    let bad =
+        |e: &dyn std::fmt::Display| Error::bad_file(&path, format!("not a fusion table: {e}"));
     let mut reader = csv::Reader::from_path(&path).map_err(|e| match e.into_kind() {
         csv::ErrorKind::Io(io) => Error::io(&path, io),
         other => bad(&format!("{other:?}")),
