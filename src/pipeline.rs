@@ -15,6 +15,7 @@ use crate::kernels::erp_cubemap::Filter;
 use crate::stages::align::AlignStage;
 use crate::stages::colorize::ColorizeStage;
 use crate::stages::cubemap::CubemapStage;
+use crate::stages::fuse::FuseStage;
 use crate::stages::ingest::{self, IngestStage};
 use crate::stages::keyframes::KeyframesStage;
 use crate::stages::lidar_map::LidarMapStage;
@@ -150,6 +151,13 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
         params: options.prism.clone(),
         input: options.out.join("colorize").join("coloured_map.ply"),
     }));
+    // Fusion needs the SfM model and its alignment.
+    if options.sfm.is_some() {
+        stages.push(Box::new(FuseStage::new(
+            options.prism.n,
+            &options.prism.sweep,
+        )));
+    }
     Ok(stages)
 }
 
