@@ -176,34 +176,11 @@ fn a_single_plane_is_not_trusted_and_tiny_clouds_are_refused() {
 /// The real scan pair: FPFH + RANSAC + ICP from the identity.
 #[test]
 fn real_scan_pair_registers_from_the_identity() {
-    let Some(dir) = common::shared_data_or_skip(
-        "real_scan_pair_registers_from_the_identity",
-        "real-lidar-pair",
-    ) else {
+    let Some((source, target, truth)) =
+        common::real_lidar_pair("real_scan_pair_registers_from_the_identity")
+    else {
         return;
     };
-    let read = |n: &str| -> Vec<DVec3> {
-        omnisplat::io::pointcloud::read_scan(&dir.join(n))
-            .unwrap()
-            .cloud
-            .points
-            .iter()
-            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-            .collect()
-    };
-    let (source, target) = (read("source.ply"), read("target.ply"));
-    let text = std::fs::read_to_string(dir.join("T_target_source.txt")).unwrap();
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|x| x.parse().unwrap())
-        .collect();
-    let truth = Se3::from_rows([
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
-    .unwrap();
     let params = omnisplat::align::register::RegisterParams::scan_to_scan();
     // The CPU path only: the kernels' GPU agreement is the conformance
     // suite's, and FPFH of the full pair takes minutes on lavapipe.

@@ -226,34 +226,11 @@ fn too_few_points_use_the_motion_prior() {
 /// target from the identity and compare with the pair's ground truth.
 #[test]
 fn real_scan_pair_registers_close_to_its_ground_truth() {
-    let Some(dir) = common::shared_data_or_skip(
-        "real_scan_pair_registers_close_to_its_ground_truth",
-        "real-lidar-pair",
-    ) else {
+    let Some((source, target, truth)) =
+        common::real_lidar_pair("real_scan_pair_registers_close_to_its_ground_truth")
+    else {
         return;
     };
-    let read = |n: &str| -> Vec<DVec3> {
-        let c = omnisplat::io::pointcloud::read_scan(&dir.join(n))
-            .unwrap()
-            .cloud;
-        c.points
-            .iter()
-            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-            .collect()
-    };
-    let (source, target) = (read("source.ply"), read("target.ply"));
-    let text = std::fs::read_to_string(dir.join("T_target_source.txt")).unwrap();
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|x| x.parse().unwrap())
-        .collect();
-    let rows = [
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-        [0.0, 0.0, 0.0, 1.0],
-    ];
-    let truth = Se3::from_rows(rows).unwrap();
     let mut map = omnisplat::lidar::voxel_map::VoxelMap::new(0.5, 20);
     map.add(&voxel_downsample(&target, 0.25));
     let (map_points, normals) = map.points_with_normals();

@@ -101,3 +101,37 @@ pub fn shared_data_or_skip(test: &str, what: &str) -> Option<PathBuf> {
     );
     None
 }
+
+/// The real scan pair (`real-lidar-pair`: source, target, and the truth
+/// `T_target_source`) when it is there; the skip as [`shared_data_or_skip`].
+pub fn real_lidar_pair(
+    test: &str,
+) -> Option<(
+    Vec<glam::DVec3>,
+    Vec<glam::DVec3>,
+    omnisplat::geometry::pose::Se3,
+)> {
+    let dir = shared_data_or_skip(test, "real-lidar-pair")?;
+    let read = |n: &str| -> Vec<glam::DVec3> {
+        omnisplat::io::pointcloud::read_scan(&dir.join(n))
+            .unwrap()
+            .cloud
+            .points
+            .iter()
+            .map(|p| glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+            .collect()
+    };
+    let text = std::fs::read_to_string(dir.join("T_target_source.txt")).unwrap();
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let truth = omnisplat::geometry::pose::Se3::from_rows([
+        [v[0], v[1], v[2], v[3]],
+        [v[4], v[5], v[6], v[7]],
+        [v[8], v[9], v[10], v[11]],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    .unwrap();
+    Some((read("source.ply"), read("target.ply"), truth))
+}

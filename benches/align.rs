@@ -1,0 +1,196 @@
+//! Cloud registration, step by step (FPFH + RANSAC global registration, then
+//! ICP), on the real scan pair in `../shared/data/real-lidar-pair` (when
+//! present; a visible SKIPPED line otherwise) and on a synthetic street
+//! corner with a known motion, on the CPU path and, where an adapter opens,
+//! the GPU path.
+//!
+//!     cargo bench --bench align
+//!     cargo bench --bench align -- cpu          # CPU path only
+//!
+//! First, one pass per device and cloud prints each step's wall time, the
+//! error against the truth, and Open3D's fitness and inlier RMSE of the
+//! result (at `eval_distance_m`); on the GPU also what one registration asks
+//! of the device and the RTX 4080 cost model's price for it. Then criterion
+//! times the whole registration (10 samples).
+
+mod common;
+
+use std::path::PathBuf;
+
+use criterion::{Criterion, SamplingMode};
+use glam::{DQuat, DVec3};
+use omnisplat::align::register::{register_clouds, RegisterParams};
+use omnisplat::geometry::pose::Se3;
+use omnisplat::io::pointcloud::read_scan;
+use omnisplat::synth::rng::{hash3, normal, unit};
+
+struct Case {
+    name: String,
+    source: Vec<DVec3>,
+    target: Vec<DVec3>,
+    truth: Se3,
+    params: RegisterParams,
+}
+
+fn real_pair() -> Option<Case> {
+    let dir = std::env::var_os("OMNISPLAT_SHARED_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+        .join("data/real-lidar-pair");
+    if !dir.is_dir() {
+        eprintln!("SKIPPED: real pair ({} not present)", dir.display());
+        return None;
+    }
+    let read = |n: &str| -> Vec<DVec3> {
+        read_scan(&dir.join(n))
+            .expect("read the real pair")
+            .cloud
+            .points
+            .iter()
+            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+            .collect()
+    };
+    let v: Vec<f64> = std::fs::read_to_string(dir.join("T_target_source.txt"))
+        .expect("read the truth")
+        .split_whitespace()
+        .map(|x| x.parse().expect("a number"))
+        .collect();
+    let truth = Se3::from_rows([
+        [v[0], v[1], v[2], v[3]],
+        [v[4], v[5], v[6], v[7]],
+        [v[8], v[9], v[10], v[11]],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    .expect("a rigid truth");
+    Some(Case {
+        name: "real pair".into(),
+        source: read("source.ply"),
+        target: read("target.ply"),
+        truth,
+        params: RegisterParams::scan_to_scan(),
+    })
+}
+
+/// Ground, two facades, boxes and a slanted roof; the source a 70 % view of
+/// a second sampling, moved, with 1 cm noise.
+fn street() -> Case {
+    let sample = |seed: u64| -> Vec<DVec3> {
+        let r = |part: u64, j: u64, k: u64| unit(hash3(seed, part * 1_000_000 + j, k));
+        let mut p = Vec::new();
+        for j in 0..30_000 {
+            p.push(DVec3::new(r(0, j, 0) * 40.0, r(0, j, 1) * 20.0, 0.0));
+        }
+        for j in 0..15_000 {
+            p.push(DVec3::new(r(1, j, 0) * 40.0, 20.0, r(1, j, 1) * 8.0));
+        }
+        for j in 0..8_000 {
+            p.push(DVec3::new(0.0, r(2, j, 0) * 20.0, r(2, j, 1) * 8.0));
+        }
+        for b in 0..10u64 {
+            let (x0, y0, w) = (
+                3.0 + 3.5 * b as f64,
+                2.0 + (b % 4) as f64 * 3.0,
+                0.5 + 0.2 * b as f64,
+            );
+            for j in 0..1_000 {
+                let (u, v) = (r(3 + b, j, 0), r(3 + b, j, 1));
+                p.push(match j % 3 {
+                    0 => DVec3::new(x0 + u * w, y0 + v * w, 1.0),
+                    1 => DVec3::new(x0 + u * w, y0, v),
+                    _ => DVec3::new(x0, y0 + u * w, v),
+                });
+            }
+        }
+        p
+    };
+    let truth = Se3::new(
+        DQuat::from_euler(glam::EulerRot::ZYX, 0.35, 0.02, -0.03),
+        DVec3::new(1.2, -0.8, 0.1),
+    );
+    let inv = truth.inverse();
+    let source = sample(2)
+        .into_iter()
+        .filter(|p| p.x < 28.0)
+        .enumerate()
+        .map(|(i, p)| {
+            let e = DVec3::new(
+                normal(hash3(5, i as u64, 0)),
+                normal(hash3(5, i as u64, 1)),
+                normal(hash3(5, i as u64, 2)),
+            ) * 0.01;
+            inv.transform_point(p + e)
+        })
+        .collect();
+    let mut params = RegisterParams::default();
+    params.eval_distance_m = 0.15;
+    params.refine.distances_m = vec![0.5, 0.2, 0.05];
+    Case {
+        name: "street".into(),
+        source,
+        target: sample(1),
+        truth,
+        params,
+    }
+}
+
+fn errors(estimate: &Se3, truth: &Se3) -> String {
+    let e = estimate.inverse() * *truth;
+    format!(
+        "{:.4} m {:.3} deg",
+        e.translation.length(),
+        e.rotation.angle_between(DQuat::IDENTITY).to_degrees()
+    )
+}
+
+fn main() {
+    let mut c = Criterion::default().configure_from_args();
+    let cases: Vec<Case> = real_pair().into_iter().chain(Some(street())).collect();
+    for (dev_name, dev) in common::devices("cpu") {
+        for case in &cases {
+            let run = || register_clouds(&dev, &case.source, &case.target, &case.params);
+            let r = run().expect("registration");
+            let global = match &r.global {
+                Some(Ok((s, rep))) => format!(
+                    "{} ({} matches, {} inliers, {} hypotheses), fitness {:.4} RMSE {:.4} m",
+                    errors(&s.transform, &case.truth),
+                    rep.matches,
+                    rep.ransac.inliers,
+                    rep.ransac.hypotheses,
+                    s.evaluation.fitness,
+                    s.evaluation.inlier_rmse_m
+                ),
+                Some(Err(e)) => format!("failed: {e}"),
+                None => "skipped".into(),
+            };
+            let icp = match &r.icp {
+                Ok((s, refined)) => format!(
+                    "{} ({} iterations), fitness {:.4} RMSE {:.4} m",
+                    errors(&s.transform, &case.truth),
+                    refined.iterations,
+                    s.evaluation.fitness,
+                    s.evaluation.inlier_rmse_m
+                ),
+                Err(e) => format!("failed: {e}"),
+            };
+            println!(
+                "{} / {dev_name}: {} source, {} target points; global {:.2} s: {global}; \
+                 ICP target {:.2} s; ICP {:.2} s: {icp} (evaluated at {} m)",
+                case.name,
+                r.source_points,
+                r.target_points,
+                r.global_seconds,
+                r.icp_target_seconds,
+                r.icp_seconds,
+                case.params.eval_distance_m
+            );
+            common::report_traffic(&format!("{} / {dev_name}", case.name), &dev, || {
+                run().expect("registration");
+            });
+            let mut group = c.benchmark_group(format!("align/{}", case.name));
+            group.sample_size(10).sampling_mode(SamplingMode::Flat);
+            group.bench_function(&dev_name, |b| b.iter(|| run().expect("registration")));
+            group.finish();
+        }
+    }
+    c.final_summary();
+}
