@@ -17,8 +17,8 @@ use std::sync::Arc;
 use serde::Deserialize;
 
 use super::{
-    colorize, compact, cubemap_erp, erp_cubemap, icp, orb_describe, orb_fast, orb_match,
-    orb_pyramid, orb_select, prefix_sum, prism, radix_sort, voxel_grid,
+    colorize, compact, cubemap_erp, erp_cubemap, fpfh, fpfh_match, icp, orb_describe, orb_fast,
+    orb_match, orb_pyramid, orb_select, prefix_sum, prism, radix_sort, voxel_grid,
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
@@ -388,6 +388,12 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     }),
     ("icp", |ctx, _, case| {
         icp::cases::conformance_case(ctx, case)
+    }),
+    ("fpfh", |ctx, _, case| {
+        fpfh::cases::conformance_case(ctx, case)
+    }),
+    ("fpfh_match", |ctx, _, case| {
+        fpfh_match::cases::conformance_case(ctx, case)
     }),
     ("colorize", |ctx, _, case| {
         colorize::cases::conformance_case(ctx, case)

@@ -11,6 +11,8 @@ pub mod cpu_simd;
 pub mod cubemap_erp;
 pub mod erp_cubemap;
 pub mod erp_cubemap_cpu;
+pub mod fpfh;
+pub mod fpfh_match;
 pub mod icp;
 pub mod orb_describe;
 pub mod orb_fast;

@@ -47,7 +47,8 @@ impl Neighbours {
     }
 }
 
-fn validate(points: &[[f32; 3]], voxel: f32) -> Result<()> {
+/// Points a grid of `voxel` can hold: finite, with voxel indices well inside i32.
+pub(crate) fn validate(points: &[[f32; 3]], voxel: f32) -> Result<()> {
     if !(voxel.is_finite() && voxel > 0.0) {
         return Err(Error::InvalidArgument(format!(
             "voxel size must be positive, got {voxel}"
@@ -283,6 +284,12 @@ impl GpuVoxelGrid {
             self.sorted_index.segment(0).as_entire_binding(),
             self.cells.as_entire_binding(),
         ]
+    }
+
+    /// Each slot's point index in the input (slot order is the grid's
+    /// sorted order, the order of `search_bindings`' points).
+    pub(crate) fn slot_index(&self) -> &TrackedBuffer {
+        self.sorted_index.segment(0)
     }
 
     /// Validate a query radius against the grid's voxel.
