@@ -1122,31 +1122,33 @@ pub mod cases {
             }
         }
 
-        // 5. End to end against the reference from scratch: the stages
-        // above bound each step; this measures what they add up to.
+        // 5. End to end against the reference from scratch. The stages
+        // above bound each step; here f32 normals (1e-6 rad off the f64
+        // ones) move the odd vote across a bin edge, which costs 2 * 100 /
+        // pairs in L1 and spreads to the neighbours' FPFH. Measured mean L1
+        // per point on llvmpipe: 0.05 at Open3D's radii, 1.1 with 11 pairs,
+        // 2.7 with 7 pairs (of a mass of 600); a wrong weight or bin is
+        // tens to hundreds.
         let reference = compute_features_reference(&points, &params)?;
         let got = features_of(&out);
         let mut valid_differs = 0;
-        let mut far_off = 0;
+        let mut sum_l1 = 0.0;
         for i in 0..n {
             if got.valid[i] != reference.valid[i] {
                 valid_differs += 1;
                 continue;
             }
-            let l1: f64 = got.descriptors[i]
+            sum_l1 += got.descriptors[i]
                 .iter()
                 .zip(&reference.descriptors[i])
                 .map(|(a, b)| (a - b).abs() as f64)
-                .sum();
-            if l1 > END_TO_END_L1 {
-                far_off += 1;
-            }
+                .sum::<f64>();
         }
-        tracing::debug!(worst, valid_differs, far_off, "fpfh conformance");
-        let allowed = (n as f64 * END_TO_END_SHARE).ceil() as usize;
-        if valid_differs + far_off > allowed {
+        let mean_l1 = sum_l1 / n.max(1) as f64;
+        tracing::debug!(worst, valid_differs, mean_l1, "fpfh conformance");
+        if valid_differs as f64 > END_TO_END_VALIDITY * n as f64 || mean_l1 > END_TO_END_MEAN_L1 {
             report.mismatch = Some(format!(
-                "end to end: {valid_differs} points differ in validity and {far_off} by over {END_TO_END_L1} (L1) from the reference; at most {allowed} may"
+                "end to end: {valid_differs} of {n} points differ in validity from the reference (at most {END_TO_END_VALIDITY} of them may), mean L1 distance {mean_l1:.3} (at most {END_TO_END_MEAN_L1})"
             ));
         }
         Ok(report)
@@ -1154,9 +1156,9 @@ pub mod cases {
 
     /// Largest |device − reference| of an FPFH bin computed from the same SPFH.
     const FPFH_TOLERANCE: f64 = 2e-3;
-    /// End to end, a descriptor counts as off when its L1 distance to the
-    /// reference (of a total mass of 600) exceeds this...
-    const END_TO_END_L1: f64 = 1.0;
-    /// ...and at most this share of the points may be off or differ in validity.
-    const END_TO_END_SHARE: f64 = 0.01;
+    /// End to end, the mean L1 distance of a descriptor to the reference's
+    /// (1 % of a descriptor's mass of 600)...
+    const END_TO_END_MEAN_L1: f64 = 6.0;
+    /// ...and the share of points whose validity may differ.
+    const END_TO_END_VALIDITY: f64 = 0.01;
 }
