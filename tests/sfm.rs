@@ -221,6 +221,22 @@ for i in sorted(r.images):
     assert_eq!(back.points.len(), bin.points.len());
     assert!(imported.join("images").join(&bin.images[&1].name).is_file());
 
+    // The run went on to align and fuse. This drive is straight (36 frames
+    // down one street), so the rotation about it is not in the trajectories:
+    // the similarity is refused with that reason, the gate turns the LiDAR
+    // off, and fuse writes the vanilla dataset only.
+    let a = record(&run.join("align"));
+    eprintln!("align counts: {:?}", a.counts);
+    let refused = a.counts["similarity_refused"].as_str().unwrap_or_default();
+    assert!(refused.contains("line"), "{:?}", a.counts);
+    assert_eq!(a.counts["decision"], serde_json::json!("vanilla"), "{:?}", a.counts);
+    let alignment = omnisplat::align::read_alignment(&run.join("align")).unwrap();
+    assert!(!alignment.lidar_reinforcement);
+    let fuse = run.join("fuse");
+    assert!(fuse.join("vanilla/init.ply").is_file());
+    assert!(fuse.join("vanilla/sparse/0/points3D.bin").is_file());
+    assert!(!fuse.join("no-prism").exists() && !fuse.join("ours_n10").exists());
+
     // Bad keyframes: black, overexposed and all-sky (a smooth gradient)
     // faces are counted failures, not a crash.
     let cube = tmp.path().join("cube-bad");
