@@ -88,10 +88,7 @@ fn real_pair(voxel: f32) -> Option<Pair> {
 fn synthetic_pair(n: u64) -> Pair {
     // The scene covers about 28 m²: spacing ≈ sqrt(28 / n).
     let spacing = (28.0 / n as f32).sqrt();
-    let truth = Se3::new(
-        DQuat::from_rotation_z(0.5),
-        DVec3::new(1.0, -2.0, 0.3),
-    );
+    let truth = Se3::new(DQuat::from_rotation_z(0.5), DVec3::new(1.0, -2.0, 0.3));
     let target = scene(n, 2, 0.003)
         .iter()
         .map(|p| {
@@ -111,6 +108,36 @@ fn synthetic_pair(n: u64) -> Pair {
     }
 }
 
+/// Open3D's normals and FPFH on the same points (`benches/peers/fpfh_peer.py`,
+/// when `open3d` imports), against the CPU path's.
+fn open3d_peer(pair: &Pair) {
+    let f = compute_features(&omnisplat::gpu::Compute::Cpu, &pair.source, &pair.params)
+        .expect("features");
+    let mut bytes = (pair.source.len() as u32).to_le_bytes().to_vec();
+    for v in pair
+        .source
+        .iter()
+        .flatten()
+        .chain(f.normals.iter().flatten())
+        .chain(f.descriptors.iter().flatten())
+    {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    let path = std::env::temp_dir().join(format!("omnisplat-fpfh-{}.bin", pair.name));
+    std::fs::write(&path, bytes).expect("write the cloud for the peer");
+    let p = &pair.params;
+    let mut args = vec![
+        path.to_string_lossy().into_owned(),
+        p.normal_radius.to_string(),
+        p.normal_max_nn.to_string(),
+        p.feature_radius.to_string(),
+        p.feature_max_nn.to_string(),
+    ];
+    args.extend(p.viewpoint.iter().map(|v| v.to_string()));
+    print!("{}: ", pair.name);
+    common::run_peer("benches/peers/fpfh_peer.py", "open3d", "open3d", &args);
+}
+
 fn bench(c: &mut Criterion) {
     let n = common::env_or("OMNISPLAT_BENCH_FPFH_POINTS", 20_000) as u64;
     let devices = common::devices("cpu reference");
@@ -118,6 +145,7 @@ fn bench(c: &mut Criterion) {
         .chain(real_pair(0.25))
         .collect();
     for pair in &pairs {
+        open3d_peer(pair);
         let mut group = c.benchmark_group(format!(
             "fpfh_{}_{}x{}",
             pair.name,
@@ -135,9 +163,11 @@ fn bench(c: &mut Criterion) {
                 .iter()
                 .filter(|&&(i, j)| {
                     let s = pair.source[i as usize];
-                    let p = pair
-                        .truth
-                        .transform_point(DVec3::new(s[0] as f64, s[1] as f64, s[2] as f64));
+                    let p = pair.truth.transform_point(DVec3::new(
+                        s[0] as f64,
+                        s[1] as f64,
+                        s[2] as f64,
+                    ));
                     let t = pair.target[j as usize];
                     (p - DVec3::new(t[0] as f64, t[1] as f64, t[2] as f64)).length()
                         <= pair.inlier_m as f64

@@ -251,7 +251,8 @@ pub fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> 
 /// Open3D's bins of a pair's features: `floor(11 (x - lo) / span)`,
 /// clamped to 0..=10, α over [-π, π), φ and θ over [-1, 1).
 pub fn bins_of(f: [f64; 3]) -> [usize; 3] {
-    let bin = |x: f64, lo: f64, span: f64| (11.0 * (x - lo) / span).floor().clamp(0.0, 10.0) as usize;
+    let bin =
+        |x: f64, lo: f64, span: f64| (11.0 * (x - lo) / span).floor().clamp(0.0, 10.0) as usize;
     let pi = std::f64::consts::PI;
     [
         bin(f[0], -pi, 2.0 * pi),
@@ -277,7 +278,12 @@ pub fn spfh_votes(
         let Some(n2) = normals[j as usize] else {
             continue;
         };
-        let f = pair_features(to64(points[i]), to64(n1), to64(points[j as usize]), to64(n2));
+        let f = pair_features(
+            to64(points[i]),
+            to64(n1),
+            to64(points[j as usize]),
+            to64(n2),
+        );
         for b in bins_of(f) {
             votes[b] += 1;
         }
@@ -369,7 +375,8 @@ pub fn compute_features_reference(points: &[[f32; 3]], params: &FpfhParams) -> R
         params.normal_max_nn,
     ));
     let normals = normals_from_lists(points, &normal_lists, params.viewpoint);
-    let feature_lists = neighbour_lists(&tree, points, params.feature_radius, params.feature_max_nn);
+    let feature_lists =
+        neighbour_lists(&tree, points, params.feature_radius, params.feature_max_nn);
     let spfh: Vec<([f64; DIM], u32)> = (0..points.len())
         .into_par_iter()
         .map(|i| {
@@ -537,7 +544,10 @@ pub(crate) fn run_gpu(
         });
     }
     let voxel = feature.map_or(normal.0, |f| f.0.max(normal.0));
-    for (what, (_, max_nn)) in [("normal", normal)].into_iter().chain(feature.map(|f| ("feature", f))) {
+    for (what, (_, max_nn)) in [("normal", normal)]
+        .into_iter()
+        .chain(feature.map(|f| ("feature", f)))
+    {
         ctx.check_binding(
             &format!("{what} neighbour lists of {n} points"),
             n * (max_nn as u64 - 1).max(1) * 4,
@@ -563,28 +573,29 @@ pub(crate) fn run_gpu(
     };
     let mut batch = ctx.batch("fpfh");
     let search = kernel(ctx, "neighbours")?;
-    let lists = |batch: &mut crate::gpu::Batch<'_>, (radius, max_nn): (f32, u32)| -> Result<Lists> {
-        let k = max_nn as u64 - 1;
-        let out = Lists {
-            k,
-            slots: batch.scratch("fpfh neighbour lists", n * k.max(1) * 4)?,
-            counts: batch.scratch("fpfh neighbour counts", n * 4)?,
+    let lists =
+        |batch: &mut crate::gpu::Batch<'_>, (radius, max_nn): (f32, u32)| -> Result<Lists> {
+            let k = max_nn as u64 - 1;
+            let out = Lists {
+                k,
+                slots: batch.scratch("fpfh neighbour lists", n * k.max(1) * 4)?,
+                counts: batch.scratch("fpfh neighbour counts", n * 4)?,
+            };
+            let [grid_points, grid_index, grid_cells] = grid.search_bindings();
+            batch.dispatch(
+                &search,
+                &params(radius, max_nn),
+                &[
+                    grid_points,
+                    grid_index,
+                    grid_cells,
+                    out.slots.as_entire_binding(),
+                    out.counts.as_entire_binding(),
+                ],
+                per_thread,
+            )?;
+            Ok(out)
         };
-        let [grid_points, grid_index, grid_cells] = grid.search_bindings();
-        batch.dispatch(
-            &search,
-            &params(radius, max_nn),
-            &[
-                grid_points,
-                grid_index,
-                grid_cells,
-                out.slots.as_entire_binding(),
-                out.counts.as_entire_binding(),
-            ],
-            per_thread,
-        )?;
-        Ok(out)
-    };
     let normal_lists = lists(&mut batch, normal)?;
     let normal_slot = batch.scratch("fpfh normals (slot order)", n * 16)?;
     let normal_out = batch.scratch("fpfh normals", n * 16)?;
@@ -767,18 +778,24 @@ pub mod cases {
             (0.64, |u, v| [1.4, 0.6 + 0.8 * u, 0.8 * v]),
             (0.64, |u, v| [0.6 + 0.8 * u, 0.6 + 0.8 * v, 0.8]),
             // A sphere of radius 0.5 resting on the ground at (3, 1).
-            (3.14, |u, v| {
+            (std::f64::consts::PI, |u, v| {
                 let (z, a) = (2.0 * u - 1.0, std::f64::consts::TAU * v);
                 let r = (1.0 - z * z).sqrt();
-                [3.0 + 0.5 * r * a.cos(), 1.0 + 0.5 * r * a.sin(), 0.5 + 0.5 * z]
+                [
+                    3.0 + 0.5 * r * a.cos(),
+                    1.0 + 0.5 * r * a.sin(),
+                    0.5 + 0.5 * z,
+                ]
             }),
             // A cylinder of radius 0.3, 1.5 m tall, at (2, 3).
-            (2.83, |u, v| {
+            (0.9 * std::f64::consts::PI, |u, v| {
                 let a = std::f64::consts::TAU * u;
                 [2.0 + 0.3 * a.cos(), 3.0 + 0.3 * a.sin(), 1.5 * v]
             }),
-            // A ramp rising 1 m over 1.5 m.
-            (2.7, |u, v| [3.0 + 0.5 * u, 2.0 + 1.5 * v, 1.0 * v]),
+            // A ramp 0.5 m wide rising 1 m over 1.5 m.
+            (0.5 * 1.802_775_637_731_995, |u, v| {
+                [3.0 + 0.5 * u, 2.0 + 1.5 * v, 1.0 * v]
+            }),
         ];
         let total: f64 = surfaces.iter().map(|s| s.0).sum();
         (0..n as usize)
@@ -796,7 +813,11 @@ pub mod cases {
                     let h = w[4 * i + 3].rotate_left(11 * a as u32);
                     noise * (2.0 * unit(h) - 1.0)
                 };
-                [(p[0] + j(0)) as f32, (p[1] + j(1)) as f32, (p[2] + j(2)) as f32]
+                [
+                    (p[0] + j(0)) as f32,
+                    (p[1] + j(1)) as f32,
+                    (p[2] + j(2)) as f32,
+                ]
             })
             .collect()
     }
@@ -872,7 +893,11 @@ pub mod cases {
                     return Some(format!("{what} list of point {i} is not sorted: {g:?}"));
                 }
             }
-            let cut = if w.len() == k { w.last().map_or(r2, |l| l.0) } else { r2 };
+            let cut = if w.len() == k {
+                w.last().map_or(r2, |l| l.0)
+            } else {
+                r2
+            };
             let ok = |j: &u32| {
                 let d = d2(*j);
                 near(d, cut) || near(d, r2)
@@ -1007,8 +1032,18 @@ pub mod cases {
 
         // 1. Neighbour lists.
         for (lists, radius, max_nn, what) in [
-            (&normal_lists, params.normal_radius, params.normal_max_nn, "normal"),
-            (&feature_lists, params.feature_radius, params.feature_max_nn, "feature"),
+            (
+                &normal_lists,
+                params.normal_radius,
+                params.normal_max_nn,
+                "normal",
+            ),
+            (
+                &feature_lists,
+                params.feature_radius,
+                params.feature_max_nn,
+                "feature",
+            ),
         ] {
             if let Some(m) = check_lists(&points, &tree, lists, radius, max_nn, what) {
                 return fail(m);
@@ -1077,15 +1112,25 @@ pub mod cases {
                 continue;
             }
             let unit = 100.0 / got_pairs as f64;
-            let got_votes: Vec<i64> = got.iter().map(|&x| (x as f64 / unit).round() as i64).collect();
-            if let Some(b) = (0..DIM).find(|&b| (got[b] as f64 - got_votes[b] as f64 * unit).abs() > 1e-4 * 100.0) {
-                return fail(format!("point {i}: SPFH bin {b} = {} is not a whole number of votes of {unit}", got[b]));
+            let got_votes: Vec<i64> = got
+                .iter()
+                .map(|&x| (x as f64 / unit).round() as i64)
+                .collect();
+            if let Some(b) = (0..DIM)
+                .find(|&b| (got[b] as f64 - got_votes[b] as f64 * unit).abs() > 1e-4 * 100.0)
+            {
+                return fail(format!(
+                    "point {i}: SPFH bin {b} = {} is not a whole number of votes of {unit}",
+                    got[b]
+                ));
             }
             let n1 = gpu_normals[i].map(to64).expect("pairs need a normal");
             let amb = feature_lists[i]
                 .iter()
                 .filter_map(|&q| gpu_normals[q as usize].map(|n2| (q, n2)))
-                .filter(|&(q, n2)| ambiguous(to64(points[i]), n1, to64(points[q as usize]), to64(n2)))
+                .filter(|&(q, n2)| {
+                    ambiguous(to64(points[i]), n1, to64(points[q as usize]), to64(n2))
+                })
                 .count() as i64;
             for block in 0..3 {
                 let moved: i64 = (block * BINS..(block + 1) * BINS)

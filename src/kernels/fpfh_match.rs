@@ -220,10 +220,10 @@ pub(crate) fn run_gpu(
     let nearest = ctx.kernel(SHADER, SOURCE, "nearest")?;
     let mut batch = ctx.batch("fpfh_match");
     let search = |batch: &mut crate::gpu::Batch<'_>,
-                      a: &TrackedBuffer,
-                      na: u64,
-                      b: &TrackedBuffer,
-                      nb: u64|
+                  a: &TrackedBuffer,
+                  na: u64,
+                  b: &TrackedBuffer,
+                  nb: u64|
      -> Result<TrackedBuffer> {
         let out = batch.scratch("match nearest", na * 8)?;
         let groups = fold_workgroups(na.div_ceil(SOURCES_PER_GROUP), max_dim)?;
@@ -360,10 +360,7 @@ pub mod cases {
             if g.0 == w.0 {
                 let d = w.1 as f64;
                 if w.0 != NONE && (g.1 as f64 - d).abs() > 1e-5 * d + 1e-30 {
-                    return Some(format!(
-                        "{what} {i}: distance {} vs reference {}",
-                        g.1, w.1
-                    ));
+                    return Some(format!("{what} {i}: distance {} vs reference {}", g.1, w.1));
                 }
                 continue;
             }
@@ -412,7 +409,8 @@ pub mod cases {
             // whose squared differences fall below f32's normal range.
             extreme_share: share_of(&[source.as_slice(), target.as_slice()].concat(), |d| {
                 d.iter().all(|&x| x == 0.0)
-                    || d.iter().any(|&x| x.abs() >= MAX_ABS || (x != 0.0 && x.abs() < 1e-18))
+                    || d.iter()
+                        .any(|&x| x.abs() >= MAX_ABS || (x != 0.0 && x.abs() < 1e-18))
             }),
             ..Default::default()
         };
