@@ -43,6 +43,7 @@ fn bench(c: &mut Criterion) {
         face_size: None,
         filter: omnisplat::kernels::erp_cubemap::Filter::Bilinear,
         odometry: Default::default(),
+        dense_map: Default::default(),
         ground_truth: None,
         colorize: Default::default(),
         gt_colours: None,

@@ -60,6 +60,9 @@ enum Command {
     Demo {
         #[arg(long, default_value = "runs/demo")]
         out: PathBuf,
+        /// Voxel of the dense map (`lidar-map/dense_map.ply`, which colorize colours), metres.
+        #[arg(long, default_value_t = 0.05)]
+        dense_voxel: f64,
     },
     /// Write a synthetic log (PAIR-360 layout: the campus, or a tunnel) with ground truth in gt/.
     Synth {
@@ -199,6 +202,9 @@ enum Command {
         /// Ground-truth coloured surface samples (for the colour error in colorize).
         #[arg(long)]
         gt_colours: Option<PathBuf>,
+        /// Voxel of the dense map (`lidar-map/dense_map.ply`, which colorize colours), metres.
+        #[arg(long, default_value_t = 0.05)]
+        dense_voxel: f64,
         /// Colorize: ignore rays more than this many degrees below the horizon (camera mount).
         #[arg(long)]
         nadir_mask_deg: Option<f32>,
@@ -446,6 +452,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             filter,
             ground_truth,
             gt_colours,
+            dense_voxel,
             nadir_mask_deg,
             keyframe_method,
             prism_n,
@@ -462,6 +469,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 face_size,
                 filter,
                 odometry: Default::default(),
+                dense_map: dense_map_params(dense_voxel),
                 ground_truth,
                 colorize: omnisplat::kernels::colorize::ColorizeOptions {
                     mask_below_deg: nadir_mask_deg,
@@ -523,10 +531,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let stage = stages::lidar_map::LidarMapStage {
                 params: Default::default(),
-                dense_map: omnisplat::lidar::dense_map::DenseMapParams {
-                    voxel_m: dense_voxel,
-                    ..Default::default()
-                },
+                dense_map: dense_map_params(dense_voxel),
                 ground_truth,
             };
             let record =
@@ -619,12 +624,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 show("reprojection_error_median_px"),
             );
         }
-        Command::Demo { out } => {
-            let summary = stages::demo::run(&compute, &out)?;
+        Command::Demo { out, dense_voxel } => {
+            let summary = stages::demo::run(&compute, &out, dense_map_params(dense_voxel))?;
             print!("{summary}");
         }
     }
     Ok(())
+}
+
+/// The dense map of `--dense-voxel` (checked where lidar-map runs, before the odometry).
+fn dense_map_params(voxel_m: f64) -> omnisplat::lidar::dense_map::DenseMapParams {
+    omnisplat::lidar::dense_map::DenseMapParams {
+        voxel_m,
+        ..Default::default()
+    }
 }
 
 /// One stage from its own subcommand, through the runner `run` uses: a

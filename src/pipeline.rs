@@ -29,6 +29,8 @@ pub struct RunOptions {
     pub face_size: Option<u32>,
     pub filter: Filter,
     pub odometry: crate::lidar::odometry::OdometryParams,
+    /// The dense map lidar-map writes and colorize colours (`--dense-voxel`).
+    pub dense_map: crate::lidar::dense_map::DenseMapParams,
     /// A TUM trajectory of `T_world_lidar` at the sweep times, for ATE/drift.
     pub ground_truth: Option<PathBuf>,
     pub colorize: crate::kernels::colorize::ColorizeOptions,
@@ -111,7 +113,7 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
         Box::new(IngestStage::open(&options.log, options.ingest.clone())?),
         Box::new(LidarMapStage {
             params: options.odometry.clone(),
-            dense_map: Default::default(),
+            dense_map: options.dense_map.clone(),
             ground_truth: options.ground_truth.clone(),
         }),
         Box::new(KeyframesStage {

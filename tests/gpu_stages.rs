@@ -64,6 +64,7 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
         face_size: None,
         filter: Filter::Bilinear,
         odometry: Default::default(),
+        dense_map: Default::default(),
         ground_truth: Some(log.join("gt/rig_scans.tum")),
         colorize: Default::default(),
         gt_colours: Some(log.join("gt/surface_samples.ply")),

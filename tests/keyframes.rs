@@ -27,6 +27,7 @@ fn keyframes_of(method: KeyframeMethod) -> Vec<u32> {
         face_size: Some(16),
         filter: Filter::Bilinear,
         odometry: Default::default(),
+        dense_map: Default::default(),
         ground_truth: None,
         colorize: Default::default(),
         gt_colours: None,

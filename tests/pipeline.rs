@@ -32,6 +32,7 @@ fn options(log: &Path, out: &Path) -> RunOptions {
         face_size: Some(16),
         filter: Filter::Bilinear,
         odometry: Default::default(),
+        dense_map: Default::default(),
         ground_truth: Some(log.join("gt/rig_scans.tum")),
         colorize: Default::default(),
         gt_colours: Some(log.join("gt/surface_samples.ply")),
@@ -488,13 +489,27 @@ fn the_colorized_synthetic_map_matches_ground_truth_colours() {
     let colour = run.stages.iter().find(|s| s.stage == "colorize").unwrap();
     let count = |k: &str| colour.counts[k].as_f64().unwrap();
     eprintln!("{:?}", colour.counts);
-    // Measured: 41.6 % coloured, 12,920 points matched to ground truth,
-    // colour error median 2.7 and mean 8.0 levels; each bound is within
-    // about twice that.
-    assert!(count("colorized_fraction") > 0.3, "{:?}", colour.counts);
-    assert!(count("gt_matched_points") > 6000.0);
-    assert!(count("median_colour_error") < 5.0, "{:?}", colour.counts);
-    assert!(count("mean_colour_error") < 14.0, "{:?}", colour.counts);
+    // colorize colours lidar-map's dense map, all of it.
+    let lidar = run.stages.iter().find(|s| s.stage == "lidar-map").unwrap();
+    assert_eq!(
+        count("map_points"),
+        lidar.counts["dense_map_points"].as_f64().unwrap()
+    );
+    // Measured on this short log (6 frames of 512 px, whose quarter-size
+    // depth pixels are 2.8° wide): 68 % coloured, 75 % of the points within
+    // 30 m of a frame, 76,668 points matched to ground truth, colour error
+    // median 2 and mean 6.8 levels. The default log's 2048 px frames reach
+    // over 90 % (README); the bounds here leave room either side.
+    let near = count("colorized_fraction_within_30m");
+    assert!(near > 0.6, "{:?}", colour.counts);
+    assert!(near >= count("colorized_fraction"), "{:?}", colour.counts);
+    assert_eq!(
+        count("colorized_within_30m"),
+        (near * count("points_within_30m")).round()
+    );
+    assert!(count("gt_matched_points") > 0.5 * count("colorized_points"));
+    assert!(count("median_colour_error") < 4.0, "{:?}", colour.counts);
+    assert!(count("mean_colour_error") < 12.0, "{:?}", colour.counts);
     let cloud = read_scan(&run_dir.join("colorize/coloured_map.ply"))
         .unwrap()
         .cloud;
@@ -523,7 +538,7 @@ fn a_map_that_no_frame_sees_is_an_error_naming_the_calibration() {
         ..Default::default()
     };
     let map_dir = run_dir.join("lidar-map");
-    write_scan(&map_dir.join("map.ply"), &cloud, ScanFormat::Ply).unwrap();
+    write_scan(&map_dir.join("dense_map.ply"), &cloud, ScanFormat::Ply).unwrap();
     // The colorize stage of that run, written beside it.
     let stage = omnisplat::stages::colorize::ColorizeStage {
         options: Default::default(),

@@ -39,6 +39,7 @@ fn drive(dir: &Path) -> (PathBuf, PathBuf) {
         face_size: None,
         filter: Filter::Bilinear,
         odometry: Default::default(),
+        dense_map: Default::default(),
         ground_truth: None,
         colorize: Default::default(),
         gt_colours: None,

@@ -218,6 +218,7 @@ fn the_pipeline_lists_every_stage_after_its_upstream() {
         face_size: None,
         filter: omnisplat::kernels::erp_cubemap::Filter::Bilinear,
         odometry: Default::default(),
+        dense_map: Default::default(),
         ground_truth: None,
         colorize: Default::default(),
         gt_colours: None,

@@ -2,10 +2,19 @@
 //! (`shaders/colorize.wgsl`) and CPU reference, side by side.
 //!
 //! Per frame: splat every point's range into a reduced-resolution ERP depth
-//! buffer (minimum over a footprint disc), then give each point that is
-//! within tolerance of that depth the frame's bilinear colour, if this frame
-//! sees it from closer than every frame before. Points no frame sees keep
-//! `range = +inf` and are flagged unseen.
+//! buffer (minimum over a footprint disc, kept in five planes: the point's
+//! own pixel, and each quadrant of the disc around it), then give each point
+//! the frame's bilinear colour unless a nearer depth lies in its own pixel or
+//! in two opposite quadrants around it, if this frame sees it from closer
+//! than every frame before. Points no frame sees keep `range = +inf` and are
+//! flagged unseen.
+//!
+//! The quadrants are the fix for surfaces seen at grazing incidence: the
+//! nearer part of the ground ahead lies on one side of each ground point in
+//! the image, and one plane of "nearest depth over the disc" let it hide
+//! the ground behind it (on the demo log, half the dense map within 30 m of
+//! a frame stayed unseen). A point behind a wall has nearer points on every
+//! side, so walls still occlude, through the gaps between their points too.
 
 use super::wgsl::colorize::{Params, SOURCE};
 use crate::error::{Error, Result};
@@ -17,7 +26,11 @@ use crate::kernels::erp_cubemap::{sample, unpack_f, Filter};
 pub const SHADER: &str = super::wgsl::colorize::NAME;
 const WG: u64 = 64;
 const MAX_SPLAT: i32 = 4;
+/// Depth planes: the point's own pixel, then the four quadrants.
+const PLANES: usize = 5;
 pub const UNSEEN_FRAME: u32 = u32::MAX;
+/// The occlusion test, in words, for the records of the stages that use it.
+pub const OCCLUSION: &str = "nearer depth in the own pixel or in two opposite footprint quadrants";
 
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct ColorizeOptions {
@@ -152,6 +165,24 @@ fn depth_index(x: i64, y: i64, w: u32, h: u32) -> usize {
     (y.clamp(0, h as i64 - 1) * w as i64 + x.rem_euclid(w as i64)) as usize
 }
 
+/// The plane a footprint pixel at offset (dx, dy) from its point writes
+/// (the shader's `plane_of`): 0 for the point's own pixel, else its quadrant,
+/// half-open so that every other offset has exactly one; 1 and 3, 2 and 4
+/// are opposite.
+fn plane_of(dx: i32, dy: i32) -> usize {
+    if dx == 0 && dy == 0 {
+        0
+    } else if dx > 0 && dy >= 0 {
+        1
+    } else if dx <= 0 && dy > 0 {
+        2
+    } else if dx < 0 && dy <= 0 {
+        3
+    } else {
+        4
+    }
+}
+
 fn length(c: [f32; 3]) -> f32 {
     (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()
 }
@@ -168,7 +199,8 @@ pub fn colorize_reference(
         let view = view?;
         let (dw, dh) = check(&view, opts)?;
         let m = rows(&view.cam_from_world);
-        let mut depth = vec![f32::MAX.to_bits(); (dw * dh) as usize];
+        let plane = (dw * dh) as usize;
+        let mut depth = vec![f32::MAX.to_bits(); PLANES * plane];
         let px_angle = 2.0 * std::f32::consts::PI / dw as f32;
         for &p in points {
             let c = to_cam(&m, p);
@@ -183,7 +215,8 @@ pub fn colorize_reference(
             for dy in -radius..=radius {
                 for dx in -radius..=radius {
                     if dx * dx + dy * dy <= radius * radius {
-                        let k = depth_index(cx + dx as i64, cy + dy as i64, dw, dh);
+                        let k = plane_of(dx, dy) * plane
+                            + depth_index(cx + dx as i64, cy + dy as i64, dw, dh);
                         depth[k] = depth[k].min(r.to_bits());
                     }
                 }
@@ -208,11 +241,16 @@ pub fn colorize_reference(
                 continue;
             }
             let (x, y) = pixel(ll, dw, dh);
-            let z = f32::from_bits(
-                depth[depth_index((x + 0.5).floor() as i64, (y + 0.5).floor() as i64, dw, dh)],
-            );
-            if r > z + opts.tol_abs.max(opts.tol_rel * z) || r >= out.range[i] {
-                continue;
+            let k = depth_index((x + 0.5).floor() as i64, (y + 0.5).floor() as i64, dw, dh);
+            let z = |q: usize| f32::from_bits(depth[q * plane + k]);
+            // Beyond tolerance behind z (never behind an empty pixel: f32::MAX
+            // plus the tolerance is infinite, as in the shader).
+            let behind = |z: f32| r > z + opts.tol_abs.max(opts.tol_rel * z);
+            if behind(z(0)) || behind(z(1).max(z(3))) || behind(z(2).max(z(4))) {
+                continue; // occluded
+            }
+            if r >= out.range[i] {
+                continue; // an earlier frame saw it from closer
             }
             let (u, v) = pixel(ll, w, h);
             out.colour[i] = sample(texel, u, v, Filter::Bilinear);
@@ -272,7 +310,9 @@ pub fn colorize_gpu(
         let (w, h) = (view.image.width, view.image.height);
         ctx.check_binding("one frame", w as u64 * h as u64 * 4)?;
         // Cleared on the device: zero is an empty pixel (see the shader).
-        let depth = ctx.storage_buffer("colorize depth", dw as u64 * dh as u64 * 4)?;
+        let depth_bytes = PLANES as u64 * dw as u64 * dh as u64 * 4;
+        ctx.check_binding("one frame's depth planes", depth_bytes)?;
+        let depth = ctx.storage_buffer("colorize depth", depth_bytes)?;
         let image = ctx.upload_words("colorize frame", &view.image.pixels)?;
         let m = rows(&view.cam_from_world);
         let params = Params {
@@ -299,7 +339,7 @@ pub fn colorize_gpu(
         // One submission per frame and no wait: the frame's buffers go back
         // to the pool and the next frame's writes queue behind this work.
         let mut batch = ctx.batch("colorize frame");
-        batch.clear(&depth, dw as u64 * dh as u64 * 4);
+        batch.clear(&depth, depth_bytes);
         batch.dispatch(
             &splat,
             &params,
@@ -341,8 +381,16 @@ pub mod cases {
     use crate::kernels::conformance::{case_image, random_words, share_of, CaseReport, CaseSpec};
     use glam::{DQuat, DVec3};
 
-    /// Points for a case: random in a box around the cameras, or `extremes`
-    /// (at a camera centre, straight up and down, on the ±180° seam, far away).
+    /// The `facade` case's wall: the plane x = FACADE_X, |y| <= 4, 0 <= z <= 4.
+    const FACADE_X: f32 = 6.0;
+
+    /// Points for a case: random in a box around the cameras, `extremes`
+    /// (at a camera centre, straight up and down, on the ±180° seam, far
+    /// away), or `facade`: a sparse wall in front of the cameras (random
+    /// points about 11 cm apart, a depth pixel there being 15 cm at 1024 px,
+    /// so a hidden point often lands in a pixel the wall leaves empty),
+    /// points behind it, and the ground under the cameras out to the wall,
+    /// seen at grazing incidence.
     fn case_points(data: &str, n: u64, seed: u64) -> Vec<[f32; 3]> {
         let w = random_words(3 * n, seed);
         let u = |i: u64, a: u64| (w[(3 * i + a) as usize] >> 8) as f32 / (1u32 << 24) as f32;
@@ -356,6 +404,17 @@ pub mod cases {
                     1.0e4 * (u(i, 0) - 0.5),
                     1.0e4 * (u(i, 1) - 0.5),
                     10.0 * u(i, 2),
+                ],
+                ("facade", 0 | 1) => [FACADE_X, 8.0 * u(i, 0) - 4.0, 4.0 * u(i, 1)],
+                ("facade", 2) => [
+                    FACADE_X + 1.0 + 5.0 * u(i, 0),
+                    4.0 * u(i, 1) - 2.0,
+                    0.5 + 2.5 * u(i, 2),
+                ],
+                ("facade", _) => [
+                    (FACADE_X - 0.5) * u(i, 0) - 10.0 * (1.0 - u(i, 0)),
+                    20.0 * u(i, 1) - 10.0,
+                    0.0,
                 ],
                 _ => [
                     40.0 * u(i, 0) - 20.0,
@@ -380,10 +439,9 @@ pub mod cases {
                 case_image(
                     width,
                     width / 2,
-                    if case.data == "random" {
-                        "smooth"
-                    } else {
-                        &case.data
+                    match case.data.as_str() {
+                        "random" | "facade" => "smooth",
+                        other => other,
                     },
                     case.seed + k as u64,
                 )
@@ -420,6 +478,30 @@ pub mod cases {
                 case.name
             )));
         }
+        // `occlusion`: the reference hid every point behind the wall and
+        // saw most of the ground in front of it (each class identified by
+        // where case_points put it).
+        let behind_wall = |p: &[f32; 3]| p[0] > FACADE_X + 0.5;
+        let ground = |p: &[f32; 3]| p[2] == 0.0 && p[0] < FACADE_X;
+        let share_seen = |class: &dyn Fn(&[f32; 3]) -> bool| {
+            let idx: Vec<usize> = (0..points.len()).filter(|&i| class(&points[i])).collect();
+            let seen = idx
+                .iter()
+                .filter(|&&i| want.frame[i] != UNSEEN_FRAME)
+                .count();
+            (idx.len(), seen as f64 / idx.len().max(1) as f64)
+        };
+        let (hidden, hidden_seen) = share_seen(&behind_wall);
+        let (grounds, ground_seen) = share_seen(&ground);
+        let mut verified = Vec::new();
+        if case.data == "facade"
+            && hidden > 0
+            && hidden_seen == 0.0
+            && grounds > 0
+            && ground_seen > 0.8
+        {
+            verified.push("occlusion");
+        }
         let mut report = CaseReport {
             elements: case.n,
             compared: 0,
@@ -430,6 +512,7 @@ pub mod cases {
                 // (x = y = 0) or (y = 0, x < 0): y = 0 and x <= 0.
                 (p[1] == 0.0 && p[0] <= 0.0) || p.iter().any(|c| c.abs() >= 1e3)
             }),
+            verified,
             ..Default::default()
         };
         // f32 trig may move a point across a depth-pixel edge: allow 0.5% of

@@ -450,7 +450,7 @@ pub fn run_case(
             "extreme_values" => report.extreme_share >= EXTREME_SHARE,
             "over_one_binding" => report.segments > 1,
             other if report.verified.contains(&other) => true,
-            "stability" | "seams" | "filter" => false,
+            "stability" | "seams" | "filter" | "occlusion" => false,
             other => {
                 return Err(format!(
                     "{}/{}: unknown coverage '{other}'",

@@ -1,15 +1,20 @@
-//! `colorize`: give the LiDAR map the colours of the ERP frames, through the
-//! odometry poses and the extrinsic, with occlusion (`kernels::colorize`).
+//! `colorize`: give the dense LiDAR map (`lidar-map/dense_map.ply`) the
+//! colours of the ERP frames, through the odometry poses and the extrinsic,
+//! with occlusion (`kernels::colorize`).
 //!
 //! Each paired frame's camera pose is `T_world_lidar(t_frame) * T_lidar_cam`,
 //! with the LiDAR pose interpolated in time along the trajectory. Outputs:
 //! `coloured_map.ply` (x y z + red green blue, seen points only: unseen ones
 //! are flagged in `stage.json` counts and left out of later stages) and
-//! `frames.csv` (points each frame coloured). With ground-truth surface
+//! `frames.csv` (points each frame coloured). `stage.json` counts the share
+//! coloured overall and among the points within 30 m of some frame's camera
+//! (what the frames can be expected to resolve); with ground-truth surface
 //! colours given explicitly (and the transform from their world into the
-//! run's), `stage.json` records the mean colour error against them.
+//! run's), also the mean and median colour error against them.
 
 use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
 
 use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
@@ -19,7 +24,7 @@ use crate::gpu::Compute;
 use crate::io::image::{load_image, unpack};
 use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
 use crate::io::trajectory::pose_at;
-use crate::kernels::colorize::{colorize, ColorizeOptions, View, UNSEEN_FRAME};
+use crate::kernels::colorize::{colorize, ColorizeOptions, View, OCCLUSION, UNSEEN_FRAME};
 use crate::stages::ingest::IngestedLog;
 use crate::stages::lidar_map::read_trajectory;
 use crate::stages::{Context, Stage};
@@ -63,7 +68,13 @@ impl Stage for ColorizeStage {
     }
 
     fn parameters(&self) -> serde_json::Value {
-        crate::stages::json(&self.options)
+        // The map read and the occlusion test decide the outputs as much as
+        // the options: recorded (and fingerprinted) so that a run folder
+        // coloured otherwise is redone, not reused.
+        let mut p = crate::stages::json(&self.options);
+        p["map"] = MAP_FILE.into();
+        p["occlusion"] = OCCLUSION.into();
+        p
     }
 
     fn upstream(&self) -> Vec<&'static str> {
@@ -93,7 +104,14 @@ impl Stage for ColorizeStage {
     }
 }
 
-/// The stage body, into `writer`: the map of the lidar-map folder
+/// The map colorize colours, in the lidar-map folder: the dense map.
+pub const MAP_FILE: &str = "dense_map.ply";
+
+/// Coverage is also counted among the points this near to some frame's
+/// camera (metres): farther away a point covers under a pixel of a frame.
+pub const NEAR_M: f64 = 30.0;
+
+/// The stage body, into `writer`: the dense map of the lidar-map folder
 /// `map_dir` coloured from the paired frames; `gt_colours` is a coloured
 /// cloud of true colours and the transform from its world into the run's.
 pub fn run(
@@ -104,7 +122,7 @@ pub fn run(
     gt_colours: Option<(&Path, Se3)>,
     writer: &mut StageWriter,
 ) -> Result<()> {
-    let map = read_scan(&map_dir.join("map.ply"))?.cloud;
+    let map = read_scan(&map_dir.join(MAP_FILE))?.cloud;
     let trajectory = read_trajectory(&map_dir.join("trajectory.json"))?;
     let lidar_from_cam = ingested.log.t_cam_lidar.inverse();
     let frames: Vec<_> = ingested
@@ -184,6 +202,22 @@ pub fn run(
             seen as f64 / map.len() as f64
         },
     );
+    let centres: Vec<glam::DVec3> = poses.iter().map(|p| p.inverse().translation).collect();
+    let near = near_any(&map.points, &centres, NEAR_M);
+    let near_points = near.iter().filter(|&&n| n).count();
+    let near_seen = (0..map.len())
+        .filter(|&i| near[i] && colours.frame[i] != UNSEEN_FRAME)
+        .count();
+    writer.count("points_within_30m", near_points);
+    writer.count("colorized_within_30m", near_seen);
+    writer.count(
+        "colorized_fraction_within_30m",
+        if near_points == 0 {
+            0.0
+        } else {
+            near_seen as f64 / near_points as f64
+        },
+    );
     writer.count("frames", frames.len());
     if let Some((path, run_from_gt)) = gt_colours {
         let mut gt = read_scan(path)?.cloud;
@@ -201,19 +235,22 @@ pub fn run(
             .as_ref()
             .ok_or_else(|| Error::bad_file(path, "ground truth has no red/green/blue"))?;
         let tree = KdTree::new(&gt.points);
-        let mut errors = Vec::new();
-        for &i in &keep {
-            let (nn, _) = tree.knn_within(map.points[i], 1, 0.2);
-            if let Some(&(_, j)) = nn.first() {
+        // In parallel, in point order; sorted after, so the sums and the
+        // median do not depend on the split.
+        let mut errors: Vec<f64> = keep
+            .par_iter()
+            .filter_map(|&i| {
+                let (nn, _) = tree.knn_within(map.points[i], 1, 0.2);
+                let &(_, j) = nn.first()?;
                 let (a, b) = (rgb(i), gt_rgb[j as usize]);
-                errors.push(
+                Some(
                     (0..3)
                         .map(|c| (a[c] as f64 - b[c] as f64).abs())
                         .sum::<f64>()
                         / 3.0,
-                );
-            }
-        }
+                )
+            })
+            .collect();
         errors.sort_by(f64::total_cmp);
         if !errors.is_empty() {
             writer.count("gt_matched_points", errors.len());
@@ -225,4 +262,16 @@ pub fn run(
         }
     }
     Ok(())
+}
+
+/// Which points lie within `radius` of at least one of `centres`.
+fn near_any(points: &[[f32; 3]], centres: &[glam::DVec3], radius: f64) -> Vec<bool> {
+    let r2 = radius * radius;
+    points
+        .par_iter()
+        .map(|p| {
+            let p = glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            centres.iter().any(|c| p.distance_squared(*c) <= r2)
+        })
+        .collect()
 }

@@ -1,5 +1,6 @@
 //! `omnisplat demo`: synthesize the default campus log, then run every stage
-//! that exists on it and print the summary table.
+//! that exists on it (lidar-map's dense map with `dense_map`) and print the
+//! summary table.
 
 use std::path::Path;
 use std::time::Instant;
@@ -7,11 +8,12 @@ use std::time::Instant;
 use crate::error::Result;
 use crate::gpu::Compute;
 use crate::kernels::erp_cubemap::Filter;
+use crate::lidar::dense_map::DenseMapParams;
 use crate::pipeline::{self, RunOptions};
 use crate::stages::ingest::IngestParams;
 use crate::synth::{self, SynthParams};
 
-pub fn run(compute: &Compute, out: &Path) -> Result<String> {
+pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<String> {
     let t = Instant::now();
     let log_dir = out.join("log");
     let params = SynthParams::default();
@@ -30,6 +32,7 @@ pub fn run(compute: &Compute, out: &Path) -> Result<String> {
             face_size: None,
             filter: Filter::Bilinear,
             odometry: Default::default(),
+            dense_map,
             ground_truth: Some(log_dir.join("gt").join("rig_scans.tum")),
             colorize: Default::default(),
             gt_colours: Some(log_dir.join("gt").join("surface_samples.ply")),
