@@ -145,3 +145,95 @@ fn the_ground_seen_at_grazing_incidence_is_coloured() {
         assert!(seen > 0.95, "{}: {seen}", compute.device_name());
     }
 }
+
+/// Frames rendered from the synthetic campus and its true surface points
+/// (10 cm apart), checked against the scene itself by casting rays from the
+/// cameras, not against another implementation: most of what some frame
+/// sees is coloured, almost nothing is coloured from a frame that a surface
+/// hides it from by more than the depth tolerance, and the colours are the
+/// true ones.
+#[test]
+fn colours_agree_with_the_true_scene() {
+    use omnisplat::synth::scene::{Scene, SceneKind};
+    use omnisplat::synth::{frame_time_ns, render::render_erp, true_extrinsic};
+    let scene = Scene::new(SceneKind::Campus, 1);
+    let lidar_from_cam = true_extrinsic().inverse();
+    // Five frames 0.5 s (about 1.8 m) apart along the first street.
+    let world_from_cams: Vec<Se3> = [0, 5, 10, 15, 20]
+        .iter()
+        .map(|&i| scene.rig_pose(frame_time_ns(1, i)) * lidar_from_cam)
+        .collect();
+    let images: Vec<PackedImage> = world_from_cams
+        .iter()
+        .map(|t| render_erp(&scene, t, WIDTH).0)
+        .collect();
+    let centres: Vec<DVec3> = world_from_cams.iter().map(|t| t.translation).collect();
+    let samples = scene.surface_samples(centres[2], 15.0, 100.0);
+    let points: Vec<[f32; 3]> = samples
+        .iter()
+        .map(|(p, _)| p.as_vec3().to_array())
+        .collect();
+    // Depth pixels of 0.7°, as the default gives the demo's 2048 px frames.
+    let options = ColorizeOptions {
+        depth_downscale: 2,
+        ..Default::default()
+    };
+    // Whether a surface crosses the ray from camera f to sample i more than
+    // `margin(d)` before the sample, at distance d.
+    let hidden = |i: usize, f: usize, margin: &dyn Fn(f64) -> f64| {
+        let (p, c) = (samples[i].0, centres[f]);
+        let d = (p - c).length();
+        d > margin(d) && scene.intersect(c, (p - c) / d, d - margin(d)).is_some()
+    };
+    // Visible: nothing in front (the samples lie on the surfaces, so a few
+    // centimetres). Wrongly coloured: hidden by more than the tolerance
+    // (the back of a 30 cm trunk is within it, and takes the front's colour).
+    let exact = |d: f64| 0.05 + 0.005 * d;
+    let beyond_tolerance = |d: f64| (options.tol_abs as f64).max(options.tol_rel as f64 * d) + 0.01;
+    let visible: Vec<bool> = (0..points.len())
+        .map(|i| (0..centres.len()).any(|f| !hidden(i, f, &exact)))
+        .collect();
+    let n_visible = visible.iter().filter(|&&v| v).count();
+    for compute in common::all_devices("true scene") {
+        let name = compute.device_name();
+        let views = world_from_cams.iter().zip(&images).map(|(t, image)| {
+            Ok(View {
+                image: image.clone(),
+                cam_from_world: t.inverse(),
+            })
+        });
+        let colours = colorize(&compute, &points, views, &options).unwrap();
+        let coloured: Vec<usize> = (0..points.len())
+            .filter(|&i| colours.frame[i] != UNSEEN_FRAME)
+            .collect();
+        let wrongly = coloured
+            .iter()
+            .filter(|&&i| hidden(i, colours.frame[i] as usize, &beyond_tolerance))
+            .count();
+        let seen_visible = coloured.iter().filter(|&&i| visible[i]).count();
+        let mut errors: Vec<f64> = coloured
+            .iter()
+            .map(|&i| {
+                let (a, b) = (unpack(colours.colour[i]), samples[i].1);
+                (0..3)
+                    .map(|c| (a[c] as f64 - b[c] as f64).abs())
+                    .sum::<f64>()
+                    / 3.0
+            })
+            .collect();
+        errors.sort_by(f64::total_cmp);
+        let median = errors[errors.len() / 2];
+        eprintln!(
+            "{name}: {} samples, {n_visible} visible from a frame, {seen_visible} of them coloured, \
+             {wrongly} of {} coloured from a frame they are hidden from, median error {median}",
+            points.len(),
+            coloured.len()
+        );
+        // Measured: 91.8 % of the visible samples coloured (one plane of the
+        // disc's minimum depth, as before the quadrants: 38 %), 78 coloured
+        // wrongly (0.07 %), median error 0.67.
+        assert!(seen_visible as f64 > 0.8 * n_visible as f64, "{name}");
+        assert!((wrongly as f64) < 0.005 * coloured.len() as f64, "{name}");
+        assert!(median <= 3.0, "{name}: median colour error {median}");
+    }
+}

@@ -1,14 +1,16 @@
 //! The CPU fast paths return exactly what their plain references return:
 //! the ERP -> cubemap gather through a precomputed `CubemapMap` equals
 //! `erp_to_face_reference` bit for bit, and the parallel PRISM equals
-//! `sweep_reference` (same bins, same survivors). Small inputs, so the file
-//! runs in a few seconds.
+//! `sweep_reference` (same bins, same survivors), and the parallel colorize
+//! equals `colorize_reference` (same frame, colour and range for every
+//! point). Small inputs, so the file runs in a few seconds.
 
 use std::sync::Arc;
 
 use omnisplat::geometry::cubemap::Face;
 use omnisplat::gpu::Compute;
 use omnisplat::io::image::PackedImage;
+use omnisplat::kernels::colorize::colorize;
 use omnisplat::kernels::conformance::{case_image, random_words};
 use omnisplat::kernels::erp_cubemap::{erp_to_cubemap, erp_to_face_reference, Filter};
 use omnisplat::kernels::erp_cubemap_cpu::{erp_to_cubemap_cpu, CubemapMap};
@@ -238,4 +240,57 @@ fn counting_sort_over_several_chunks_equals_reference() {
         let what = format!("{} q = {q}", space.name());
         assert_same_selection(&got, &sweep_reference(&colours, &options, &ns), &what);
     }
+}
+
+/// colorize on three threads (the depth buffer's minimum taken in any
+/// order): the reference's frame, colour and range for every point, with
+/// occluders, points behind them and points outside the near range.
+#[test]
+fn parallel_colorize_equals_reference() {
+    use glam::{DQuat, DVec3};
+    use omnisplat::geometry::pose::Se3;
+    use omnisplat::kernels::colorize::{colorize_reference, ColorizeOptions, View};
+    use omnisplat::kernels::colorize_cpu::colorize_cpu;
+    let words = random_words(3 * 40_003, 5);
+    let u = |k: usize| (words[k] >> 8) as f32 / (1u32 << 24) as f32;
+    // Panorama axes as the world's: a slab of points 2 to 30 m ahead, half of
+    // them on a wall at z = 6, some within the minimum range.
+    let points: Vec<[f32; 3]> = (0..40_003)
+        .map(|i| {
+            let (a, b, c) = (u(3 * i), u(3 * i + 1), u(3 * i + 2));
+            let z = if i % 2 == 0 { 6.0 } else { 0.5 + 29.5 * c };
+            [16.0 * a - 8.0, 6.0 * b - 4.0, z]
+        })
+        .collect();
+    let views = || -> Vec<omnisplat::Result<View>> {
+        (0..3)
+            .map(|k| {
+                Ok(View {
+                    image: case_image(1024, 512, "smooth", k).unwrap(),
+                    cam_from_world: Se3::new(
+                        DQuat::from_rotation_y(0.3 * k as f64),
+                        DVec3::new(0.4 * k as f64, 0.1, -1.0 * k as f64),
+                    ),
+                })
+            })
+            .collect()
+    };
+    let options = ColorizeOptions::default();
+    let want = colorize_reference(&points, views(), &options).unwrap();
+    let seen = want.seen();
+    assert!(
+        seen > points.len() / 10 && seen < points.len() * 9 / 10,
+        "{seen} of {} seen: the case should hide some and show some",
+        points.len()
+    );
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap();
+    let got = pool.install(|| colorize_cpu(&points, views(), &options).unwrap());
+    assert!(
+        got == want,
+        "the parallel colorize differs from the reference"
+    );
+    assert!(colorize(&Compute::Cpu, &points, views(), &options).unwrap() == want);
 }

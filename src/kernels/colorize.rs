@@ -77,7 +77,7 @@ pub struct Colours {
 }
 
 impl Colours {
-    fn unseen(n: usize) -> Colours {
+    pub(crate) fn unseen(n: usize) -> Colours {
         Colours {
             colour: vec![0; n],
             range: vec![f32::INFINITY; n],
@@ -187,6 +187,110 @@ fn length(c: [f32; 3]) -> f32 {
     (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()
 }
 
+/// One frame's constants, and the shader's two per-point steps on them,
+/// shared by the reference and the parallel CPU path (`colorize_cpu`), so
+/// the two compute the same f32 values in the same order.
+pub(crate) struct Frame<'a> {
+    m: [[f32; 4]; 3],
+    image: &'a PackedImage,
+    dw: u32,
+    dh: u32,
+    px_angle: f32,
+    mask: f32,
+}
+
+impl<'a> Frame<'a> {
+    pub(crate) fn new(view: &'a View, opts: &ColorizeOptions) -> Result<Frame<'a>> {
+        let (dw, dh) = check(view, opts)?;
+        Ok(Frame {
+            m: rows(&view.cam_from_world),
+            image: &view.image,
+            dw,
+            dh,
+            px_angle: 2.0 * std::f32::consts::PI / dw as f32,
+            mask: mask_below(opts),
+        })
+    }
+
+    /// Words in the depth buffer: PLANES planes of the depth pixels.
+    pub(crate) fn depth_words(&self) -> usize {
+        PLANES * (self.dw * self.dh) as usize
+    }
+
+    /// The shader's splat_depth for one point: `write(k, bits)` lowers word
+    /// k of the depth buffer to the range's bits.
+    pub(crate) fn splat(
+        &self,
+        p: [f32; 3],
+        opts: &ColorizeOptions,
+        mut write: impl FnMut(usize, u32),
+    ) {
+        let (dw, dh) = (self.dw, self.dh);
+        let plane = (dw * dh) as usize;
+        let c = to_cam(&self.m, p);
+        let r = length(c);
+        if r < opts.min_range {
+            return;
+        }
+        let (x, y) = pixel(lon_lat(c), dw, dh);
+        let (cx, cy) = ((x + 0.5).floor() as i64, (y + 0.5).floor() as i64);
+        let radius =
+            (((opts.splat_m / r).atan() / self.px_angle + 0.5).floor() as i32).min(MAX_SPLAT);
+        for dy in -radius..=radius {
+            for dx in -radius..=radius {
+                if dx * dx + dy * dy <= radius * radius {
+                    let k = plane_of(dx, dy) * plane
+                        + depth_index(cx + dx as i64, cy + dy as i64, dw, dh);
+                    write(k, r.to_bits());
+                }
+            }
+        }
+    }
+
+    /// The shader's sample_colour for one point: its colour and range in
+    /// this frame when the frame sees it from closer than `best_range`.
+    pub(crate) fn shade(
+        &self,
+        p: [f32; 3],
+        depth: &[u32],
+        best_range: f32,
+        opts: &ColorizeOptions,
+    ) -> Option<(u32, f32)> {
+        let (dw, dh) = (self.dw, self.dh);
+        let plane = (dw * dh) as usize;
+        let c = to_cam(&self.m, p);
+        let r = length(c);
+        if r < opts.min_range {
+            return None;
+        }
+        let ll = lon_lat(c);
+        if ll.1 < self.mask {
+            return None;
+        }
+        let (x, y) = pixel(ll, dw, dh);
+        let k = depth_index((x + 0.5).floor() as i64, (y + 0.5).floor() as i64, dw, dh);
+        let z = |q: usize| f32::from_bits(depth[q * plane + k]);
+        // Beyond tolerance behind z (never behind an empty pixel: f32::MAX
+        // plus the tolerance is infinite, as in the shader).
+        let behind = |z: f32| r > z + opts.tol_abs.max(opts.tol_rel * z);
+        if behind(z(0)) || behind(z(1).max(z(3))) || behind(z(2).max(z(4))) {
+            return None; // occluded
+        }
+        if r >= best_range {
+            return None; // an earlier frame saw it from closer
+        }
+        let (w, h) = (self.image.width, self.image.height);
+        let texel = |x: i64, y: i64| {
+            unpack_f(
+                self.image.pixels
+                    [(y.clamp(0, h as i64 - 1) * w as i64 + x.rem_euclid(w as i64)) as usize],
+            )
+        };
+        let (u, v) = pixel(ll, w, h);
+        Some((sample(texel, u, v, Filter::Bilinear), r))
+    }
+}
+
 /// CPU reference. Views are consumed one at a time, so a long log never
 /// holds more than one frame in memory.
 pub fn colorize_reference(
@@ -197,65 +301,17 @@ pub fn colorize_reference(
     let mut out = Colours::unseen(points.len());
     for (f, view) in views.into_iter().enumerate() {
         let view = view?;
-        let (dw, dh) = check(&view, opts)?;
-        let m = rows(&view.cam_from_world);
-        let plane = (dw * dh) as usize;
-        let mut depth = vec![f32::MAX.to_bits(); PLANES * plane];
-        let px_angle = 2.0 * std::f32::consts::PI / dw as f32;
+        let frame = Frame::new(&view, opts)?;
+        let mut depth = vec![f32::MAX.to_bits(); frame.depth_words()];
         for &p in points {
-            let c = to_cam(&m, p);
-            let r = length(c);
-            if r < opts.min_range {
-                continue;
-            }
-            let (x, y) = pixel(lon_lat(c), dw, dh);
-            let (cx, cy) = ((x + 0.5).floor() as i64, (y + 0.5).floor() as i64);
-            let radius =
-                (((opts.splat_m / r).atan() / px_angle + 0.5).floor() as i32).min(MAX_SPLAT);
-            for dy in -radius..=radius {
-                for dx in -radius..=radius {
-                    if dx * dx + dy * dy <= radius * radius {
-                        let k = plane_of(dx, dy) * plane
-                            + depth_index(cx + dx as i64, cy + dy as i64, dw, dh);
-                        depth[k] = depth[k].min(r.to_bits());
-                    }
-                }
-            }
+            frame.splat(p, opts, |k, bits| depth[k] = depth[k].min(bits));
         }
-        let (w, h) = (view.image.width, view.image.height);
-        let img = &view.image;
-        let texel = |x: i64, y: i64| {
-            unpack_f(
-                img.pixels[(y.clamp(0, h as i64 - 1) * w as i64 + x.rem_euclid(w as i64)) as usize],
-            )
-        };
-        let mask = mask_below(opts);
         for (i, &p) in points.iter().enumerate() {
-            let c = to_cam(&m, p);
-            let r = length(c);
-            if r < opts.min_range {
-                continue;
+            if let Some((colour, r)) = frame.shade(p, &depth, out.range[i], opts) {
+                out.colour[i] = colour;
+                out.range[i] = r;
+                out.frame[i] = f as u32;
             }
-            let ll = lon_lat(c);
-            if ll.1 < mask {
-                continue;
-            }
-            let (x, y) = pixel(ll, dw, dh);
-            let k = depth_index((x + 0.5).floor() as i64, (y + 0.5).floor() as i64, dw, dh);
-            let z = |q: usize| f32::from_bits(depth[q * plane + k]);
-            // Beyond tolerance behind z (never behind an empty pixel: f32::MAX
-            // plus the tolerance is infinite, as in the shader).
-            let behind = |z: f32| r > z + opts.tol_abs.max(opts.tol_rel * z);
-            if behind(z(0)) || behind(z(1).max(z(3))) || behind(z(2).max(z(4))) {
-                continue; // occluded
-            }
-            if r >= out.range[i] {
-                continue; // an earlier frame saw it from closer
-            }
-            let (u, v) = pixel(ll, w, h);
-            out.colour[i] = sample(texel, u, v, Filter::Bilinear);
-            out.range[i] = r;
-            out.frame[i] = f as u32;
         }
     }
     Ok(out)
@@ -268,7 +324,7 @@ pub fn colorize(
     opts: &ColorizeOptions,
 ) -> Result<Colours> {
     match compute {
-        Compute::Cpu => colorize_reference(points, views, opts),
+        Compute::Cpu => super::colorize_cpu::colorize_cpu(points, views, opts),
         Compute::Gpu(ctx) => colorize_gpu(ctx, points, views, opts),
     }
 }

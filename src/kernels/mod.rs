@@ -2,6 +2,7 @@
 //! and the plain CPU reference it must match, side by side.
 
 pub mod colorize;
+pub mod colorize_cpu;
 pub mod compact;
 /// The kernel contract's runner and test inputs (`kernels-spec/*.toml`);
 /// only with the `conformance` feature (tests and benches).
