@@ -132,6 +132,26 @@ fn synth_then_run_then_run_again() {
     let second = run(&[]);
     let table = String::from_utf8_lossy(&second.stdout);
     assert!(!table.contains(" ran "), "{table}");
+    // --dense-voxel reaches lidar-map, and colorize colours that map; then
+    // back to the default for the commands below.
+    let coarse = run(&["--dense-voxel", "0.5"]);
+    assert!(
+        coarse.status.success(),
+        "{}",
+        String::from_utf8_lossy(&coarse.stderr)
+    );
+    let record = |stage: &str| -> omnisplat::artifacts::StageRecord {
+        let path = dir.path().join("run").join(stage).join("stage.json");
+        serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+    };
+    let (lidar, colour) = (record("lidar-map"), record("colorize"));
+    assert_eq!(lidar.parameters["dense_map"]["voxel_m"], 0.5);
+    assert_eq!(
+        colour.counts["map_points"],
+        lidar.counts["dense_map_points"]
+    );
+    assert!(run(&[]).status.success());
+    assert_eq!(record("lidar-map").parameters["dense_map"]["voxel_m"], 0.05);
     // The keyframes stage on its own, over the same run folder: with the
     // parameters `run` used it is the same stage, and reused.
     let same = omnisplat()
