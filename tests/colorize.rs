@@ -106,13 +106,9 @@ fn a_facade_hides_the_points_behind_it_even_through_its_gaps() {
                 view(DVec3::new(0.0, 0.0, 11.0), BLUE),
             ],
         );
-        for i in 0..points.len() {
+        for (i, p) in points.iter().enumerate() {
             let (want_frame, want) = if is_hidden(i) { (1, BLUE) } else { (0, RED) };
-            assert_eq!(
-                both.frame[i], want_frame,
-                "{name}: point {i} {:?}",
-                points[i]
-            );
+            assert_eq!(both.frame[i], want_frame, "{name}: point {i} {p:?}");
             assert_eq!(unpack(both.colour[i])[..3], want, "{name}: point {i}");
         }
     }

@@ -269,7 +269,7 @@ fn parallel_colorize_equals_reference() {
                     image: case_image(1024, 512, "smooth", k).unwrap(),
                     cam_from_world: Se3::new(
                         DQuat::from_rotation_y(0.3 * k as f64),
-                        DVec3::new(0.4 * k as f64, 0.1, -1.0 * k as f64),
+                        DVec3::new(0.4 * k as f64, 0.1, -(k as f64)),
                     ),
                 })
             })
