@@ -121,8 +121,10 @@ fn street() -> Case {
             inv.transform_point(p + e)
         })
         .collect();
-    let mut params = RegisterParams::default();
-    params.eval_distance_m = 0.15;
+    let mut params = RegisterParams {
+        eval_distance_m: 0.15,
+        ..Default::default()
+    };
     params.refine.distances_m = vec![0.5, 0.2, 0.05];
     Case {
         name: "street".into(),

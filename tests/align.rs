@@ -97,9 +97,11 @@ fn recovers_a_known_motion_through_partial_overlap_noise_and_outliers() {
             unit(hash3(6, i, 2)) * 6.0,
         ));
     }
-    let mut params = RegisterParams::default();
-    // The two samplings of the street are independent, ~7 cm apart.
-    params.eval_distance_m = 0.15;
+    let mut params = RegisterParams {
+        // The two samplings of the street are independent, ~7 cm apart.
+        eval_distance_m: 0.15,
+        ..Default::default()
+    };
     params.refine.distances_m = vec![0.5, 0.2, 0.05];
     params.icp_voxel_m = 0.05;
     for compute in common::all_devices("recovers_a_known_motion_through_partial_overlap") {

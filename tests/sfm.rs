@@ -230,7 +230,12 @@ for i in sorted(r.images):
     eprintln!("align counts: {:?}", a.counts);
     let refused = a.counts["similarity_refused"].as_str().unwrap_or_default();
     assert!(refused.contains("line"), "{:?}", a.counts);
-    assert_eq!(a.counts["decision"], serde_json::json!("vanilla"), "{:?}", a.counts);
+    assert_eq!(
+        a.counts["decision"],
+        serde_json::json!("vanilla"),
+        "{:?}",
+        a.counts
+    );
     let alignment = omnisplat::align::read_alignment(&run.join("align")).unwrap();
     assert!(!alignment.lidar_reinforcement);
     let fuse = run.join("fuse");

@@ -5,9 +5,10 @@
 //! 1. the similarity from the two trajectories (SfM keyframe centres
 //!    against the odometry's camera positions at the same times,
 //!    [`crate::align::trajectory`]), which gives the scale;
-//! 2. global registration of the SfM points onto the dense LiDAR map (FPFH
-//!    + RANSAC) and 3. ICP refinement ([`crate::align::register`]), both as
-//!    rigid corrections of the similarity;
+//! 2. global registration of the SfM points onto the dense LiDAR map
+//!    (FPFH and RANSAC), then
+//! 3. ICP refinement ([`crate::align::register`]), both as rigid
+//!    corrections of the similarity;
 //! 4. the gate ([`crate::align::gate`]): the most refined estimate whose
 //!    fitness and inlier RMSE pass, else the similarity alone, else no LiDAR
 //!    at all.
