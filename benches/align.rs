@@ -22,7 +22,8 @@ use glam::{DQuat, DVec3};
 use omnisplat::align::register::{register_clouds, RegisterParams};
 use omnisplat::geometry::pose::Se3;
 use omnisplat::io::pointcloud::read_scan;
-use omnisplat::synth::rng::{hash3, normal, unit};
+use omnisplat::synth::rng::{hash3, normal};
+use omnisplat::synth::street_corner::street_corner;
 
 struct Case {
     name: String,
@@ -74,35 +75,7 @@ fn real_pair() -> Option<Case> {
 /// Ground, two facades, boxes and a slanted roof; the source a 70 % view of
 /// a second sampling, moved, with 1 cm noise.
 fn street() -> Case {
-    let sample = |seed: u64| -> Vec<DVec3> {
-        let r = |part: u64, j: u64, k: u64| unit(hash3(seed, part * 1_000_000 + j, k));
-        let mut p = Vec::new();
-        for j in 0..30_000 {
-            p.push(DVec3::new(r(0, j, 0) * 40.0, r(0, j, 1) * 20.0, 0.0));
-        }
-        for j in 0..15_000 {
-            p.push(DVec3::new(r(1, j, 0) * 40.0, 20.0, r(1, j, 1) * 8.0));
-        }
-        for j in 0..8_000 {
-            p.push(DVec3::new(0.0, r(2, j, 0) * 20.0, r(2, j, 1) * 8.0));
-        }
-        for b in 0..10u64 {
-            let (x0, y0, w) = (
-                3.0 + 3.5 * b as f64,
-                2.0 + (b % 4) as f64 * 3.0,
-                0.5 + 0.2 * b as f64,
-            );
-            for j in 0..1_000 {
-                let (u, v) = (r(3 + b, j, 0), r(3 + b, j, 1));
-                p.push(match j % 3 {
-                    0 => DVec3::new(x0 + u * w, y0 + v * w, 1.0),
-                    1 => DVec3::new(x0 + u * w, y0, v),
-                    _ => DVec3::new(x0, y0 + u * w, v),
-                });
-            }
-        }
-        p
-    };
+    let sample = |seed: u64| street_corner(seed, 40.0, 20.0, 100.0);
     let truth = Se3::new(
         DQuat::from_euler(glam::EulerRot::ZYX, 0.35, 0.02, -0.03),
         DVec3::new(1.2, -0.8, 0.1),

@@ -14,38 +14,9 @@ use omnisplat::geometry::pose::Se3;
 use omnisplat::gpu::Compute;
 use omnisplat::synth::rng::{hash3, normal, unit};
 
-/// A street corner: ground, two facades at right angles, a row of boxes of
-/// different sizes and a slanted roof, sampled every ~7 cm (non-degenerate
-/// in every direction, with the repetitive structure real streets have).
+/// The street corner of `synth::street_corner`, 20 m × 12 m, ~7 cm apart.
 fn street(seed: u64) -> Vec<DVec3> {
-    let r = |part: u64, j: u64, k: u64| unit(hash3(seed, part * 1_000_000 + j, k));
-    let mut p = Vec::new();
-    for j in 0..9000 {
-        p.push(DVec3::new(r(0, j, 0) * 20.0, r(0, j, 1) * 12.0, 0.0));
-    }
-    for j in 0..5000 {
-        p.push(DVec3::new(r(1, j, 0) * 20.0, 12.0, r(1, j, 1) * 6.0));
-    }
-    for j in 0..3000 {
-        p.push(DVec3::new(0.0, r(2, j, 0) * 12.0, r(2, j, 1) * 6.0));
-    }
-    for b in 0..5u64 {
-        let (x0, y0) = (3.0 + 3.2 * b as f64, 2.0 + (b % 3) as f64 * 2.5);
-        let (w, h) = (0.6 + 0.3 * b as f64, 0.8 + 0.4 * (b % 2) as f64);
-        for j in 0..700 {
-            let (u, v) = (r(3 + b, j, 0), r(3 + b, j, 1));
-            p.push(match j % 3 {
-                0 => DVec3::new(x0 + u * w, y0 + v * w, h),
-                1 => DVec3::new(x0 + u * w, y0, v * h),
-                _ => DVec3::new(x0, y0 + u * w, v * h),
-            });
-        }
-    }
-    for j in 0..2000 {
-        let (u, v) = (r(9, j, 0), r(9, j, 1));
-        p.push(DVec3::new(14.0 + u * 6.0, 6.0 + v * 4.0, 3.0 + 0.5 * u));
-    }
-    p
+    omnisplat::synth::street_corner::street_corner(seed, 20.0, 12.0, 200.0)
 }
 
 fn truth() -> Se3 {

@@ -21,6 +21,7 @@ pub mod lidar;
 pub mod render;
 pub mod rng;
 pub mod scene;
+pub mod street_corner;
 pub mod trajectory;
 
 use std::fmt::Write as _;
