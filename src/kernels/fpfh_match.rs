@@ -11,10 +11,11 @@
 //! (GPUs may flush them).
 //!
 //! Brute force: `source × target × 33` multiply-adds, which suits the tens
-//! of thousands of descriptors of voxel-downsampled scans (20 k × 20 k is
-//! 13 G multiply-adds, milliseconds on a discrete GPU; see `benches/fpfh.rs`
-//! for both paths). On the GPU 8 invocations share a source and split the
-//! targets; with `mutual` both directions and the filter run in one batch
+//! of thousands of descriptors of voxel-downsampled scans: 20 k × 20 k is
+//! 13 G multiply-adds, 26 GFLOP, a few milliseconds at a discrete GPU's
+//! tens of TFLOP/s (`benches/fpfh.rs` measures both paths). On the GPU 8
+//! invocations share a source and split the targets, 8,192 targets a
+//! dispatch; with `mutual` both directions and the filter run in one batch
 //! and only the kept matches come back, one word per source, one wait.
 
 use super::wgsl::fpfh_match::{Params, SOURCE};
