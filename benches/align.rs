@@ -21,7 +21,6 @@ use criterion::{Criterion, SamplingMode};
 use glam::{DQuat, DVec3};
 use omnisplat::align::register::{register_clouds, RegisterParams};
 use omnisplat::geometry::pose::Se3;
-use omnisplat::io::pointcloud::read_scan;
 use omnisplat::synth::rng::{hash3, normal};
 use omnisplat::synth::street_corner::street_corner;
 
@@ -42,32 +41,12 @@ fn real_pair() -> Option<Case> {
         eprintln!("SKIPPED: real pair ({} not present)", dir.display());
         return None;
     }
-    let read = |n: &str| -> Vec<DVec3> {
-        read_scan(&dir.join(n))
-            .expect("read the real pair")
-            .cloud
-            .points
-            .iter()
-            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-            .collect()
-    };
-    let v: Vec<f64> = std::fs::read_to_string(dir.join("T_target_source.txt"))
-        .expect("read the truth")
-        .split_whitespace()
-        .map(|x| x.parse().expect("a number"))
-        .collect();
-    let truth = Se3::from_rows([
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
-    .expect("a rigid truth");
+    let pair = omnisplat::io::scan_pair::read_scan_pair(&dir).expect("read the real pair");
     Some(Case {
         name: "real pair".into(),
-        source: read("source.ply"),
-        target: read("target.ply"),
-        truth,
+        source: pair.source,
+        target: pair.target,
+        truth: pair.target_from_source,
         params: RegisterParams::scan_to_scan(),
     })
 }

@@ -47,36 +47,18 @@ fn shared_pair() -> Option<PathBuf> {
 
 fn real_pair(voxel: f32) -> Option<Pair> {
     let dir = shared_pair()?;
-    let read = |name: &str| -> Vec<[f32; 3]> {
-        let cloud = omnisplat::io::pointcloud::read_scan(&dir.join(name))
-            .expect("the real pair reads")
-            .cloud;
-        let points: Vec<DVec3> = cloud
-            .points
-            .iter()
-            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-            .collect();
-        omnisplat::lidar::voxel_map::voxel_downsample(&points, voxel as f64)
+    let pair = omnisplat::io::scan_pair::read_scan_pair(&dir).expect("the real pair reads");
+    let thin = |points: &[DVec3]| -> Vec<[f32; 3]> {
+        omnisplat::lidar::voxel_map::voxel_downsample(points, voxel as f64)
             .iter()
             .map(|p| p.as_vec3().to_array())
             .collect()
     };
-    let text = std::fs::read_to_string(dir.join("T_target_source.txt")).expect("ground truth");
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|x| x.parse().expect("a number"))
-        .collect();
-    let truth = Se3::from_rows([
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
-    .expect("a rigid transform");
+    let truth = pair.target_from_source;
     Some(Pair {
         name: format!("real_pair_voxel_{voxel}"),
-        source: read("source.ply"),
-        target: read("target.ply"),
+        source: thin(&pair.source),
+        target: thin(&pair.target),
         params: FpfhParams::for_voxel(voxel),
         truth,
         inlier_m: 1.5 * voxel,

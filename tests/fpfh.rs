@@ -268,50 +268,20 @@ fn features_and_matches_are_deterministic() {
     }
 }
 
-fn read_rows(path: &std::path::Path) -> Se3 {
-    let text = std::fs::read_to_string(path).unwrap();
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|x| x.parse().unwrap())
-        .collect();
-    Se3::from_rows([
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
-    .unwrap()
-}
-
-/// Voxel-downsampled points of one scan of the real pair.
-fn real_scan(dir: &std::path::Path, name: &str, voxel: f64) -> Vec<DVec3> {
-    let cloud = omnisplat::io::pointcloud::read_scan(&dir.join(name))
-        .unwrap()
-        .cloud;
-    let points: Vec<DVec3> = cloud
-        .points
-        .iter()
-        .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .collect();
-    omnisplat::lidar::voxel_map::voxel_downsample(&points, voxel)
-}
-
 /// The real scan pair (when present): after downsampling, the mutual FPFH
 /// matches of source onto target; the share that are inliers of the
 /// ground-truth transform (within 1.5 voxels, Open3D's RANSAC distance)
 /// against the share a random pairing would have.
 #[test]
 fn real_pair_mutual_matches_are_ground_truth_inliers_far_above_chance() {
-    let Some(dir) = common::shared_data_or_skip(
+    let Some((source, target, truth)) = common::real_lidar_pair(
         "real_pair_mutual_matches_are_ground_truth_inliers_far_above_chance",
-        "real-lidar-pair",
     ) else {
         return;
     };
     let voxel = 0.5;
-    let truth = read_rows(&dir.join("T_target_source.txt"));
-    let source = real_scan(&dir, "source.ply", voxel);
-    let target = real_scan(&dir, "target.ply", voxel);
+    let source = omnisplat::lidar::voxel_map::voxel_downsample(&source, voxel);
+    let target = omnisplat::lidar::voxel_map::voxel_downsample(&target, voxel);
     let f32s =
         |v: &[DVec3]| -> Vec<[f32; 3]> { v.iter().map(|p| p.as_vec3().to_array()).collect() };
     let (s32, t32) = (f32s(&source), f32s(&target));

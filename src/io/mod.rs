@@ -5,4 +5,5 @@ pub mod colmap;
 pub mod gaussian_ply;
 pub mod image;
 pub mod pointcloud;
+pub mod scan_pair;
 pub mod trajectory;

@@ -112,26 +112,6 @@ pub fn real_lidar_pair(
     omnisplat::geometry::pose::Se3,
 )> {
     let dir = shared_data_or_skip(test, "real-lidar-pair")?;
-    let read = |n: &str| -> Vec<glam::DVec3> {
-        omnisplat::io::pointcloud::read_scan(&dir.join(n))
-            .unwrap()
-            .cloud
-            .points
-            .iter()
-            .map(|p| glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-            .collect()
-    };
-    let text = std::fs::read_to_string(dir.join("T_target_source.txt")).unwrap();
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|x| x.parse().unwrap())
-        .collect();
-    let truth = omnisplat::geometry::pose::Se3::from_rows([
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
-    .unwrap();
-    Some((read("source.ply"), read("target.ply"), truth))
+    let pair = omnisplat::io::scan_pair::read_scan_pair(&dir).unwrap();
+    Some((pair.source, pair.target, pair.target_from_source))
 }
