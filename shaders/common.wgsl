@@ -47,6 +47,38 @@ fn voxel_slot(v: vec3<i32>, table_mask: u32) -> u32 {
     return h & table_mask;
 }
 
+// The distinct hash slots of the 27 voxels around `centre`, in (dz, dy, dx)
+// order, into `slots`; returns how many. Colliding voxels share a slot, and
+// a slot scanned twice would list its points twice. voxel_grid's queries
+// and fpfh's neighbour lists walk the grid through this.
+fn neighbour_slots(centre: vec3<i32>, table_mask: u32, slots: ptr<function, array<u32, 27>>) -> u32 {
+    var n = 0u;
+    for (var dz = -1; dz <= 1; dz = dz + 1) {
+        for (var dy = -1; dy <= 1; dy = dy + 1) {
+            for (var dx = -1; dx <= 1; dx = dx + 1) {
+                let s = voxel_slot(centre + vec3<i32>(dx, dy, dz), table_mask);
+                var seen = false;
+                for (var v = 0u; v < n; v = v + 1u) {
+                    if (*slots)[v] == s {
+                        seen = true;
+                    }
+                }
+                if !seen {
+                    (*slots)[n] = s;
+                    n = n + 1u;
+                }
+            }
+        }
+    }
+    return n;
+}
+
+// The neighbour order of the grid searches: by squared distance, ties to
+// the lower point index, so a list does not depend on the scan order.
+fn nearer(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
+    return d2a < d2b || (d2a == d2b && ia < ib);
+}
+
 const PI: f32 = 3.14159265358979;
 
 // Longitude and latitude of a direction in the panorama frame (x right,

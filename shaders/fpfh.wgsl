@@ -67,11 +67,6 @@ fn dist2(a: vec3<f32>, b: vec3<f32>) -> f32 {
     return d.x * d.x + d.y * d.y + d.z * d.z;
 }
 
-// (d2, index) ordering with the index breaking ties.
-fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
-    return d2a < d2b || (d2a == d2b && ia < ib);
-}
-
 // 64 invocations, each keeping its sorted top-k (up to 127 entries) in
 // private arrays; a point's list is unique under the (d2, index) order, so
 // the scan order cannot change it.
@@ -91,60 +86,42 @@ fn neighbours(
     var best_i: array<u32, MAX_LIST>;
     var best_s: array<u32, MAX_LIST>;
     var found = 0u;
-    var visited: array<u32, 27>;
-    var n_visited = 0u;
-    let centre = voxel_of(q, params.inv_voxel);
-    for (var dz = -1; dz <= 1; dz = dz + 1) {
-        for (var dy = -1; dy <= 1; dy = dy + 1) {
-            for (var dx = -1; dx <= 1; dx = dx + 1) {
-                let cell = voxel_slot(centre + vec3<i32>(dx, dy, dz), params.table_mask);
-                // Colliding voxels share a slot: scan each slot once, or a
-                // point would be listed twice.
-                var seen = false;
-                for (var v = 0u; v < n_visited; v = v + 1u) {
-                    if visited[v] == cell {
-                        seen = true;
-                    }
-                }
-                if seen {
+    var slots: array<u32, 27>;
+    let n_slots = neighbour_slots(voxel_of(q, params.inv_voxel), params.table_mask, &slots);
+    for (var c = 0u; c < n_slots; c = c + 1u) {
+        let cell = slots[c];
+        let end = grid_cells[2u * cell + 1u];
+        for (var s = grid_cells[2u * cell]; s < end; s = s + 1u) {
+            if s == j || k == 0u {
+                continue;
+            }
+            let d2 = dist2(grid_points[s].xyz, q);
+            if d2 > params.radius2 {
+                continue;
+            }
+            let idx = grid_index[s];
+            var t = found;
+            if found == k {
+                if !nearer(d2, idx, best_d[k - 1u], best_i[k - 1u]) {
                     continue;
                 }
-                visited[n_visited] = cell;
-                n_visited = n_visited + 1u;
-                let end = grid_cells[2u * cell + 1u];
-                for (var s = grid_cells[2u * cell]; s < end; s = s + 1u) {
-                    if s == j || k == 0u {
-                        continue;
-                    }
-                    let d2 = dist2(grid_points[s].xyz, q);
-                    if d2 > params.radius2 {
-                        continue;
-                    }
-                    let idx = grid_index[s];
-                    var t = found;
-                    if found == k {
-                        if !before(d2, idx, best_d[k - 1u], best_i[k - 1u]) {
-                            continue;
-                        }
-                        t = k - 1u;
-                    } else {
-                        found = found + 1u;
-                    }
-                    // Insertion into the sorted list.
-                    loop {
-                        if t == 0u || !before(d2, idx, best_d[t - 1u], best_i[t - 1u]) {
-                            break;
-                        }
-                        best_d[t] = best_d[t - 1u];
-                        best_i[t] = best_i[t - 1u];
-                        best_s[t] = best_s[t - 1u];
-                        t = t - 1u;
-                    }
-                    best_d[t] = d2;
-                    best_i[t] = idx;
-                    best_s[t] = s;
-                }
+                t = k - 1u;
+            } else {
+                found = found + 1u;
             }
+            // Insertion into the sorted list.
+            loop {
+                if t == 0u || !nearer(d2, idx, best_d[t - 1u], best_i[t - 1u]) {
+                    break;
+                }
+                best_d[t] = best_d[t - 1u];
+                best_i[t] = best_i[t - 1u];
+                best_s[t] = best_s[t - 1u];
+                t = t - 1u;
+            }
+            best_d[t] = d2;
+            best_i[t] = idx;
+            best_s[t] = s;
         }
     }
     for (var t = 0u; t < found; t = t + 1u) {

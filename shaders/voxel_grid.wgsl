@@ -95,10 +95,6 @@ fn gather(
 }
 
 // (d2, index) ordering with the index breaking ties.
-fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
-    return d2a < d2b || (d2a == d2b && ia < ib);
-}
-
 // 64 invocations: each holds a 16-entry top-k in registers, and 64-wide
 // groups let a 128 MiB query binding (8 M queries) need over 65,535 groups.
 @compute @workgroup_size(64)
@@ -119,51 +115,35 @@ fn knn(
         best_d[t] = 3.4e38;
         best_i[t] = NONE;
     }
-    var visited: array<u32, 27>;
-    var n_visited = 0u;
     var within = 0u;
-    let centre = voxel_of(q, params.inv_voxel);
-    for (var dz = -1; dz <= 1; dz = dz + 1) {
-        for (var dy = -1; dy <= 1; dy = dy + 1) {
-            for (var dx = -1; dx <= 1; dx = dx + 1) {
-                let s = voxel_slot(centre + vec3<i32>(dx, dy, dz), params.table_mask);
-                var seen = false;
-                for (var v = 0u; v < n_visited; v = v + 1u) {
-                    if visited[v] == s {
-                        seen = true;
-                    }
-                }
-                if seen {
-                    continue;
-                }
-                visited[n_visited] = s;
-                n_visited = n_visited + 1u;
-                let end = grid_cells[2u * s + 1u];
-                for (var j = grid_cells[2u * s]; j < end; j = j + 1u) {
-                    let d = grid_points[j].xyz - q;
-                    let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
-                    if d2 > params.radius2 {
-                        continue;
-                    }
-                    within = within + 1u;
-                    let idx = grid_index[j];
-                    if k == 0u || !before(d2, idx, best_d[k - 1u], best_i[k - 1u]) {
-                        continue;
-                    }
-                    // Insertion into the sorted top-k.
-                    var t = k - 1u;
-                    loop {
-                        if t == 0u || !before(d2, idx, best_d[t - 1u], best_i[t - 1u]) {
-                            break;
-                        }
-                        best_d[t] = best_d[t - 1u];
-                        best_i[t] = best_i[t - 1u];
-                        t = t - 1u;
-                    }
-                    best_d[t] = d2;
-                    best_i[t] = idx;
-                }
+    var slots: array<u32, 27>;
+    let n_slots = neighbour_slots(voxel_of(q, params.inv_voxel), params.table_mask, &slots);
+    for (var c = 0u; c < n_slots; c = c + 1u) {
+        let s = slots[c];
+        let end = grid_cells[2u * s + 1u];
+        for (var j = grid_cells[2u * s]; j < end; j = j + 1u) {
+            let d = grid_points[j].xyz - q;
+            let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+            if d2 > params.radius2 {
+                continue;
             }
+            within = within + 1u;
+            let idx = grid_index[j];
+            if k == 0u || !nearer(d2, idx, best_d[k - 1u], best_i[k - 1u]) {
+                continue;
+            }
+            // Insertion into the sorted top-k.
+            var t = k - 1u;
+            loop {
+                if t == 0u || !nearer(d2, idx, best_d[t - 1u], best_i[t - 1u]) {
+                    break;
+                }
+                best_d[t] = best_d[t - 1u];
+                best_i[t] = best_i[t - 1u];
+                t = t - 1u;
+            }
+            best_d[t] = d2;
+            best_i[t] = idx;
         }
     }
     for (var t = 0u; t < k; t = t + 1u) {
