@@ -240,9 +240,13 @@ fn the_pipeline_lists_every_stage_after_its_upstream() {
         let names: Vec<&str> = stages.iter().map(|s| s.name()).collect();
         let mut want = vec!["ingest", "lidar-map", "keyframes", "cubemap"];
         if sfm {
-            want.push("sfm");
+            want.extend(["sfm", "align"]);
         }
         want.extend(["colorize", "prism"]);
+        // Fusion needs the SfM model and its alignment.
+        if sfm {
+            want.push("fuse");
+        }
         assert_eq!(names, want);
         for (i, s) in stages.iter().enumerate() {
             for up in s.upstream() {
