@@ -30,6 +30,13 @@ fn every_shader_has_a_spec_and_every_spec_a_shader() {
     // common.wgsl is the helper module prepended to every kernel, not a kernel.
     let mut shaders = names_in("shaders", "wgsl");
     assert!(shaders.remove("common"), "shaders/common.wgsl exists");
+    // It has no spec because it launches nothing: its helpers run (and are
+    // checked) inside every kernel's conformance cases.
+    let common = std::fs::read_to_string(root().join("shaders/common.wgsl")).unwrap();
+    assert!(
+        !common.contains("@compute"),
+        "shaders/common.wgsl declares an entry point: make it a kernel with its own spec"
+    );
     let compiled: BTreeSet<String> = omnisplat::kernels::wgsl::SHADERS
         .iter()
         .map(|(n, _)| n.to_string())

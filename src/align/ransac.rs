@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
 use crate::geometry::similarity::align_points_rigid;
+use crate::sfm::ransac::required_iterations;
 use crate::synth::rng::{hash3, unit};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -201,16 +202,9 @@ pub fn ransac(
         }
         if let Some((count, ..)) = best {
             // Draws needed to pick three inliers at once with the given confidence.
-            let w = count as f64 / n as f64;
-            let p = w * w * w;
-            if p >= 1.0 - f64::EPSILON {
-                break;
-            }
-            if p > 0.0 {
-                let needed = ((1.0 - params.confidence).ln() / (1.0 - p).ln()).ceil();
-                if needed.is_finite() && (needed as usize) < limit {
-                    limit = (needed as usize).max(drawn.min(limit));
-                }
+            let needed = required_iterations(count as f64 / n as f64, 3, params.confidence);
+            if needed < limit {
+                limit = needed.max(drawn.min(limit));
             }
         }
     }
