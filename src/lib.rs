@@ -16,6 +16,7 @@ pub mod log;
 pub mod pipeline;
 pub mod progress;
 pub mod sfm;
+pub mod splat;
 pub mod stages;
 pub mod synth;
 
