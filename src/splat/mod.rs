@@ -1,7 +1,10 @@
 //! 3D Gaussian Splatting: the camera and parameter layouts every kernel
-//! shares ([`types`]). The kernels themselves live in `crate::kernels`
-//! (`splat_*`), each beside its CPU reference.
+//! shares ([`types`]) and their device-resident form ([`device`]). The
+//! kernels themselves live in `crate::kernels` (`splat_*`), each beside
+//! its CPU reference.
 
+pub mod device;
 pub mod types;
 
+pub use device::DeviceGaussians;
 pub use types::{Camera, Gaussians, RasterOutput, Splat2d, Splat2dGrad};
