@@ -1,0 +1,288 @@
+//! A COLMAP PINHOLE dataset as the trainer reads it: `images/` plus
+//! `sparse/0` (binary or text), the layout the original 3DGS, gsplat and
+//! Brush train from and the one `omnisplat fuse` writes.
+//!
+//! Images may be downscaled by an integer factor (the original's `-r`):
+//! an r×r box average, with the intrinsics divided by r, which is exact in
+//! the pixel-centre convention (new pixel i's centre (i + ½) is the old
+//! r·(i + ½)); a remainder of fewer than r pixels at the right or bottom is
+//! cropped, which moves no pixel.
+//!
+//! The held-out split: with [`Split::Keyframe8`] (the default) views are
+//! grouped by camera centre (the six faces of a cube-mapped keyframe share
+//! one), groups ordered by their first image name, and every 8th group
+//! from the first is held out whole, because holding out one face of a
+//! keyframe whose other faces are trained on leaks its centre and its
+//! borders. [`Split::Llff8`] is the original's every-8th image by name.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::io::colmap::{self, CameraModel};
+
+use super::types::Camera;
+
+/// One posed image.
+#[derive(Debug, Clone)]
+pub struct View {
+    pub name: String,
+    pub camera: Camera,
+    /// Interleaved RGB in [0, 1], `camera.width × camera.height`.
+    pub image: Vec<f32>,
+    /// Index of the view's camera-centre group (keyframe).
+    pub group: usize,
+}
+
+/// The images and the sparse points of a dataset folder.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub root: PathBuf,
+    /// Sorted by image name.
+    pub views: Vec<View>,
+    pub points: Vec<[f32; 3]>,
+    pub colours: Vec<[u8; 3]>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub enum Split {
+    /// Every 8th camera-centre group (keyframe) held out.
+    #[default]
+    Keyframe8,
+    /// Every 8th image by name held out (the original 3DGS `--eval`).
+    Llff8,
+}
+
+impl std::str::FromStr for Split {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Split, String> {
+        match s {
+            "keyframe8" => Ok(Split::Keyframe8),
+            "llff8" => Ok(Split::Llff8),
+            other => Err(format!("unknown split '{other}' (keyframe8 or llff8)")),
+        }
+    }
+}
+
+/// Every 8th, from the first.
+pub const HOLDOUT_EVERY: usize = 8;
+
+/// Camera centres closer than this (relative to the scene's extent) are one group.
+const SAME_CENTRE: f64 = 1e-6;
+
+impl Dataset {
+    /// Read `dir/sparse/0` and every image it names from `dir/images`,
+    /// downscaled by `downscale` (≥ 1).
+    pub fn load(dir: &Path, downscale: u32) -> Result<Dataset> {
+        if downscale == 0 {
+            return Err(Error::InvalidArgument("downscale factor must be ≥ 1".into()));
+        }
+        let sparse = dir.join("sparse").join("0");
+        if !sparse.is_dir() {
+            return Err(Error::bad_file(dir, "not a COLMAP dataset: no sparse/0 folder"));
+        }
+        let model = colmap::read(&sparse)?;
+        model
+            .validate()
+            .map_err(|e| Error::bad_file(&sparse, format!("inconsistent model: {e}")))?;
+        if model.images.is_empty() {
+            return Err(Error::bad_file(&sparse, "the model has no registered images"));
+        }
+        let mut images: Vec<&colmap::Image> = model.images.values().collect();
+        images.sort_by(|a, b| a.name.cmp(&b.name));
+        let centres: Vec<glam::DVec3> = images
+            .iter()
+            .map(|im| im.cam_from_world.inverse().translation)
+            .collect();
+        let groups = group_by_centre(&centres);
+        let views: Vec<View> = images
+            .par_iter()
+            .zip(groups.par_iter())
+            .map(|(im, &group)| {
+                let cam = &model.cameras[&im.camera_id];
+                let path = dir.join("images").join(&im.name);
+                let camera = pinhole(cam, im, &sparse)?;
+                let (camera, image) = read_view_image(&path, camera, downscale)?;
+                Ok(View {
+                    name: im.name.clone(),
+                    camera,
+                    image,
+                    group,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let (points, colours) = model
+            .points
+            .values()
+            .map(|p| (p.xyz.as_vec3().to_array(), p.rgb))
+            .unzip();
+        Ok(Dataset {
+            root: dir.to_path_buf(),
+            views,
+            points,
+            colours,
+        })
+    }
+
+    /// (train, test) view indices.
+    pub fn split(&self, split: Split) -> Result<(Vec<usize>, Vec<usize>)> {
+        let held = |i: usize| match split {
+            Split::Llff8 => i % HOLDOUT_EVERY == 0,
+            Split::Keyframe8 => self.views[i].group % HOLDOUT_EVERY == 0,
+        };
+        let (test, train): (Vec<usize>, Vec<usize>) = (0..self.views.len()).partition(|&i| held(i));
+        if train.is_empty() {
+            return Err(Error::bad_file(
+                &self.root,
+                format!(
+                    "{} views in {} group(s): the {split:?} split leaves nothing to train on",
+                    self.views.len(),
+                    self.views.iter().map(|v| v.group + 1).max().unwrap_or(0)
+                ),
+            ));
+        }
+        Ok((train, test))
+    }
+
+    /// The original's "cameras extent": 1.1 × the largest distance of a
+    /// camera centre from their mean, which scales the position learning rate.
+    pub fn spatial_scale(&self) -> f32 {
+        let centres: Vec<[f32; 3]> = self.views.iter().map(|v| v.camera.centre()).collect();
+        let n = centres.len().max(1) as f32;
+        let mut mean = [0.0f32; 3];
+        for c in &centres {
+            for k in 0..3 {
+                mean[k] += c[k] / n;
+            }
+        }
+        let radius = centres
+            .iter()
+            .map(|c| ((c[0] - mean[0]).powi(2) + (c[1] - mean[1]).powi(2) + (c[2] - mean[2]).powi(2)).sqrt())
+            .fold(0.0f32, f32::max);
+        // A single camera (or all at one centre) still needs a scale.
+        1.1 * if radius > 0.0 { radius } else { 1.0 }
+    }
+}
+
+/// Group index per centre, groups numbered in order of first appearance.
+fn group_by_centre(centres: &[glam::DVec3]) -> Vec<usize> {
+    let extent = centres
+        .iter()
+        .flat_map(|a| centres.iter().map(move |b| (*a - *b).length()))
+        .fold(0.0f64, f64::max)
+        .max(1.0);
+    let mut firsts: Vec<glam::DVec3> = Vec::new();
+    centres
+        .iter()
+        .map(|c| match firsts.iter().position(|f| (*f - *c).length() <= SAME_CENTRE * extent) {
+            Some(g) => g,
+            None => {
+                firsts.push(*c);
+                firsts.len() - 1
+            }
+        })
+        .collect()
+}
+
+fn pinhole(cam: &colmap::Camera, im: &colmap::Image, sparse: &Path) -> Result<Camera> {
+    let (fx, fy, cx, cy) = match cam.model {
+        CameraModel::Pinhole => (cam.params[0], cam.params[1], cam.params[2], cam.params[3]),
+        CameraModel::SimplePinhole => (cam.params[0], cam.params[0], cam.params[1], cam.params[2]),
+    };
+    if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite())
+        || cam.width == 0
+        || cam.height == 0
+    {
+        return Err(Error::bad_file(
+            sparse,
+            format!("camera {} of image {}: bad intrinsics {:?}", cam.id, im.name, cam.params),
+        ));
+    }
+    let r = glam::DMat3::from_quat(im.cam_from_world.rotation);
+    let t = im.cam_from_world.translation;
+    if !(r.is_finite() && t.is_finite()) {
+        return Err(Error::bad_file(sparse, format!("image {}: pose is not finite", im.name)));
+    }
+    let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
+    Ok(Camera {
+        width: cam.width as u32,
+        height: cam.height as u32,
+        fx: fx as f32,
+        fy: fy as f32,
+        cx: cx as f32,
+        cy: cy as f32,
+        rotation: [row(0), row(1), row(2)],
+        translation: [t.x as f32, t.y as f32, t.z as f32],
+    })
+}
+
+/// Load an image, check its size against the camera, downscale both.
+fn read_view_image(path: &Path, camera: Camera, r: u32) -> Result<(Camera, Vec<f32>)> {
+    let img = crate::io::image::load_image(path)?;
+    if (img.width, img.height) != (camera.width, camera.height) {
+        return Err(Error::bad_file(
+            path,
+            format!(
+                "image is {}×{} but its camera says {}×{}",
+                img.width, img.height, camera.width, camera.height
+            ),
+        ));
+    }
+    let (w, h) = (camera.width / r, camera.height / r);
+    if w == 0 || h == 0 {
+        return Err(Error::bad_file(
+            path,
+            format!("downscaling {}×{} by {r} leaves no pixels", camera.width, camera.height),
+        ));
+    }
+    let mut out = vec![0.0f32; 3 * (w * h) as usize];
+    let norm = 1.0 / (255.0 * (r * r) as f32);
+    for y in 0..h {
+        for x in 0..w {
+            let mut sum = [0u32; 3];
+            for dy in 0..r {
+                for dx in 0..r {
+                    let p = img.get(x * r + dx, y * r + dy);
+                    for c in 0..3 {
+                        sum[c] += p[c] as u32;
+                    }
+                }
+            }
+            let o = 3 * (y * w + x) as usize;
+            for c in 0..3 {
+                out[o + c] = sum[c] as f32 * norm;
+            }
+        }
+    }
+    let rf = r as f32;
+    let camera = Camera {
+        width: w,
+        height: h,
+        fx: camera.fx / rf,
+        fy: camera.fy / rf,
+        cx: camera.cx / rf,
+        cy: camera.cy / rf,
+        ..camera
+    };
+    Ok((camera, out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    #[test]
+    fn faces_sharing_a_centre_form_one_group() {
+        let c = [
+            DVec3::ZERO,
+            DVec3::ZERO,
+            DVec3::new(1.0, 0.0, 0.0),
+            DVec3::new(1.0, 0.0, 1e-9),
+            DVec3::ZERO,
+            DVec3::new(2.0, 0.0, 0.0),
+        ];
+        assert_eq!(group_by_centre(&c), vec![0, 0, 1, 1, 0, 2]);
+    }
+}
