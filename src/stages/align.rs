@@ -18,7 +18,11 @@
 //! `sfm_points_world.ply` (the SfM points under the kept transform, for
 //! overlay checks), and `stage.json` with the same numbers. Given the
 //! ground-truth trajectories, `stage.json` also records how far the kept
-//! transform is from the one the truth implies.
+//! transform is from the one the truth implies (`gt_*`), and how far the
+//! map itself is from the truth at the keyframes after the best rigid fit
+//! (`gt_map_keyframe_ate_m`): the floor under the registration's error,
+//! since the SfM points can only be placed as well as the map they are
+//! registered onto is.
 
 use std::path::{Path, PathBuf};
 
@@ -33,7 +37,7 @@ use crate::align::trajectory::{align_trajectories, TrajectoryAlignParams, Trajec
 use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
-use crate::geometry::similarity::{align_points, Sim3};
+use crate::geometry::similarity::{align_points_rigid, align_points, Sim3};
 use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
 use crate::io::trajectory::{pose_at, read_tum};
 use crate::stages::lidar_map::read_trajectory;
@@ -423,11 +427,12 @@ pub fn run(
 
     if let (Some(truth), Some(_)) = (truth, &trajectory) {
         let lidar_from_cam = cam_from_lidar.inverse();
-        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        let (mut src, mut dst, mut odo) = (Vec::new(), Vec::new(), Vec::new());
         for &(t, c) in &centres {
-            if let Some(p) = pose_at(&truth.world_from_lidar, t) {
+            if let (Some(p), Some(q)) = (pose_at(&truth.world_from_lidar, t), pose_at(&lidar, t)) {
                 src.push(c);
                 dst.push((p * lidar_from_cam).translation);
+                odo.push((q * lidar_from_cam).translation);
             }
         }
         match align_points(&src, &dst) {
@@ -437,6 +442,22 @@ pub fn run(
                 let region: Vec<DVec3> = used.iter().map(|&i| sfm_all[i].xyz).collect();
                 let kept = accuracy(&world_from_sfm, &true_sim, &region);
                 let first = accuracy(&s0, &true_sim, &region);
+                // The map is in the odometry's world, which is off the
+                // truth's by the odometry's own error: the odometry's camera
+                // centres at the keyframes, after the rigid motion that fits
+                // them best onto the true ones (as ATE aligns trajectories),
+                // are still this far from them, and a registration onto the
+                // map cannot be closer to the truth than the map is.
+                if let Some(map_from_truth) = align_points_rigid(&dst, &odo) {
+                    let rms = (dst
+                        .iter()
+                        .zip(&odo)
+                        .map(|(a, b)| (map_from_truth.transform_point(*a) - *b).length_squared())
+                        .sum::<f64>()
+                        / dst.len().max(1) as f64)
+                        .sqrt();
+                    writer.count("gt_map_keyframe_ate_m", round(rms, 4));
+                }
                 writer.count("gt_rotation_error_deg", round(kept.rotation_error_deg, 4));
                 writer.count("gt_scale_error_percent", round(kept.scale_error_percent, 4));
                 writer.count("gt_rms_point_error_m", round(kept.rms_point_error_m, 4));
