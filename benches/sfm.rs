@@ -52,6 +52,7 @@ fn bench(c: &mut Criterion) {
         sfm: None,
         align: Default::default(),
         ground_truth_frames: None,
+        train: None,
     };
     pipeline::run(&Compute::Cpu, &options).expect("run up to the cubemap stage");
     let ingested = omnisplat::stages::ingest::load(&run.join("ingest")).unwrap();

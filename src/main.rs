@@ -220,6 +220,62 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         sh_degree: u32,
     },
+    /// Train 3DGS on a COLMAP PINHOLE dataset (images/ + sparse/0) with our rasterizer; evaluate the held-out views.
+    Train {
+        /// The dataset folder (e.g. RUN/fuse/ours_n10).
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 30_000)]
+        iterations: u32,
+        /// SH degree of the model (0 to 3; one more is activated every 1,000 iterations).
+        #[arg(long, default_value_t = 3)]
+        sh_degree: u32,
+        /// Integer downscale of the images (the original's -r).
+        #[arg(long, default_value_t = 1)]
+        downscale: u32,
+        /// Held-out views: every 8th keyframe (views sharing a centre), or every 8th image (llff8).
+        #[arg(long, default_value = "keyframe8")]
+        split: omnisplat::splat::Split,
+        /// Initial Gaussians from this 3DGS PLY (default: the dataset's init.ply, else its points3D).
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Seeds the order of the training views.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the model at these iterations.
+        #[arg(long, value_delimiter = ',', default_value = "7000")]
+        checkpoints: Vec<u32>,
+        /// Composite onto white instead of black.
+        #[arg(long)]
+        white_background: bool,
+    },
+    /// PSNR / SSIM of a trained model on a dataset's held-out views, renders beside the images.
+    Eval {
+        /// A model PLY, or a train output folder (its last iteration).
+        model: PathBuf,
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        downscale: u32,
+        #[arg(long, default_value = "keyframe8")]
+        split: omnisplat::splat::Split,
+        #[arg(long)]
+        white_background: bool,
+    },
+    /// Render every camera of a dataset with a trained model (PNG), scored against its image.
+    Render {
+        /// A model PLY, or a train output folder (its last iteration).
+        model: PathBuf,
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        downscale: u32,
+        #[arg(long)]
+        white_background: bool,
+    },
     /// Run the pipeline on a log into a run folder, redoing only stages whose inputs changed.
     Run {
         #[arg(long)]
@@ -259,6 +315,12 @@ enum Command {
         /// Ground-truth TUM trajectory of the LiDAR at frame times (for the SfM pose accuracy).
         #[arg(long)]
         ground_truth_frames: Option<PathBuf>,
+        /// Train vanilla and ours(n) this many iterations after fuse (0: no training).
+        #[arg(long, default_value_t = omnisplat::stages::train::TrainStageParams::quick().train.iterations)]
+        train_iterations: u32,
+        /// Integer downscale of the faces for that training.
+        #[arg(long, default_value_t = omnisplat::stages::train::TrainStageParams::quick().downscale)]
+        train_downscale: u32,
     },
 }
 
@@ -495,7 +557,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             prism_sweep,
             no_sfm,
             ground_truth_frames,
+            train_iterations,
+            train_downscale,
         } => {
+            let train = (train_iterations > 0).then(|| {
+                let mut t = stages::train::TrainStageParams::quick();
+                t.train.iterations = train_iterations;
+                t.downscale = train_downscale;
+                t
+            });
             let options = omnisplat::pipeline::RunOptions {
                 log,
                 out,
@@ -524,6 +594,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 sfm: (!no_sfm).then(Default::default),
                 align: Default::default(),
                 ground_truth_frames,
+                train,
             };
             let run = omnisplat::pipeline::run(&compute, &options)?;
             print!("{}", omnisplat::pipeline::table(&run));
@@ -720,11 +791,125 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 );
             }
         }
+        Command::Train {
+            dataset,
+            out,
+            iterations,
+            sh_degree,
+            downscale,
+            split,
+            init,
+            seed,
+            checkpoints,
+            white_background,
+        } => {
+            let absolute =
+                |p: &std::path::Path| std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e));
+            let stage = stages::train::TrainDatasetStage {
+                dataset: absolute(&dataset)?,
+                init: match init {
+                    Some(p) => stages::train::Init::Ply(absolute(&p)?),
+                    None => stages::train::Init::Dataset,
+                },
+                params: stages::train::TrainStageParams {
+                    train: omnisplat::splat::train::TrainParams {
+                        iterations,
+                        sh_degree,
+                        seed,
+                        background: background(white_background),
+                        ..Default::default()
+                    },
+                    downscale,
+                    split,
+                    checkpoints,
+                },
+            };
+            let record = stage_command(Context::beside(&compute, &out), &stage, &out)?;
+            let c = &record.counts;
+            println!(
+                "train: {} iterations, {} Gaussians, held-out PSNR {} dB SSIM {} over {} views, {} s -> {}",
+                c["iterations"],
+                c["gaussians"],
+                c["test_psnr"],
+                c["test_ssim"],
+                c["test_views"],
+                c["train_seconds"],
+                out.display()
+            );
+        }
+        Command::Eval {
+            model,
+            dataset,
+            out,
+            downscale,
+            split,
+            white_background,
+        } => eval_command(&compute, model, dataset, out, downscale, split, white_background, false)?,
+        Command::Render {
+            model,
+            dataset,
+            out,
+            downscale,
+            white_background,
+        } => eval_command(
+            &compute,
+            model,
+            dataset,
+            out,
+            downscale,
+            Default::default(),
+            white_background,
+            true,
+        )?,
         Command::Demo { out, dense_voxel } => {
             let summary = stages::demo::run(&compute, &out, dense_map_params(dense_voxel))?;
             print!("{summary}");
         }
     }
+    Ok(())
+}
+
+/// The background colour of `--white-background`.
+fn background(white: bool) -> [f32; 3] {
+    if white {
+        [1.0; 3]
+    } else {
+        [0.0; 3]
+    }
+}
+
+/// `eval` (held-out views) and `render` (every view).
+#[allow(clippy::too_many_arguments)]
+fn eval_command(
+    compute: &Compute,
+    model: PathBuf,
+    dataset: PathBuf,
+    out: PathBuf,
+    downscale: u32,
+    split: omnisplat::splat::Split,
+    white_background: bool,
+    all_views: bool,
+) -> anyhow::Result<()> {
+    let absolute =
+        |p: &std::path::Path| std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e));
+    let stage = stages::train::EvalStage {
+        model: absolute(&model)?,
+        dataset: absolute(&dataset)?,
+        downscale,
+        split,
+        background: background(white_background),
+        all_views,
+    };
+    let record = stage_command(Context::beside(compute, &out), &stage, &out)?;
+    let c = &record.counts;
+    println!(
+        "{}: {} views, PSNR {} dB, SSIM {} -> {}",
+        stage.name(),
+        c["views"],
+        c["psnr"],
+        c["ssim"],
+        out.join("renders").display()
+    );
     Ok(())
 }
 

@@ -21,6 +21,7 @@ use crate::stages::keyframes::KeyframesStage;
 use crate::stages::lidar_map::LidarMapStage;
 use crate::stages::prism::PrismStage;
 use crate::stages::sfm::{SfmSource, SfmStage};
+use crate::stages::train::TrainStage;
 use crate::stages::{run_stage, Context, Outcome, Reuse, Stage};
 
 #[derive(Debug, Clone, Serialize)]
@@ -47,6 +48,9 @@ pub struct RunOptions {
     pub align: crate::stages::align::AlignParams,
     /// A TUM trajectory of `T_world_lidar` at the frame times, for the SfM pose accuracy.
     pub ground_truth_frames: Option<PathBuf>,
+    /// 3DGS training of the fused vanilla and ours(n) datasets (runs after
+    /// fuse, so only with SfM); None leaves it out.
+    pub train: Option<crate::stages::train::TrainStageParams>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -159,6 +163,15 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
             options.prism.n,
             &options.prism.sweep,
         )));
+        if let Some(params) = &options.train {
+            stages.push(Box::new(TrainStage {
+                variants: vec![
+                    crate::stages::fuse::VANILLA.to_string(),
+                    crate::stages::fuse::ours_name(options.prism.n),
+                ],
+                params: params.clone(),
+            }));
+        }
     }
     Ok(stages)
 }

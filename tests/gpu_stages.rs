@@ -73,6 +73,7 @@ fn every_stage_runs_on_the_gpu_and_agrees_with_the_cpu_paths() {
         sfm: Some(SfmParams::default()),
         align: Default::default(),
         ground_truth_frames: Some(log.join("gt/rig_frames.tum")),
+        train: None,
     };
     let (cpu_run, gpu_run) = (tmp.path().join("cpu"), tmp.path().join("gpu"));
     pipeline::run(&Compute::Cpu, &options(&cpu_run)).unwrap();

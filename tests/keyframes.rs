@@ -39,6 +39,7 @@ fn keyframes_of(method: KeyframeMethod) -> Vec<u32> {
         sfm: None,
         align: Default::default(),
         ground_truth_frames: None,
+        train: None,
     };
     pipeline::run(&Compute::Cpu, &options).unwrap();
     serde_json::from_slice(&std::fs::read(out.join("keyframes/keyframes.json")).unwrap()).unwrap()

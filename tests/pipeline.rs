@@ -41,6 +41,7 @@ fn options(log: &Path, out: &Path) -> RunOptions {
         sfm: None,
         align: Default::default(),
         ground_truth_frames: None,
+        train: None,
     }
 }
 

@@ -48,6 +48,7 @@ fn drive(dir: &Path) -> (PathBuf, PathBuf) {
         sfm: Some(SfmParams::default()),
         align: Default::default(),
         ground_truth_frames: Some(log.join("gt/rig_frames.tum")),
+        train: None,
     };
     pipeline::run(&Compute::Cpu, &options).unwrap();
     (log, out)

@@ -211,7 +211,7 @@ fn the_pipeline_lists_every_stage_after_its_upstream() {
     };
     p.lidar.azimuth_steps = 90;
     omnisplat::synth::run(&p, &log).unwrap();
-    let options = |sfm: bool, method| omnisplat::pipeline::RunOptions {
+    let options = |sfm: bool, method, train: bool| omnisplat::pipeline::RunOptions {
         log: log.clone(),
         out: tmp.path().join("run"),
         ingest: Default::default(),
@@ -230,13 +230,17 @@ fn the_pipeline_lists_every_stage_after_its_upstream() {
         sfm: sfm.then(Default::default),
         align: Default::default(),
         ground_truth_frames: None,
+        train: train.then(omnisplat::stages::train::TrainStageParams::quick),
     };
     use omnisplat::stages::keyframes::KeyframeMethod;
-    for (sfm, method) in [
-        (true, KeyframeMethod::Overlap),
-        (false, KeyframeMethod::Motion),
+    for (sfm, method, train) in [
+        (true, KeyframeMethod::Overlap, false),
+        (true, KeyframeMethod::Overlap, true),
+        (false, KeyframeMethod::Motion, false),
+        // Training reads fuse's datasets: without SfM there are none.
+        (false, KeyframeMethod::Motion, true),
     ] {
-        let stages = omnisplat::pipeline::stages(&options(sfm, method)).unwrap();
+        let stages = omnisplat::pipeline::stages(&options(sfm, method, train)).unwrap();
         let names: Vec<&str> = stages.iter().map(|s| s.name()).collect();
         let mut want = vec!["ingest", "lidar-map", "keyframes", "cubemap"];
         if sfm {
@@ -246,6 +250,9 @@ fn the_pipeline_lists_every_stage_after_its_upstream() {
         // Fusion needs the SfM model and its alignment.
         if sfm {
             want.push("fuse");
+            if train {
+                want.push("train");
+            }
         }
         assert_eq!(names, want);
         for (i, s) in stages.iter().enumerate() {

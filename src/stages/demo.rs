@@ -40,6 +40,7 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
             sfm: Some(Default::default()),
             align: Default::default(),
             ground_truth_frames: Some(log_dir.join("gt").join("rig_frames.tum")),
+            train: Some(crate::stages::train::TrainStageParams::quick()),
             prism: crate::stages::prism::PrismParams {
                 sweep: vec![1, 5, 10, 20, 30, 50, 100],
                 ..Default::default()

@@ -1,0 +1,408 @@
+//! The training loop of the original 3DGS, without densification (issue
+//! 14 adds it): one random training view per iteration from a shuffled
+//! stack (refilled when empty), render, L1 + λ·D-SSIM against the image,
+//! backward through the rasterizer and the projection, Adam with the
+//! original's per-group learning rates and position decay, and one more
+//! SH degree every 1,000 iterations.
+//!
+//! On the CPU every step is a kernel's reference (parallel where its items
+//! are independent). On a GPU the parameters, gradients and Adam moments
+//! live on the device for the whole run ([`DeviceGaussians`], four of
+//! them) and an iteration is one chain of kernels: projection, depth sort
+//! and tile counts; then (after the one host wait, for the intersection
+//! count that sizes the tile sort, see [`super::render`]) emission, tile
+//! sort, forward rasterization, loss, rasterization backward, projection
+//! backward and six Adam updates, submitted without a wait. The host
+//! uploads the view's image (12 bytes a pixel) and reads back the three
+//! loss scalars every `log_every` iterations, nothing else; the model comes
+//! back once, at the end.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::{Compute, GpuContext, TrackedBuffer};
+use crate::kernels::splat_adam::{self, AdamConfig};
+use crate::kernels::{splat_intersect, splat_loss, splat_project_bwd, splat_project_fwd};
+use crate::kernels::{splat_raster_bwd, splat_raster_fwd};
+use crate::synth::rng::Stream;
+
+use super::dataset::View;
+use super::device::DeviceGaussians;
+use super::model::Model;
+use super::render::Renderer;
+use super::optim::LearningRates;
+use super::types::{Gaussians, MAX_SH_DEGREE};
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrainParams {
+    pub iterations: u32,
+    /// The model's SH degree (the active degree climbs to it).
+    pub sh_degree: u32,
+    /// One more active SH degree every this many iterations.
+    pub sh_every: u32,
+    /// Weight of D-SSIM in the loss.
+    pub lambda_dssim: f32,
+    pub background: [f32; 3],
+    /// Seeds the order of the training views.
+    pub seed: u64,
+    /// Read the loss back every this many iterations (and at the last).
+    pub log_every: u32,
+}
+
+impl Default for TrainParams {
+    fn default() -> Self {
+        TrainParams {
+            iterations: 30_000,
+            sh_degree: MAX_SH_DEGREE,
+            sh_every: 1000,
+            lambda_dssim: 0.2,
+            background: [0.0; 3],
+            seed: 0,
+            log_every: 10,
+        }
+    }
+}
+
+/// One logged iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LogRow {
+    pub iteration: u32,
+    pub loss: f64,
+    pub l1: f64,
+    pub ssim: f64,
+    pub seconds: f64,
+}
+
+/// Parameters, gradients (GPU only: the CPU path makes them per step) and
+/// Adam moments, where the backend keeps them.
+enum State {
+    Cpu {
+        gaussians: Gaussians,
+        m: Gaussians,
+        v: Gaussians,
+    },
+    Gpu(Box<GpuState>),
+}
+
+struct GpuState {
+    ctx: Arc<GpuContext>,
+    params: DeviceGaussians,
+    grads: DeviceGaussians,
+    m: DeviceGaussians,
+    v: DeviceGaussians,
+    /// Projected splats and their gradients (48 and 36 bytes a Gaussian).
+    splats: TrackedBuffer,
+    splat_grads: TrackedBuffer,
+    renderer: Renderer,
+    /// The view's image, dL/dimage, and the loss's scratch, for one size.
+    images: Option<ImageBuffers>,
+}
+
+struct ImageBuffers {
+    width: u32,
+    height: u32,
+    target: TrackedBuffer,
+    v_image: TrackedBuffer,
+    loss: splat_loss::LossBuffers,
+}
+
+impl GpuState {
+    fn new(ctx: &Arc<GpuContext>, g: &Gaussians) -> Result<GpuState> {
+        let n = g.len() as u32;
+        let records = |label: &str, bytes: u64| -> Result<TrackedBuffer> {
+            let size = (n as u64 * bytes).max(4);
+            ctx.check_binding(label, size)?;
+            ctx.storage_buffer(label, size)
+        };
+        Ok(GpuState {
+            params: DeviceGaussians::upload(ctx, "params", g)?,
+            grads: DeviceGaussians::zeros(ctx, "grads", n)?,
+            m: DeviceGaussians::zeros(ctx, "adam m", n)?,
+            v: DeviceGaussians::zeros(ctx, "adam v", n)?,
+            splats: records("splats", 48)?,
+            splat_grads: records("splat grads", 36)?,
+            renderer: Renderer::new(),
+            images: None,
+            ctx: ctx.clone(),
+        })
+    }
+
+    /// The image buffers for `w × h`, made again only when the size changes.
+    fn images(&mut self, w: u32, h: u32) -> Result<&ImageBuffers> {
+        if self.images.as_ref().is_none_or(|b| (b.width, b.height) != (w, h)) {
+            let bytes = 12 * w as u64 * h as u64;
+            self.images = None;
+            self.images = Some(ImageBuffers {
+                width: w,
+                height: h,
+                target: self.ctx.storage_buffer("train target image", bytes)?,
+                v_image: self.ctx.storage_buffer("train dL/dimage", bytes)?,
+                loss: splat_loss::LossBuffers::new(&self.ctx, w, h)?,
+            });
+        }
+        Ok(self.images.as_ref().expect("made above"))
+    }
+}
+
+/// The loop's state: parameters, Adam moments, the view stack.
+pub struct Trainer<'a> {
+    compute: &'a Compute,
+    views: &'a [View],
+    train: Vec<usize>,
+    params: TrainParams,
+    lr: LearningRates,
+    adam: AdamConfig,
+    state: State,
+    len: usize,
+    step: u32,
+    stack: Vec<usize>,
+    rng: Stream,
+    started: Instant,
+}
+
+impl<'a> Trainer<'a> {
+    /// `train` indexes `views`; `spatial_scale` scales the position
+    /// learning rate (the dataset's cameras extent).
+    pub fn new(
+        compute: &'a Compute,
+        views: &'a [View],
+        train: Vec<usize>,
+        init: Model,
+        params: TrainParams,
+        spatial_scale: f32,
+    ) -> Result<Trainer<'a>> {
+        if train.is_empty() {
+            return Err(Error::InvalidArgument("no training views".into()));
+        }
+        if params.sh_degree > MAX_SH_DEGREE {
+            return Err(Error::InvalidArgument(format!(
+                "SH degree {} is above {MAX_SH_DEGREE}",
+                params.sh_degree
+            )));
+        }
+        if init.gaussians.is_empty() {
+            return Err(Error::InvalidArgument(
+                "the initial model has no Gaussians (no points to start from)".into(),
+            ));
+        }
+        let lr = LearningRates::original(spatial_scale);
+        let gaussians = init.gaussians;
+        let len = gaussians.len();
+        let state = match compute {
+            Compute::Gpu(ctx) => State::Gpu(Box::new(GpuState::new(ctx, &gaussians)?)),
+            Compute::Cpu => State::Cpu {
+                m: gaussians.zeros_like(),
+                v: gaussians.zeros_like(),
+                gaussians,
+            },
+        };
+        Ok(Trainer {
+            compute,
+            views,
+            train,
+            lr,
+            adam: AdamConfig::default(),
+            state,
+            len,
+            step: 0,
+            stack: Vec::new(),
+            rng: Stream::new(params.seed, 0x3D65),
+            params,
+            started: Instant::now(),
+        })
+    }
+
+    /// The active SH degree of iteration `step` (counted from 1): as the
+    /// original, one more at every multiple of `sh_every`, from that
+    /// iteration on.
+    pub fn degree_at(&self, step: u32) -> u32 {
+        (step / self.params.sh_every.max(1)).min(self.params.sh_degree)
+    }
+
+    /// The next training view: popped at random from a stack of all of
+    /// them, refilled when empty (the original's order).
+    fn next_view(&mut self) -> usize {
+        if self.stack.is_empty() {
+            self.stack = self.train.clone();
+        }
+        let i = (self.rng.next_u64() % self.stack.len() as u64) as usize;
+        self.stack.swap_remove(i)
+    }
+
+    /// One iteration; the loss when this one is logged.
+    pub fn step(&mut self) -> Result<Option<LogRow>> {
+        let view = &self.views[self.next_view()];
+        self.step += 1;
+        let degree = self.degree_at(self.step);
+        let logged = self.step % self.params.log_every.max(1) == 0
+            || self.step == self.params.iterations;
+        let lrs = self.lr.at(self.step);
+        let (step, lambda, bg) = (self.step, self.params.lambda_dssim, self.params.background);
+        let totals = match &mut self.state {
+            State::Cpu { gaussians, m, v } => {
+                let cam = &view.camera;
+                let splats = splat_project_fwd::project_reference(gaussians, cam, degree);
+                let bins = splat_intersect::bin_reference(&splats, cam);
+                let out = splat_raster_fwd::rasterize_reference(&splats, &bins, cam, bg);
+                let loss =
+                    splat_loss::loss_reference(&out.image, &view.image, cam.width, cam.height, lambda);
+                let v_splats = splat_raster_bwd::rasterize_backward_reference(
+                    &splats,
+                    &bins,
+                    cam,
+                    bg,
+                    &out,
+                    &loss.v_render,
+                );
+                let grads =
+                    splat_project_bwd::project_backward_reference(gaussians, cam, degree, &v_splats);
+                splat_adam::step_gaussians(&Compute::Cpu, gaussians, &grads, m, v, lrs, step, &self.adam)?;
+                logged.then_some(splat_loss::LossTotals {
+                    loss: loss.loss,
+                    l1: loss.l1,
+                    ssim: loss.ssim,
+                })
+            }
+            State::Gpu(gpu) => gpu_step(gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged)?,
+        };
+        Ok(totals.map(|t| LogRow {
+            iteration: self.step,
+            loss: t.loss,
+            l1: t.l1,
+            ssim: t.ssim,
+            seconds: self.started.elapsed().as_secs_f64(),
+        }))
+    }
+
+    /// Gaussians being trained.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Bytes of per-Gaussian state: parameters, gradients, two moments.
+    pub fn state_bytes_per_gaussian(&self) -> u64 {
+        4 * super::device::BYTES_PER_GAUSSIAN
+    }
+
+    pub fn iteration(&self) -> u32 {
+        self.step
+    }
+
+    /// The model as trained so far (on a GPU: one readback).
+    pub fn model(&self) -> Result<Model> {
+        let gaussians = match &self.state {
+            State::Cpu { gaussians, .. } => gaussians.clone(),
+            State::Gpu(gpu) => {
+                let mut batch = gpu.ctx.batch("train model readback");
+                let read = gpu.params.read(&mut batch);
+                read.decode(&batch.finish()?)
+            }
+        };
+        Ok(Model {
+            sh_degree: self.params.sh_degree,
+            gaussians,
+        })
+    }
+
+    pub fn compute(&self) -> &Compute {
+        self.compute
+    }
+}
+
+/// One device-resident iteration (see the module docs).
+#[allow(clippy::too_many_arguments)]
+fn gpu_step(
+    gpu: &mut GpuState,
+    view: &View,
+    degree: u32,
+    lrs: [f32; 6],
+    step: u32,
+    lambda: f32,
+    background: [f32; 3],
+    adam: &AdamConfig,
+    logged: bool,
+) -> Result<Option<splat_loss::LossTotals>> {
+    let cam = &view.camera;
+    let (w, h) = (cam.width, cam.height);
+    gpu.images(w, h)?;
+    let ctx = gpu.ctx.clone();
+    let images = gpu.images.as_ref().expect("made above");
+    // Through the queue: lands before the batch below is submitted, after
+    // the previous iteration's work, which is what the loss must read.
+    ctx.write_bytes(&images.target, 0, bytemuck::cast_slice(&view.image));
+    let mut batch = ctx.batch("train step");
+    splat_project_fwd::record(&mut batch, &gpu.params, cam, degree, &gpu.splats)?;
+    let (mut batch, _) = gpu
+        .renderer
+        .forward(batch, &gpu.splats, gpu.params.len, cam, background)?;
+    splat_loss::record(
+        &mut batch,
+        &images.loss,
+        gpu.renderer.image()?,
+        &images.target,
+        w,
+        h,
+        lambda,
+        &images.v_image,
+    )?;
+    gpu.renderer
+        .backward(&mut batch, &gpu.splats, &images.v_image, &gpu.splat_grads)?;
+    splat_project_bwd::record(&mut batch, &gpu.params, cam, degree, &gpu.splat_grads, &gpu.grads)?;
+    splat_adam::record_gaussians(&mut batch, &gpu.params, &gpu.grads, &gpu.m, &gpu.v, lrs, step, adam)?;
+    if logged {
+        let slot = images.loss.read_totals(&mut batch);
+        let back = batch.finish()?;
+        Ok(Some(splat_loss::LossBuffers::decode_totals(&back, slot)))
+    } else {
+        batch.submit()?;
+        Ok(None)
+    }
+}
+
+/// Where the trainer's device bytes are, at the last iteration.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct DeviceMemory {
+    /// Parameters, gradients and both Adam moments (4 × 236 bytes a Gaussian).
+    pub state_bytes: u64,
+    /// Projected splats and their gradients (48 + 36 bytes a Gaussian).
+    pub splat_bytes: u64,
+    /// The rasterizer's bins, sort buffers and per-pixel outputs.
+    pub raster_bytes: u64,
+    /// The view's image, dL/dimage and the loss's scratch maps.
+    pub image_bytes: u64,
+    /// Intersections of the last iteration's view.
+    pub intersections: u64,
+}
+
+impl DeviceMemory {
+    /// Bytes per Gaussian of everything but the images.
+    pub fn per_gaussian(&self, gaussians: usize) -> f64 {
+        (self.state_bytes + self.splat_bytes + self.raster_bytes) as f64 / gaussians.max(1) as f64
+    }
+}
+
+impl Trainer<'_> {
+    /// The device-memory breakdown (None on the CPU).
+    pub fn device_memory(&self) -> Option<DeviceMemory> {
+        let State::Gpu(gpu) = &self.state else {
+            return None;
+        };
+        Some(DeviceMemory {
+            state_bytes: gpu.params.bytes() + gpu.grads.bytes() + gpu.m.bytes() + gpu.v.bytes(),
+            splat_bytes: gpu.splats.size() + gpu.splat_grads.size(),
+            raster_bytes: gpu.renderer.device_bytes(),
+            image_bytes: gpu.images.as_ref().map_or(0, |b| {
+                b.target.size() + b.v_image.size() + b.loss.bytes()
+            }),
+            intersections: gpu.renderer.intersections() as u64,
+        })
+    }
+}

@@ -1,0 +1,491 @@
+//! `omnisplat train` / `eval` / `render`, and the train stage of a run.
+//!
+//! A dataset folder (COLMAP PINHOLE: `images/` + `sparse/0`, what `fuse`
+//! writes and any 3DGS trainer reads) is loaded, split into training and
+//! held-out views ([`crate::splat::dataset`]), initialised from its
+//! points3D (or `init.ply` beside it, or a PLY given), trained
+//! ([`crate::splat::train`]) and evaluated on the held-out views
+//! ([`crate::splat::eval`]). Outputs, in the original 3DGS's layout where
+//! it has one:
+//!
+//! - `point_cloud/iteration_<N>/point_cloud.ply` at every checkpoint and at
+//!   the last iteration (what 3DGS viewers and `omnisplat eval` open);
+//! - `train_log.csv` (iteration, loss, L1, SSIM, training-view PSNR, seconds);
+//! - `eval.csv` (held-out PSNR / SSIM per view) and the renders of the
+//!   held-out views as `test/<view>.png`, their images as `test/gt/<view>.png`;
+//! - `stage.json` counts: views, Gaussians, seconds, mean held-out PSNR and
+//!   SSIM, final loss, peak device bytes and the bytes per Gaussian of the
+//!   trainer's state.
+//!
+//! In a run the stage trains the `fuse` stage's `vanilla/` dataset and the
+//! `ours_n<N>` one of the run's PRISM n (when fuse wrote it), each in a
+//! subfolder, with a small iteration budget, and tabulates both in
+//! `results.csv` / `results.md`.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::artifacts::StageWriter;
+use crate::error::{Error, Result};
+use crate::gpu::Compute;
+use crate::splat::dataset::{Dataset, Split};
+use crate::splat::eval::{self, ViewScore};
+use crate::splat::model::Model;
+use crate::splat::train::{LogRow, TrainParams, Trainer};
+use crate::stages::{Context, Stage};
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrainStageParams {
+    pub train: TrainParams,
+    /// Integer downscale of the dataset's images (the original's `-r`).
+    pub downscale: u32,
+    pub split: Split,
+    /// Iterations at which the model is also written (the last always is).
+    pub checkpoints: Vec<u32>,
+}
+
+impl Default for TrainStageParams {
+    fn default() -> Self {
+        TrainStageParams {
+            train: TrainParams::default(),
+            downscale: 1,
+            split: Split::Keyframe8,
+            checkpoints: vec![7000, 30_000],
+        }
+    }
+}
+
+impl TrainStageParams {
+    /// The budget `run` and `demo` train with: minutes on two CPU cores.
+    pub fn quick() -> TrainStageParams {
+        TrainStageParams {
+            train: TrainParams {
+                iterations: 300,
+                log_every: 25,
+                ..Default::default()
+            },
+            downscale: 4,
+            checkpoints: Vec::new(),
+            ..Default::default()
+        }
+    }
+}
+
+/// Where the initial Gaussians come from.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum Init {
+    /// The dataset's `init.ply` when it has one, else its points3D.
+    Dataset,
+    /// A 3DGS PLY.
+    Ply(PathBuf),
+}
+
+/// What one training produced.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrainResult {
+    pub variant: String,
+    pub init_gaussians: u64,
+    pub gaussians: u64,
+    pub train_views: u64,
+    pub test_views: u64,
+    pub iterations: u32,
+    pub train_seconds: f64,
+    pub final_loss: f64,
+    pub test_psnr: f64,
+    pub test_ssim: f64,
+    pub peak_device_bytes: u64,
+    /// Host or device bytes of the trainer's per-Gaussian state:
+    /// parameters, gradients and both Adam moments.
+    pub state_bytes_per_gaussian: u64,
+    /// On a GPU, where the device bytes were at the last iteration.
+    pub device_memory: Option<crate::splat::train::DeviceMemory>,
+}
+
+fn initial_model(compute: &Compute, dataset: &Dataset, init: &Init, degree: u32) -> Result<Model> {
+    let ply = match init {
+        Init::Ply(p) => Some(p.clone()),
+        Init::Dataset => Some(dataset.root.join("init.ply")).filter(|p| p.is_file()),
+    };
+    let mut model = match ply {
+        Some(p) => Model::read(&p)?,
+        None => {
+            if dataset.points.is_empty() {
+                return Err(Error::bad_file(
+                    &dataset.root,
+                    "no init.ply and no points3D to initialise the Gaussians from",
+                ));
+            }
+            Model::from_points(compute, &dataset.points, &dataset.colours, degree)?
+        }
+    };
+    model.sh_degree = degree;
+    Ok(model)
+}
+
+/// Train `dir` into `writer`'s folder under `prefix` ("" or "variant/").
+pub fn train_into(
+    compute: &Compute,
+    dir: &Path,
+    init: &Init,
+    params: &TrainStageParams,
+    variant: &str,
+    prefix: &str,
+    writer: &mut StageWriter,
+) -> Result<TrainResult> {
+    let dataset = Dataset::load(dir, params.downscale)?;
+    let (train, test) = dataset.split(params.split)?;
+    let model = initial_model(compute, &dataset, init, params.train.sh_degree)?;
+    let init_gaussians = model.gaussians.len() as u64;
+    if let Some(g) = compute.gpu() {
+        g.reset_peak_memory();
+    }
+    let mut trainer = Trainer::new(
+        compute,
+        &dataset.views,
+        train.clone(),
+        model,
+        params.train.clone(),
+        dataset.spatial_scale(),
+    )?;
+    let iterations = params.train.iterations;
+    let bar = crate::progress::bar(iterations as u64, &format!("train {variant}"));
+    let mut log: Vec<LogRow> = Vec::new();
+    let t = std::time::Instant::now();
+    let save = |writer: &mut StageWriter, model: &Model, it: u32| -> Result<()> {
+        let name = format!("{prefix}point_cloud/iteration_{it}/point_cloud.ply");
+        model.write(&writer.dir().join(&name))?;
+        writer.record_output(&name);
+        Ok(())
+    };
+    for _ in 0..iterations {
+        if let Some(row) = trainer.step()? {
+            bar.set_message(format!(
+                "loss {:.4} psnr {:.2} dB, {} Gaussians, peak {} MB",
+                row.loss,
+                row.psnr,
+                trainer.len(),
+                compute.peak_device_bytes() / 1_000_000
+            ));
+            log.push(row);
+        }
+        bar.inc(1);
+        let it = trainer.iteration();
+        if params.checkpoints.contains(&it) && it < iterations {
+            save(writer, &trainer.model()?, it)?;
+        }
+    }
+    bar.finish_and_clear();
+    let train_seconds = t.elapsed().as_secs_f64();
+    let model = trainer.model()?;
+    let state_bytes_per_gaussian = trainer.state_bytes_per_gaussian();
+    let device_memory = trainer.device_memory();
+    let peak_device_bytes = compute.peak_device_bytes();
+    drop(trainer);
+    save(writer, &model, iterations)?;
+    writer.write_csv(
+        &format!("{prefix}train_log.csv"),
+        &["iteration", "loss", "l1", "ssim", "psnr", "seconds"],
+        log.iter().map(|r| {
+            vec![
+                r.iteration.to_string(),
+                format!("{:.6}", r.loss),
+                format!("{:.6}", r.l1),
+                format!("{:.6}", r.ssim),
+                format!("{:.4}", r.psnr),
+                format!("{:.3}", r.seconds),
+            ]
+        }),
+    )?;
+    let test_views: Vec<_> = test.iter().map(|&i| &dataset.views[i]).collect();
+    let scores = eval::evaluate(
+        compute,
+        &model,
+        &test_views,
+        params.train.background,
+        Some(&writer.dir().join(format!("{prefix}test"))),
+    )?;
+    record_renders(writer, prefix, &scores)?;
+    write_scores(writer, &format!("{prefix}eval.csv"), &scores)?;
+    let (test_psnr, test_ssim) = eval::means(&scores);
+    Ok(TrainResult {
+        variant: variant.to_string(),
+        init_gaussians,
+        gaussians: model.gaussians.len() as u64,
+        train_views: train.len() as u64,
+        test_views: test.len() as u64,
+        iterations,
+        train_seconds,
+        final_loss: log.last().map_or(f64::NAN, |r| r.loss),
+        test_psnr,
+        test_ssim,
+        peak_device_bytes,
+        state_bytes_per_gaussian,
+        device_memory,
+    })
+}
+
+fn png_name(view: &str) -> String {
+    Path::new(view).with_extension("png").to_string_lossy().into_owned()
+}
+
+fn record_renders(writer: &mut StageWriter, prefix: &str, scores: &[ViewScore]) -> Result<()> {
+    for s in scores {
+        let f = png_name(&s.name);
+        writer.record_output(&format!("{prefix}test/{f}"));
+        writer.record_output(&format!("{prefix}test/gt/{f}"));
+    }
+    Ok(())
+}
+
+fn write_scores(writer: &mut StageWriter, name: &str, scores: &[ViewScore]) -> Result<()> {
+    writer.write_csv(
+        name,
+        &["view", "psnr", "ssim"],
+        scores.iter().map(|s| {
+            vec![
+                s.name.clone(),
+                format!("{:.4}", s.psnr),
+                format!("{:.5}", s.ssim),
+            ]
+        }),
+    )
+}
+
+fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
+    let k = |s: &str| if key.is_empty() { s.to_string() } else { format!("{key}_{s}") };
+    writer.count(&k("init_gaussians"), r.init_gaussians);
+    writer.count(&k("gaussians"), r.gaussians);
+    writer.count(&k("train_views"), r.train_views);
+    writer.count(&k("test_views"), r.test_views);
+    writer.count(&k("iterations"), r.iterations);
+    writer.count(&k("train_seconds"), (r.train_seconds * 1000.0).round() / 1000.0);
+    writer.count(&k("final_loss"), r.final_loss);
+    writer.count(&k("test_psnr"), (r.test_psnr * 1e4).round() / 1e4);
+    writer.count(&k("test_ssim"), (r.test_ssim * 1e5).round() / 1e5);
+    writer.count(&k("peak_device_bytes"), r.peak_device_bytes);
+    writer.count(&k("state_bytes_per_gaussian"), r.state_bytes_per_gaussian);
+    if let Some(m) = &r.device_memory {
+        writer.count(&k("device_state_bytes"), m.state_bytes);
+        writer.count(&k("device_splat_bytes"), m.splat_bytes);
+        writer.count(&k("device_raster_bytes"), m.raster_bytes);
+        writer.count(&k("device_image_bytes"), m.image_bytes);
+        writer.count(&k("last_view_intersections"), m.intersections);
+        writer.count(
+            &k("device_bytes_per_gaussian"),
+            (m.per_gaussian(r.gaussians as usize) * 10.0).round() / 10.0,
+        );
+    }
+}
+
+/// `omnisplat train DATASET --out DIR`.
+#[derive(Debug, Clone)]
+pub struct TrainDatasetStage {
+    pub dataset: PathBuf,
+    pub init: Init,
+    pub params: TrainStageParams,
+}
+
+impl Stage for TrainDatasetStage {
+    fn name(&self) -> &'static str {
+        "train"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        serde_json::json!({
+            "dataset": self.dataset,
+            "init": self.init,
+            "params": self.params,
+        })
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        dataset_files(&self.dataset, &self.init)
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let r = train_into(ctx.compute, &self.dataset, &self.init, &self.params, "model", "", writer)?;
+        count_result(writer, "", &r);
+        Ok(())
+    }
+}
+
+/// The model files and every image of a dataset, for the fingerprint.
+fn dataset_files(dir: &Path, init: &Init) -> Result<Vec<PathBuf>> {
+    let sparse = dir.join("sparse").join("0");
+    let mut files: Vec<PathBuf> = ["cameras", "images", "points3D"]
+        .iter()
+        .flat_map(|n| ["bin", "txt"].map(|e| sparse.join(format!("{n}.{e}"))))
+        .filter(|p| p.is_file())
+        .collect();
+    if files.is_empty() {
+        return Err(Error::bad_file(dir, "not a COLMAP dataset: no sparse/0 model files"));
+    }
+    let model = crate::io::colmap::read(&sparse)?;
+    files.extend(model.images.values().map(|im| dir.join("images").join(&im.name)));
+    match init {
+        Init::Ply(p) => files.push(p.clone()),
+        Init::Dataset => files.extend(Some(dir.join("init.ply")).filter(|p| p.is_file())),
+    }
+    Ok(files)
+}
+
+/// The run's train stage: `vanilla` and `ours_n<N>` from `RUN/fuse`.
+#[derive(Debug, Clone)]
+pub struct TrainStage {
+    pub variants: Vec<String>,
+    pub params: TrainStageParams,
+}
+
+impl Stage for TrainStage {
+    fn name(&self) -> &'static str {
+        "train"
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        serde_json::json!({ "variants": self.variants, "params": self.params })
+    }
+
+    fn upstream(&self) -> Vec<&'static str> {
+        vec!["fuse"]
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let fuse = ctx.run.join("fuse");
+        let mut results = Vec::new();
+        for v in &self.variants {
+            let dir = fuse.join(v);
+            if !dir.is_dir() {
+                writer.warn(format!(
+                    "fuse wrote no {v}/ dataset (the gate may have turned LiDAR off): not trained"
+                ));
+                continue;
+            }
+            let r = train_into(ctx.compute, &dir, &Init::Dataset, &self.params, v, &format!("{v}/"), writer)?;
+            count_result(writer, v, &r);
+            results.push(r);
+        }
+        if results.is_empty() {
+            writer.fail("no dataset to train in RUN/fuse");
+            return Ok(());
+        }
+        write_results(writer, &results)
+    }
+}
+
+/// `results.csv` and `results.md`: one row per variant, Δ against vanilla.
+fn write_results(writer: &mut StageWriter, results: &[TrainResult]) -> Result<()> {
+    let vanilla = results.iter().find(|r| r.variant == crate::stages::fuse::VANILLA);
+    let header = [
+        "variant",
+        "init_gaussians",
+        "iterations",
+        "test_psnr",
+        "test_ssim",
+        "delta_psnr",
+        "train_seconds",
+        "gaussians",
+        "peak_device_mb",
+    ];
+    let row = |r: &TrainResult| -> Vec<String> {
+        vec![
+            r.variant.clone(),
+            r.init_gaussians.to_string(),
+            r.iterations.to_string(),
+            format!("{:.3}", r.test_psnr),
+            format!("{:.4}", r.test_ssim),
+            vanilla.map_or("-".into(), |v| format!("{:+.3}", r.test_psnr - v.test_psnr)),
+            format!("{:.1}", r.train_seconds),
+            r.gaussians.to_string(),
+            format!("{:.1}", r.peak_device_bytes as f64 / 1e6),
+        ]
+    };
+    writer.write_csv("results.csv", &header, results.iter().map(row))?;
+    let mut md = format!("| {} |\n|{}\n", header.join(" | "), "---|".repeat(header.len()));
+    for r in results {
+        md.push_str(&format!("| {} |\n", row(r).join(" | ")));
+    }
+    writer.write("results.md", md.as_bytes())
+}
+
+/// `omnisplat eval MODEL DATASET --out DIR`: the held-out split scored.
+#[derive(Debug, Clone)]
+pub struct EvalStage {
+    /// A PLY, or a train output folder (its last iteration).
+    pub model: PathBuf,
+    pub dataset: PathBuf,
+    pub downscale: u32,
+    pub split: Split,
+    pub background: [f32; 3],
+    /// Every view, not only the held-out ones (`omnisplat render`).
+    pub all_views: bool,
+}
+
+/// The PLY of a model argument: the file, or a folder's highest
+/// `point_cloud/iteration_<N>/point_cloud.ply`.
+pub fn model_file(model: &Path) -> Result<PathBuf> {
+    if model.is_file() {
+        return Ok(model.to_path_buf());
+    }
+    let pc = model.join("point_cloud");
+    let best = std::fs::read_dir(&pc)
+        .map_err(|e| Error::io(&pc, e))?
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().to_string_lossy().into_owned();
+            name.strip_prefix("iteration_")?.parse::<u32>().ok()
+        })
+        .max()
+        .ok_or_else(|| Error::bad_file(&pc, "no iteration_<N> folder"))?;
+    Ok(pc.join(format!("iteration_{best}")).join("point_cloud.ply"))
+}
+
+impl Stage for EvalStage {
+    fn name(&self) -> &'static str {
+        if self.all_views {
+            "render"
+        } else {
+            "eval"
+        }
+    }
+
+    fn parameters(&self) -> serde_json::Value {
+        serde_json::json!({
+            "model": self.model,
+            "dataset": self.dataset,
+            "downscale": self.downscale,
+            "split": self.split,
+            "background": self.background,
+            "all_views": self.all_views,
+        })
+    }
+
+    fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
+        dataset_files(&self.dataset, &Init::Ply(model_file(&self.model)?))
+    }
+
+    fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
+        let model = Model::read(&model_file(&self.model)?)?;
+        let dataset = Dataset::load(&self.dataset, self.downscale)?;
+        let views: Vec<_> = if self.all_views {
+            dataset.views.iter().collect()
+        } else {
+            let (_, test) = dataset.split(self.split)?;
+            test.iter().map(|&i| &dataset.views[i]).collect()
+        };
+        let scores = eval::evaluate(
+            ctx.compute,
+            &model,
+            &views,
+            self.background,
+            Some(&writer.dir().join("renders")),
+        )?;
+        record_renders(writer, "renders/", &scores)?;
+        write_scores(writer, "eval.csv", &scores)?;
+        let (psnr, ssim) = eval::means(&scores);
+        writer.count("views", scores.len());
+        writer.count("gaussians", model.gaussians.len());
+        writer.count("psnr", (psnr * 1e4).round() / 1e4);
+        writer.count("ssim", (ssim * 1e5).round() / 1e5);
+        Ok(())
+    }
+}

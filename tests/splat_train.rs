@@ -1,0 +1,299 @@
+//! The trainer end to end on a tiny scene: a known set of coloured
+//! Gaussians rendered by our own rasterizer into posed 40×32 views (a
+//! COLMAP dataset written with our writer), then trained from a perturbed
+//! start. Training must lower the loss and raise the held-out PSNR above
+//! the start's (a sign error or a dropped gradient term would not), the
+//! same seed must give the same model bit for bit, GPU and CPU must
+//! agree, and the CLI's train / eval / render write what they promise.
+
+mod common;
+
+use std::path::Path;
+
+use glam::{DMat3, DQuat, DVec3};
+use omnisplat::geometry::pose::Se3;
+use omnisplat::gpu::Compute;
+use omnisplat::io::colmap::{self, CameraModel};
+use omnisplat::io::image::save_png;
+use omnisplat::splat::eval::to_packed;
+use omnisplat::splat::train::{TrainParams, Trainer};
+use omnisplat::splat::types::SH_REST;
+use omnisplat::splat::{Camera, Dataset, Gaussians, Model, Split};
+
+const W: u32 = 40;
+const H: u32 = 32;
+const VIEWS: usize = 16;
+
+/// A cluster of 24 coloured, slightly anisotropic Gaussians about the origin.
+fn truth() -> Gaussians {
+    let n = 24;
+    let mut g = Gaussians::default();
+    for i in 0..n {
+        let a = i as f32 * 2.399_963; // golden angle: spread on a sphere
+        let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+        let r = (1.0 - z * z).sqrt();
+        g.means.push([0.6 * r * a.cos(), 0.6 * r * a.sin(), 0.6 * z]);
+        g.log_scales.push([(-2.0f32).max(-2.5 + 0.02 * i as f32), -2.2, -2.4]);
+        g.quats.push([1.0, 0.1 * (i % 3) as f32, 0.0, 0.05]);
+        g.opacity_logits.push(2.0);
+        let c = [(i % 3) as f32, ((i + 1) % 3) as f32, ((i + 2) % 3) as f32];
+        g.sh_dc.push(c.map(|v| (v * 0.4 + 0.1 - 0.5) / 0.282_094_8));
+        g.sh_rest.extend(std::iter::repeat_n(0.0, SH_REST));
+    }
+    g
+}
+
+/// cam_from_world of a camera at `centre` looking at the origin.
+fn look_at(centre: DVec3) -> Se3 {
+    let forward = (-centre).normalize();
+    let right = forward.cross(DVec3::Z).normalize();
+    let down = forward.cross(right);
+    let r = DMat3::from_cols(right, down, forward).transpose();
+    Se3::new(DQuat::from_mat3(&r), -(r * centre))
+}
+
+fn camera(pose: &Se3) -> Camera {
+    let r = DMat3::from_quat(pose.rotation);
+    let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
+    let t = pose.translation;
+    Camera {
+        width: W,
+        height: H,
+        fx: 36.0,
+        fy: 36.0,
+        cx: W as f32 / 2.0,
+        cy: H as f32 / 2.0,
+        rotation: [row(0), row(1), row(2)],
+        translation: [t.x as f32, t.y as f32, t.z as f32],
+    }
+}
+
+/// The dataset folder: images rendered from the truth, points3D = the
+/// truth's means pushed off by up to 8 cm, grey.
+fn write_dataset(dir: &Path) {
+    let truth = Model {
+        sh_degree: 0,
+        gaussians: truth(),
+    };
+    let mut model = colmap::Model::default();
+    model.cameras.insert(
+        1,
+        colmap::Camera {
+            id: 1,
+            model: CameraModel::Pinhole,
+            width: W as u64,
+            height: H as u64,
+            params: vec![36.0, 36.0, W as f64 / 2.0, H as f64 / 2.0],
+        },
+    );
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    for k in 0..VIEWS {
+        let a = k as f64 / VIEWS as f64 * std::f64::consts::TAU;
+        let pose = look_at(DVec3::new(3.0 * a.cos(), 3.0 * a.sin(), 0.8 * (2.0 * a).sin()));
+        let name = format!("view_{k:02}.png");
+        let view = omnisplat::splat::View {
+            name: name.clone(),
+            camera: camera(&pose),
+            image: Vec::new(),
+            group: k,
+        };
+        let img = omnisplat::splat::eval::render(&Compute::Cpu, &truth, &view, [0.0; 3]).unwrap();
+        save_png(&dir.join("images").join(&name), &to_packed(&img, W, H)).unwrap();
+        model.images.insert(
+            k as u32 + 1,
+            colmap::Image {
+                id: k as u32 + 1,
+                camera_id: 1,
+                name,
+                cam_from_world: pose,
+                points2d: Vec::new(),
+            },
+        );
+    }
+    for (i, m) in truth.gaussians.means.iter().enumerate() {
+        let jitter = |j: usize| 0.08 * (((i * 7 + j * 3) % 5) as f64 / 4.0 - 0.5);
+        model.points.insert(
+            i as u64 + 1,
+            colmap::Point3D {
+                id: i as u64 + 1,
+                xyz: DVec3::new(m[0] as f64 + jitter(0), m[1] as f64 + jitter(1), m[2] as f64 + jitter(2)),
+                rgb: [128, 128, 128],
+                error: -1.0,
+                track: Vec::new(),
+            },
+        );
+    }
+    let sparse = dir.join("sparse").join("0");
+    std::fs::create_dir_all(&sparse).unwrap();
+    colmap::write_binary(&sparse, &model).unwrap();
+}
+
+fn params(iterations: u32) -> TrainParams {
+    TrainParams {
+        iterations,
+        sh_degree: 1,
+        sh_every: 100,
+        log_every: 10,
+        ..Default::default()
+    }
+}
+
+/// (first logged loss, last logged loss, trained model).
+fn train(compute: &Compute, data: &Dataset, iterations: u32) -> (f64, f64, Model) {
+    let (train, _) = data.split(Split::Llff8).unwrap();
+    let init = Model::from_points(compute, &data.points, &data.colours, 1).unwrap();
+    let mut t = Trainer::new(compute, &data.views, train, init, params(iterations), data.spatial_scale()).unwrap();
+    let mut losses = Vec::new();
+    for _ in 0..iterations {
+        if let Some(row) = t.step().unwrap() {
+            losses.push(row.loss);
+        }
+    }
+    (losses[0], *losses.last().unwrap(), t.model().unwrap())
+}
+
+fn held_out_psnr(compute: &Compute, data: &Dataset, model: &Model) -> f64 {
+    let (_, test) = data.split(Split::Llff8).unwrap();
+    let views: Vec<_> = test.iter().map(|&i| &data.views[i]).collect();
+    let scores = omnisplat::splat::eval::evaluate(compute, model, &views, [0.0; 3], None).unwrap();
+    omnisplat::splat::eval::means(&scores).0
+}
+
+#[test]
+fn training_lowers_the_loss_and_raises_held_out_psnr() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path());
+    let data = Dataset::load(tmp.path(), 1).unwrap();
+    assert_eq!(data.views.len(), VIEWS);
+    let init = Model::from_points(&Compute::Cpu, &data.points, &data.colours, 1).unwrap();
+    let before = held_out_psnr(&Compute::Cpu, &data, &init);
+    let (first, last, model) = train(&Compute::Cpu, &data, 300);
+    let after = held_out_psnr(&Compute::Cpu, &data, &model);
+    eprintln!("loss {first:.4} -> {last:.4}; held-out PSNR {before:.2} -> {after:.2} dB");
+    assert!(last < 0.6 * first, "loss {first} -> {last}");
+    assert!(after > before + 3.0, "held-out PSNR {before} -> {after}");
+}
+
+#[test]
+fn same_seed_same_model_and_gpu_agrees_with_cpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path());
+    let data = Dataset::load(tmp.path(), 1).unwrap();
+    let (_, _, a) = train(&Compute::Cpu, &data, 20);
+    let (_, _, b) = train(&Compute::Cpu, &data, 20);
+    assert_eq!(a, b, "two CPU runs with one seed differ");
+    if let Some(gpu) = common::gpu_or_skip("trainer GPU vs CPU") {
+        let (g0, g1, g) = train(&gpu, &data, 20);
+        let (_, _, g2) = train(&gpu, &data, 20);
+        assert_eq!(g.gaussians, g2.gaussians, "two GPU runs with one seed differ");
+        assert!(g1 < g0, "GPU loss did not fall: {g0} -> {g1}");
+        // f32 kernels against f64 references, 20 Adam steps: the means stay
+        // within a small fraction of the scene (Adam moves each parameter by
+        // about lr per step, so diverging paths would differ by ~20 lr).
+        let worst = a
+            .gaussians
+            .means
+            .iter()
+            .zip(&g.gaussians.means)
+            .map(|(p, q)| (0..3).map(|k| (p[k] - q[k]).abs()).fold(0.0f32, f32::max))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 2e-3, "GPU and CPU means differ by {worst}");
+        let psnr = |m: &Model| held_out_psnr(&Compute::Cpu, &data, m);
+        assert!((psnr(&a) - psnr(&g)).abs() < 0.2, "{} vs {}", psnr(&a), psnr(&g));
+    }
+}
+
+#[test]
+fn bad_datasets_are_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    // No sparse/0.
+    let e = Dataset::load(tmp.path(), 1).unwrap_err().to_string();
+    assert!(e.contains("sparse/0"), "{e}");
+    write_dataset(tmp.path());
+    // An image of the wrong size.
+    let bad = tmp.path().join("images").join("view_03.png");
+    save_png(&bad, &to_packed(&vec![0.5; 3 * 8 * 8], 8, 8)).unwrap();
+    let e = Dataset::load(tmp.path(), 1).unwrap_err().to_string();
+    assert!(e.contains("view_03.png") && e.contains("8×8"), "{e}");
+    // A truncated image.
+    std::fs::write(&bad, b"\x89PNG\r\n\x1a\n").unwrap();
+    let e = Dataset::load(tmp.path(), 1).unwrap_err().to_string();
+    assert!(e.contains("view_03.png"), "{e}");
+    // Downscaling past the image.
+    write_dataset(tmp.path());
+    let e = Dataset::load(tmp.path(), 64).unwrap_err().to_string();
+    assert!(e.contains("leaves no pixels"), "{e}");
+}
+
+#[test]
+fn keyframe_split_holds_out_whole_centre_groups() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path());
+    let mut data = Dataset::load(tmp.path(), 2).unwrap();
+    assert_eq!((data.views[0].camera.width, data.views[0].camera.height), (W / 2, H / 2));
+    assert_eq!(data.views[0].camera.fx, 18.0);
+    // Pretend views come in pairs sharing a centre (two faces per keyframe).
+    for (i, v) in data.views.iter_mut().enumerate() {
+        v.group = i / 2;
+    }
+    let (train, test) = data.split(Split::Keyframe8).unwrap();
+    assert_eq!(test, vec![0, 1]);
+    assert_eq!(train.len(), VIEWS - 2);
+    let (_, test) = data.split(Split::Llff8).unwrap();
+    assert_eq!(test, vec![0, 8]);
+}
+
+#[test]
+fn cli_train_eval_render() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data);
+    let out = tmp.path().join("model");
+    let bin = env!("CARGO_BIN_EXE_omnisplat");
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(bin)
+            .args(["--device", "cpu"])
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let d = data.to_str().unwrap();
+    let m = out.to_str().unwrap();
+    run(&["train", d, "--out", m, "--iterations", "60", "--checkpoints", "30", "--split", "llff8"]);
+    for f in [
+        "point_cloud/iteration_30/point_cloud.ply",
+        "point_cloud/iteration_60/point_cloud.ply",
+        "train_log.csv",
+        "eval.csv",
+        "test/view_00.png",
+        "test/gt/view_00.png",
+        "stage.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let model = Model::read(&out.join("point_cloud/iteration_60/point_cloud.ply")).unwrap();
+    assert_eq!(model.sh_degree, 3);
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("stage.json")).unwrap()).unwrap();
+    let train_psnr = record["counts"]["test_psnr"].as_f64().unwrap();
+    let ev = tmp.path().join("eval");
+    run(&["eval", m, d, "--out", ev.to_str().unwrap(), "--split", "llff8"]);
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ev.join("stage.json")).unwrap()).unwrap();
+    assert_eq!(record["counts"]["views"], 2);
+    assert!((record["counts"]["psnr"].as_f64().unwrap() - train_psnr).abs() < 1e-3);
+    let rd = tmp.path().join("render");
+    run(&["render", m, d, "--out", rd.to_str().unwrap()]);
+    assert!(rd.join("renders/view_15.png").is_file());
+    // Missing dataset: an error naming it, non-zero exit, no output folder.
+    let o = std::process::Command::new(bin)
+        .args(["--device", "cpu", "train", "/nonexistent/ds", "--out"])
+        .arg(tmp.path().join("never"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/ds"));
+    assert!(!tmp.path().join("never").exists());
+}
