@@ -413,6 +413,12 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     ("orb_pyramid", |ctx, spec, case| {
         orb_pyramid::cases::conformance_case(ctx, spec, case)
     }),
+    ("splat_project_fwd", |ctx, _, case| {
+        super::splat_project_fwd::cases::conformance_case(ctx, case)
+    }),
+    ("splat_project_bwd", |ctx, _, case| {
+        super::splat_project_bwd::cases::conformance_case(ctx, case)
+    }),
 ];
 
 /// Run one case and check its coverage claims. `Err` is a failure message.

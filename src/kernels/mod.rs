@@ -24,5 +24,7 @@ pub mod prefix_sum;
 pub mod prism;
 pub mod prism_cpu;
 pub mod radix_sort;
+pub mod splat_project_bwd;
+pub mod splat_project_fwd;
 pub mod voxel_grid;
 pub mod wgsl;

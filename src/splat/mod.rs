@@ -4,6 +4,7 @@
 //! its CPU reference.
 
 pub mod device;
+pub mod math;
 pub mod types;
 
 pub use device::DeviceGaussians;

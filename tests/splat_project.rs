@@ -1,0 +1,461 @@
+//! The 3DGS projection (kernels `splat_project_fwd`, `splat_project_bwd`):
+//! the backward reference against central finite differences of the
+//! forward reference, closed forms, invariances, culling and input
+//! checks, on the CPU and (where there is one) the GPU adapter. The GPU
+//! against the references case by case is `tests/conformance.rs`.
+
+mod common;
+
+use omnisplat::kernels::splat_project_bwd::{
+    self as bwd, project_backward, project_backward_reference,
+};
+use omnisplat::kernels::splat_project_fwd::cases::{case_camera, case_gaussians, Rng};
+use omnisplat::kernels::splat_project_fwd::{
+    self as fwd, project, project_one, project_reference, CameraF64,
+};
+use omnisplat::splat::math::SH_C0;
+use omnisplat::splat::types::{sh_coeffs, Camera, Gaussians, Splat2d, Splat2dGrad, SH_REST};
+use omnisplat::Error;
+
+/// `loss = Σ grad · record` of Gaussian i, in f64 (the record's f64 values).
+fn loss(g: &Gaussians, i: usize, cam: &CameraF64, deg: u32, grad: &Splat2dGrad) -> f64 {
+    let Some(p) = project_one(g, i, cam, deg) else {
+        return 0.0;
+    };
+    let dot = |a: &[f32], b: &[f64]| -> f64 { a.iter().zip(b).map(|(&x, &y)| x as f64 * y).sum() };
+    dot(&grad.mean, &p.mean)
+        + dot(&grad.conic, &p.conic)
+        + dot(&grad.colour, &p.colour)
+        + grad.opacity as f64 * p.opacity
+}
+
+/// Floats per Gaussian of each group, in GROUP_NAMES order.
+const GROUPS: [(&str, usize); 6] = [
+    ("means", 3),
+    ("log_scales", 3),
+    ("quats", 4),
+    ("opacity_logits", 1),
+    ("sh_dc", 3),
+    ("sh_rest", SH_REST),
+];
+
+fn param(g: &mut Gaussians, i: usize, group: usize, j: usize) -> &mut f32 {
+    match group {
+        0 => &mut g.means[i][j],
+        1 => &mut g.log_scales[i][j],
+        2 => &mut g.quats[i][j],
+        3 => &mut g.opacity_logits[i],
+        4 => &mut g.sh_dc[i][j],
+        _ => &mut g.sh_rest[i * SH_REST + j],
+    }
+}
+
+fn grads_of(seed: u64, n: usize) -> Vec<Splat2dGrad> {
+    (0..n)
+        .map(|i| {
+            let mut r = Rng::new(seed, i as u64);
+            let mut u = || r.uniform(-1.0, 1.0) as f32;
+            Splat2dGrad {
+                mean: [u(), u()],
+                conic: [u() * 50.0, u() * 50.0, u() * 50.0],
+                colour: [u(), u(), u()],
+                opacity: u(),
+            }
+        })
+        .collect()
+}
+
+/// Ordinary Gaussians, huge ones, tiny opaque ones and ones past the
+/// Jacobian clamp (the `extremes` kinds 4, 5 and 7): all visible, none
+/// near a cull threshold or the colour clamp, so the loss is smooth.
+fn fd_gaussians(seed: u64) -> Gaussians {
+    let cam = case_camera();
+    let random = case_gaussians("random", 24, seed, &cam).unwrap();
+    let extremes = case_gaussians("extremes", 8 * 6, seed, &cam).unwrap();
+    let mut g = random;
+    for i in (0..extremes.len()).filter(|i| [4, 5, 7].contains(&(i % 8))) {
+        g.means.push(extremes.means[i]);
+        g.log_scales.push(extremes.log_scales[i]);
+        g.quats.push(extremes.quats[i]);
+        g.opacity_logits.push(extremes.opacity_logits[i]);
+        g.sh_dc.push(extremes.sh_dc[i]);
+        g.sh_rest
+            .extend_from_slice(&extremes.sh_rest[i * SH_REST..(i + 1) * SH_REST]);
+    }
+    g
+}
+
+/// The backward reference is the derivative of the forward reference:
+/// central differences of `Σ grad · record` (f64 records) in every
+/// parameter of every Gaussian, at each SH degree. The step is 1e-4 of the
+/// parameter's scale; the difference quotient uses the f32 values the
+/// perturbed parameters actually took, so its error is the truncation
+/// error, O(h²) ≈ 1e-8 relative (the loss is f64 throughout, so a small
+/// step costs no precision). Tolerance: 1e-4 of the group's gradient
+/// norm (plus 1e-9 for groups whose gradient is tiny), about 100 times
+/// the truncation error and far below the error of any missing chain term.
+#[test]
+fn backward_reference_matches_central_differences_of_the_forward_reference() {
+    let cam = case_camera();
+    let c = CameraF64::new(&cam);
+    let mut clamped_seen = 0;
+    for deg in 0..=3u32 {
+        let g = fd_gaussians(11 + deg as u64);
+        let grads = grads_of(5 + deg as u64, g.len());
+        let analytic = project_backward_reference(&g, &cam, deg, &grads);
+        for i in 0..g.len() {
+            let p = project_one(&g, i, &c, deg).expect("every FD Gaussian is visible");
+            clamped_seen += p.clamped.iter().any(|&b| b) as usize;
+            let mut work = g.clone();
+            for (group, &(name, floats)) in GROUPS.iter().enumerate() {
+                let mut an = vec![0.0f64; floats];
+                let mut fd = vec![0.0f64; floats];
+                let scale = match group {
+                    // The quaternion's own size (norms far from 1 are in the data).
+                    2 => g.quats[i].iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt(),
+                    _ => 1.0,
+                };
+                for j in 0..floats {
+                    an[j] = *param(&mut analytic.clone(), i, group, j) as f64;
+                    let x0 = *param(&mut work, i, group, j);
+                    let h = 1e-4 * scale.max(x0.abs() as f64 * (group != 2) as u8 as f64);
+                    let plus = (x0 as f64 + h) as f32;
+                    let minus = (x0 as f64 - h) as f32;
+                    *param(&mut work, i, group, j) = plus;
+                    let lp = loss(&work, i, &c, deg, &grads[i]);
+                    *param(&mut work, i, group, j) = minus;
+                    let lm = loss(&work, i, &c, deg, &grads[i]);
+                    *param(&mut work, i, group, j) = x0;
+                    fd[j] = (lp - lm) / (plus as f64 - minus as f64);
+                }
+                let norm = an.iter().map(|x| x * x).sum::<f64>().sqrt();
+                for j in 0..floats {
+                    // Coefficients above the degree: exactly zero, and truly so.
+                    if group == 5 && j / 3 + 1 >= sh_coeffs(deg) {
+                        assert_eq!(an[j], 0.0, "degree {deg}: inactive {name}[{j}]");
+                        assert_eq!(fd[j], 0.0, "degree {deg}: inactive {name}[{j}] moves the loss");
+                        continue;
+                    }
+                    let err = (an[j] - fd[j]).abs();
+                    assert!(
+                        err <= 1e-4 * norm + 1e-9,
+                        "degree {deg}, Gaussian {i}, {name}[{j}]: analytic {} vs central difference {} (group norm {norm:.3e})",
+                        an[j],
+                        fd[j]
+                    );
+                }
+            }
+        }
+    }
+    assert!(clamped_seen > 0, "the data reach the Jacobian clamp");
+}
+
+fn identity_camera(f: f32) -> Camera {
+    Camera {
+        width: 64,
+        height: 48,
+        fx: f,
+        fy: f,
+        cx: 31.5,
+        cy: 24.25,
+        rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        translation: [0.0; 3],
+    }
+}
+
+fn single(mean: [f32; 3], log_scale: f32, quat: [f32; 4], logit: f32, dc: [f32; 3]) -> Gaussians {
+    Gaussians {
+        means: vec![mean],
+        log_scales: vec![[log_scale; 3]],
+        quats: vec![quat],
+        opacity_logits: vec![logit],
+        sh_dc: vec![dc],
+        sh_rest: vec![0.0; SH_REST],
+    }
+}
+
+fn close(a: f32, b: f64, rel: f64) -> bool {
+    (a as f64 - b).abs() <= rel * b.abs().max(1e-30)
+}
+
+/// An isotropic Gaussian on the optical axis: Σ2d = ((f σ / z)² + 0.3) I,
+/// mean at the principal point, depth z, opacity the sigmoid, colour
+/// C0 dc + 0.5 at degree 0, and the box of the 1/255 ellipse. Any
+/// rotation gives the same record (isotropic). On every device.
+#[test]
+fn isotropic_gaussian_on_the_axis_has_the_closed_form_record() {
+    let (f, z, sigma) = (60.0f32, 4.0f32, 0.25f32);
+    let cam = identity_camera(f);
+    let dc = [0.7, -0.2, -3.0];
+    for compute in common::all_devices("isotropic closed form") {
+        for quat in [[1.0, 0.0, 0.0, 0.0], [0.3, -0.8, 0.2, 0.4]] {
+            let g = single([0.0, 0.0, z], sigma.ln(), quat, 1.5, dc);
+            let s = project(&compute, &g, &cam, 0).unwrap()[0];
+            let var = (f as f64 * sigma as f64 / z as f64).powi(2) + 0.3f32 as f64;
+            let opacity = 1.0 / (1.0 + (-1.5f64).exp());
+            let q_max = 2.0 * (opacity * 255.0).ln();
+            let what = format!("{} quat {quat:?}: {s:?}", compute.device_name());
+            assert!(close(s.mean[0], 31.5, 1e-6) && close(s.mean[1], 24.25, 1e-6), "{what}");
+            assert!(close(s.conic[0], 1.0 / var, 1e-5), "{what}");
+            assert!(close(s.conic[2], 1.0 / var, 1e-5), "{what}");
+            assert!(s.conic[1].abs() < 1e-5 / var as f32, "{what}");
+            assert!(close(s.depth, z as f64, 1e-6), "{what}");
+            assert!(close(s.opacity, opacity, 1e-6), "{what}");
+            assert!(close(s.extent[0], (q_max * var).sqrt(), 1e-5), "{what}");
+            assert!(close(s.extent[1], (q_max * var).sqrt(), 1e-5), "{what}");
+            // Degree 0: C0 dc + 0.5, clamped at zero (the third channel).
+            for ch in 0..3 {
+                let want = (SH_C0 * dc[ch] as f64 + 0.5).max(0.0);
+                assert!((s.colour[ch] as f64 - want).abs() < 1e-6, "{what}");
+            }
+            assert_eq!(s.colour[2], 0.0, "{what}");
+        }
+    }
+}
+
+/// Coefficients above the active degree are neither read nor given
+/// gradients: changing them leaves the record and the other gradients,
+/// and their gradient is exactly zero.
+#[test]
+fn coefficients_above_the_degree_are_ignored() {
+    let cam = case_camera();
+    let g = case_gaussians("random", 40, 3, &cam).unwrap();
+    let grads = grads_of(1, g.len());
+    for compute in common::all_devices("inactive SH") {
+        for deg in 0..3u32 {
+            let mut h = g.clone();
+            let first = 3 * (sh_coeffs(deg) - 1);
+            for i in 0..h.len() {
+                for k in first..SH_REST {
+                    h.sh_rest[i * SH_REST + k] += 7.0;
+                }
+            }
+            let a = project(&compute, &g, &cam, deg).unwrap();
+            let b = project(&compute, &h, &cam, deg).unwrap();
+            assert_eq!(a, b, "{} degree {deg}", compute.device_name());
+            let ga = project_backward(&compute, &g, &cam, deg, &grads).unwrap();
+            let gb = project_backward(&compute, &h, &cam, deg, &grads).unwrap();
+            assert_eq!(ga, gb, "{} degree {deg}", compute.device_name());
+            for i in 0..g.len() {
+                assert!(ga.sh_rest[i * SH_REST + first..(i + 1) * SH_REST]
+                    .iter()
+                    .all(|&x| x == 0.0));
+            }
+            // The active ones do get gradients.
+            assert!(ga.sh_rest.iter().any(|&x| x != 0.0) || deg == 0);
+        }
+    }
+}
+
+/// q and 2q (and q / 1000) give the same record; the gradient of q is
+/// orthogonal to q and scales as 1 / |q|.
+#[test]
+fn quaternion_scale_does_not_matter_and_its_gradient_is_orthogonal_to_it() {
+    let cam = case_camera();
+    let g = case_gaussians("random", 64, 9, &cam).unwrap();
+    let grads = grads_of(2, g.len());
+    for compute in common::all_devices("quaternion scale") {
+        let base = project(&compute, &g, &cam, 3).unwrap();
+        let gb = project_backward(&compute, &g, &cam, 3, &grads).unwrap();
+        for factor in [2.0f32, 1e-3] {
+            let mut h = g.clone();
+            for q in h.quats.iter_mut() {
+                *q = q.map(|c| c * factor);
+            }
+            let scaled = project(&compute, &h, &cam, 3).unwrap();
+            let gs = project_backward(&compute, &h, &cam, 3, &grads).unwrap();
+            for i in 0..g.len() {
+                let what = format!("{} factor {factor}, Gaussian {i}", compute.device_name());
+                if factor == 2.0 && matches!(compute, omnisplat::gpu::Compute::Cpu) {
+                    // Exact powers of two normalise to the same bits in f64.
+                    assert_eq!(scaled[i], base[i], "{what}");
+                }
+                let d = |a: &[f32], b: &[f32]| {
+                    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+                };
+                assert!(d(&scaled[i].conic, &base[i].conic) <= 1e-5 * d(&base[i].conic, &[0.0; 3]), "{what}");
+                assert!(d(&scaled[i].mean, &base[i].mean) <= 1e-4, "{what}");
+                let (q, dq) = (g.quats[i], gb.quats[i]);
+                let nq = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+                let ndq = dq.iter().map(|x| x * x).sum::<f32>().sqrt();
+                let along: f32 = q.iter().zip(&dq).map(|(a, b)| a * b).sum();
+                assert!(ndq > 0.0, "{what}");
+                assert!(along.abs() <= 1e-5 * nq * ndq, "{what}: q·dq = {along}");
+                // d/dq of f(q / |q|) scales as 1 / |q|.
+                for k in 0..4 {
+                    let want = dq[k] / factor;
+                    assert!(
+                        (gs.quats[i][k] - want).abs() <= 1e-3 * ndq / factor,
+                        "{what}: {} vs {want}",
+                        gs.quats[i][k]
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// Behind the camera, past the far plane, outside the frustum, too faint,
+/// a zero quaternion: all-zero records and all-zero gradients (from
+/// non-zero record gradients), beside a visible one that is not culled.
+#[test]
+fn culled_gaussians_give_zero_records_and_zero_gradients() {
+    let cam = identity_camera(50.0);
+    let visible = ([0.1, -0.1, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0);
+    let cases = [
+        ("behind", ([0.0, 0.0, -2.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
+        ("before the near plane", ([0.0, 0.0, 0.005], -6.0, [1.0, 0.0, 0.0, 0.0], 0.0)),
+        ("beyond far", ([0.0, 0.0, 3e10], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
+        ("outside the frustum", ([30.0, 0.0, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
+        ("below the image", ([0.0, 8.0, 3.0], 0.1f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
+        ("too faint", ([0.0, 0.0, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], -6.0)),
+        ("zero quaternion", ([0.0, 0.0, 3.0], 0.2f32.ln(), [0.0; 4], 0.0)),
+    ];
+    let mut g = Gaussians::default();
+    for (_, (m, s, q, o)) in std::iter::once(&("visible", visible)).chain(cases.iter()) {
+        g.means.push(*m);
+        g.log_scales.push([*s; 3]);
+        g.quats.push(*q);
+        g.opacity_logits.push(*o);
+        g.sh_dc.push([0.5, 0.5, 0.5]);
+        g.sh_rest.extend_from_slice(&[0.1; SH_REST]);
+    }
+    let grads = grads_of(4, g.len());
+    for compute in common::all_devices("culling") {
+        let s = project(&compute, &g, &cam, 3).unwrap();
+        let d = project_backward(&compute, &g, &cam, 3, &grads).unwrap();
+        let name = compute.device_name();
+        assert_ne!(s[0], Splat2d::default(), "{name}: the visible one");
+        assert!(d.means[0] != [0.0; 3] && d.quats[0] != [0.0; 4], "{name}");
+        for (k, (what, _)) in cases.iter().enumerate() {
+            let i = k + 1;
+            assert_eq!(s[i], Splat2d::default(), "{name}: {what}");
+            assert_eq!(d.means[i], [0.0; 3], "{name}: {what}");
+            assert_eq!(d.log_scales[i], [0.0; 3], "{name}: {what}");
+            assert_eq!(d.quats[i], [0.0; 4], "{name}: {what}");
+            assert_eq!(d.opacity_logits[i], 0.0, "{name}: {what}");
+            assert_eq!(d.sh_dc[i], [0.0; 3], "{name}: {what}");
+            assert!(d.sh_rest[i * SH_REST..(i + 1) * SH_REST].iter().all(|&x| x == 0.0), "{name}: {what}");
+        }
+    }
+}
+
+/// Bad input is an InvalidArgument with a message, never a panic.
+#[test]
+fn bad_input_is_refused() {
+    let cam = case_camera();
+    let g = case_gaussians("random", 5, 1, &cam).unwrap();
+    let grads = grads_of(1, 5);
+    let invalid = |r: omnisplat::Result<Vec<Splat2d>>, what: &str| match r {
+        Err(Error::InvalidArgument(m)) => assert!(!m.is_empty()),
+        other => panic!("{what}: {other:?}"),
+    };
+    for compute in common::all_devices("bad input") {
+        let mut nan = g.clone();
+        nan.means[2][1] = f32::NAN;
+        invalid(project(&compute, &nan, &cam, 3), "NaN mean");
+        let mut inf = g.clone();
+        inf.sh_rest[7] = f32::INFINITY;
+        invalid(project(&compute, &inf, &cam, 3), "infinite SH");
+        let mut short = g.clone();
+        short.sh_rest.pop();
+        invalid(project(&compute, &short, &cam, 3), "short sh_rest");
+        let mut fewer = g.clone();
+        fewer.quats.pop();
+        invalid(project(&compute, &fewer, &cam, 3), "missing quaternion");
+        invalid(project(&compute, &g, &cam, 4), "SH degree 4");
+        for bad in [
+            Camera { width: 0, ..cam },
+            Camera { fx: -1.0, ..cam },
+            Camera { fy: f32::NAN, ..cam },
+            Camera { cx: f32::INFINITY, ..cam },
+        ] {
+            invalid(project(&compute, &g, &bad, 3), "bad camera");
+            assert!(matches!(
+                project_backward(&compute, &g, &bad, 3, &grads),
+                Err(Error::InvalidArgument(_))
+            ));
+        }
+        assert!(matches!(
+            project_backward(&compute, &g, &cam, 3, &grads[..4]),
+            Err(Error::InvalidArgument(_))
+        ));
+        let mut nan_grad = grads.clone();
+        nan_grad[1].conic[2] = f32::NAN;
+        assert!(matches!(
+            project_backward(&compute, &g, &cam, 3, &nan_grad),
+            Err(Error::InvalidArgument(_))
+        ));
+        // Empty is fine.
+        let empty = Gaussians::default();
+        assert!(project(&compute, &empty, &cam, 3).unwrap().is_empty());
+        assert!(project_backward(&compute, &empty, &cam, 3, &[]).unwrap().is_empty());
+    }
+}
+
+/// The device gives the same bits run to run, and the CPU path is the
+/// reference.
+#[test]
+fn results_are_deterministic_and_the_cpu_path_is_the_reference() {
+    let cam = case_camera();
+    let g = case_gaussians("extremes", 777, 21, &cam).unwrap();
+    let grads = grads_of(8, g.len());
+    let cpu = omnisplat::gpu::Compute::Cpu;
+    assert_eq!(project(&cpu, &g, &cam, 3).unwrap(), project_reference(&g, &cam, 3));
+    assert_eq!(
+        project_backward(&cpu, &g, &cam, 3, &grads).unwrap(),
+        project_backward_reference(&g, &cam, 3, &grads)
+    );
+    if let Some(gpu) = common::gpu_or_skip("determinism") {
+        let a = project(&gpu, &g, &cam, 3).unwrap();
+        let b = project(&gpu, &g, &cam, 3).unwrap();
+        assert_eq!(bytemuck::cast_slice::<_, u32>(&a), bytemuck::cast_slice::<_, u32>(&b));
+        let da = project_backward(&gpu, &g, &cam, 3, &grads).unwrap();
+        let db = project_backward(&gpu, &g, &cam, 3, &grads).unwrap();
+        assert_eq!(da, db);
+    }
+}
+
+/// A folded dispatch of over 65,535 workgroups (2,097,153 Gaussians) for
+/// both kernels, against the references on a sample, every output checked
+/// for having been written. Needs 377 MB in one binding (the SH rest):
+/// lavapipe binds 128 MiB, so there it says SKIPPED (the conformance specs
+/// record the exemption).
+#[test]
+fn over_65535_workgroups_fold() {
+    let Some(compute) = common::gpu_or_skip("folded projection") else {
+        return;
+    };
+    let ctx = compute.gpu().unwrap().clone();
+    let n = 65_536 * fwd::WG + 1;
+    let need = n * SH_REST as u64 * 4;
+    if ctx.binding_cap_bytes() < need {
+        eprintln!(
+            "SKIPPED: folded projection: {need} bytes of SH in one binding, {} binds at most {}",
+            ctx.report().name,
+            ctx.binding_cap_bytes()
+        );
+        return;
+    }
+    let cam = case_camera();
+    let g = case_gaussians("extremes", n, 31, &cam).unwrap();
+    let grads = grads_of(3, n as usize);
+    let s = project(&compute, &g, &cam, 3).unwrap();
+    let d = project_backward(&compute, &g, &cam, 3, &grads).unwrap();
+    assert_eq!(s.len(), n as usize);
+    let sentinel = 0xDEAD_BEEFu32;
+    assert!(bytemuck::cast_slice::<_, u32>(&s).iter().all(|&w| w != sentinel));
+    assert!(d.sh_rest.iter().all(|x| x.to_bits() != sentinel));
+    let c = CameraF64::new(&cam);
+    for i in (0..n as usize).step_by(997).chain([n as usize - 1]) {
+        let want = project_one(&g, i, &c, 3).map(|p| p.record()).unwrap_or_default();
+        assert_eq!(s[i] == Splat2d::default(), want == Splat2d::default(), "Gaussian {i}");
+        assert!((s[i].depth - want.depth).abs() <= 1e-5 * want.depth.abs(), "Gaussian {i}");
+        let gg = bwd::backward_one(&g, i, &c, 3, &grads[i]);
+        let want_mean = gg.map(|x| x.mean).unwrap_or_default();
+        let norm = want_mean.iter().map(|x| x * x).sum::<f64>().sqrt();
+        for a in 0..3 {
+            assert!((d.means[i][a] as f64 - want_mean[a]).abs() <= 1e-3 * norm + 1e-30, "Gaussian {i}");
+        }
+    }
+}
