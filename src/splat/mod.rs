@@ -1,12 +1,21 @@
 //! 3D Gaussian Splatting: the camera and parameter layouts every kernel
 //! shares ([`types`]) and their device-resident form ([`device`]), the
-//! model file ([`model`]) and the dataset the trainer reads ([`dataset`]).
-//! The kernels themselves live in `crate::kernels` (`splat_*`), each
-//! beside its CPU reference.
+//! shared f64 math of the references ([`math`]), the model file
+//! ([`model`]), the dataset the trainer reads ([`dataset`]), the device
+//! rasterizer chain ([`render`]), the learning rates ([`optim`]), the
+//! training loop ([`train`]) and evaluation ([`eval`], [`metrics`]). The
+//! kernels themselves live in `crate::kernels` (`splat_*`), each beside its
+//! CPU reference.
 
 pub mod dataset;
 pub mod device;
+pub mod eval;
+pub mod math;
+pub mod metrics;
 pub mod model;
+pub mod optim;
+pub mod render;
+pub mod train;
 pub mod types;
 
 pub use dataset::{Dataset, Split, View};
