@@ -24,5 +24,8 @@ pub mod prefix_sum;
 pub mod prism;
 pub mod prism_cpu;
 pub mod radix_sort;
+pub mod splat_intersect;
+pub mod splat_raster_bwd;
+pub mod splat_raster_fwd;
 pub mod voxel_grid;
 pub mod wgsl;

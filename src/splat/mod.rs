@@ -4,6 +4,7 @@
 //! its CPU reference.
 
 pub mod device;
+pub mod render;
 pub mod types;
 
 pub use device::DeviceGaussians;

@@ -1,0 +1,267 @@
+// Backward rasterization: the loss gradient with respect to every 2D splat's
+// mean, conic, colour and opacity, deterministic and without float atomics
+// (host: src/kernels/splat_raster_bwd.rs).
+//
+//   rasterize_backward : one 16 x 16 workgroup per tile, one pixel per
+//       invocation, walking the tile's intersections back to front from the
+//       tile's largest last contributor. Each pixel starts from its final
+//       transmittance and recovers the transmittance in front of each splat
+//       by division, T_i = T_(i+1) / (1 - alpha_i), which is safe because
+//       alpha <= MAX_ALPHA = 0.99 divides by at least 0.01. It keeps the
+//       colour composited behind the splat (normalised by T_(i+1)) to form
+//       dC/dalpha, background term included. The 256 pixels' contributions
+//       to one splat are summed in workgroup memory by a fixed tree (eight
+//       halving steps), and the sum is written to the gradient slot of the
+//       intersection's emission index: one 9-float slot per intersection
+//       (36 bytes), every slot of the tile written (zeros where no pixel of
+//       the tile reached the splat).
+//   sum_slots : one 64-wide workgroup per depth-ranked Gaussian sums its
+//       slots, which are contiguous in emission order ([offsets[r],
+//       offsets[r] + counts[r])), lane l taking slots l, l + 64, ..., then a
+//       fixed tree over the lanes; Gaussians without intersections get zeros.
+//
+// Where alpha was clamped to MAX_ALPHA its derivative with respect to the
+// opacity and the Gaussian's falloff is zero, and the mean and conic get no
+// gradient from that pixel (the exact derivative of the clamp). The conic's
+// off-diagonal gradient is with respect to the stored b, which appears twice
+// in q = a dx² + 2 b dx dy + c dy².
+
+const TILE: u32 = 16u;
+const BATCH: u32 = 128u;
+const LANES: u32 = 64u;
+const MIN_ALPHA: f32 = 0.003921568627450980; // 1 / 255
+const MAX_ALPHA: f32 = 0.99;
+const SLOT: u32 = 9u; // floats per gradient (omnisplat::splat::Splat2dGrad)
+
+struct Params {
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles: u32,         // rasterize_backward: tiles; sum_slots: Gaussians
+    background: vec4<f32>, // rgb, w unused
+}
+
+// Layout of omnisplat::splat::Splat2d (48 bytes).
+struct Splat2d {
+    mean_x: f32,
+    mean_y: f32,
+    conic_a: f32,
+    conic_b: f32,
+    conic_c: f32,
+    depth: f32,
+    colour_r: f32,
+    colour_g: f32,
+    colour_b: f32,
+    opacity: f32,
+    extent_x: f32,
+    extent_y: f32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+// rasterize_backward
+@group(0) @binding(1) var<storage, read> splats: array<Splat2d>;
+@group(0) @binding(2) var<storage, read> isect_value: array<u32>;
+@group(0) @binding(3) var<storage, read> isect_gaussian: array<u32>;
+@group(0) @binding(4) var<storage, read> ranges: array<u32>;
+@group(0) @binding(5) var<storage, read> final_t: array<f32>;
+@group(0) @binding(6) var<storage, read> last_contributor: array<u32>;
+@group(0) @binding(7) var<storage, read> v_image: array<f32>;
+@group(0) @binding(8) var<storage, read_write> slot_grads: array<f32>;
+// sum_slots
+@group(0) @binding(9) var<storage, read> ranked: array<u32>;
+@group(0) @binding(10) var<storage, read> offsets: array<u32>;
+@group(0) @binding(11) var<storage, read> counts: array<u32>;
+@group(0) @binding(12) var<storage, read> slots_in: array<f32>;
+@group(0) @binding(13) var<storage, read_write> grads: array<f32>;
+
+var<workgroup> rec_mean_ab: array<vec4<f32>, 128>; // mean.xy, conic a, b
+var<workgroup> rec_c_rgb: array<vec4<f32>, 128>;   // conic c, colour
+var<workgroup> rec_opacity: array<f32, 128>;
+// Per-invocation terms being summed: (mean.xy, conic a, b), (conic c, rgb), opacity.
+var<workgroup> red0: array<vec4<f32>, 256>;
+var<workgroup> red1: array<vec4<f32>, 256>;
+var<workgroup> red2: array<f32, 256>;
+var<workgroup> max_last: atomic<u32>;
+var<workgroup> broadcast: u32;
+var<workgroup> tile_range: vec2<u32>;
+
+fn fold(lid: u32, stride: u32) {
+    workgroupBarrier();
+    if lid < stride {
+        red0[lid] = red0[lid] + red0[lid + stride];
+        red1[lid] = red1[lid] + red1[lid + stride];
+        red2[lid] = red2[lid] + red2[lid + stride];
+    }
+}
+
+@compute @workgroup_size(16, 16)
+fn rasterize_backward(
+    @builtin(local_invocation_id) lxy: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let tile = workgroup_from_folded(wid, nwg);
+    if tile >= params.tiles {
+        return;
+    }
+    let px = (tile % params.tiles_x) * TILE + lxy.x;
+    let py = (tile / params.tiles_x) * TILE + lxy.y;
+    let inside = px < params.width && py < params.height;
+    let centre = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    if lid == 0u {
+        atomicStore(&max_last, 0u);
+        tile_range = vec2<u32>(ranges[2u * tile], ranges[2u * tile + 1u]);
+    }
+    let range = workgroupUniformLoad(&tile_range);
+    var t = 1.0;
+    var t_final = 1.0;
+    var last = 0u;
+    var v = vec3<f32>(0.0);
+    if inside {
+        let p = py * params.width + px;
+        t = final_t[p];
+        t_final = t;
+        last = last_contributor[p];
+        v = vec3<f32>(v_image[3u * p], v_image[3u * p + 1u], v_image[3u * p + 2u]);
+    }
+    atomicMax(&max_last, last);
+    workgroupBarrier();
+    if lid == 0u {
+        broadcast = min(atomicLoad(&max_last), range.y - range.x);
+    }
+    let end = workgroupUniformLoad(&broadcast);
+    // Positions no pixel of the tile reached: zero slots.
+    for (var k = range.x + end + lid; k < range.y; k = k + TILE * TILE) {
+        let e = isect_value[k];
+        for (var f = 0u; f < SLOT; f = f + 1u) {
+            slot_grads[SLOT * e + f] = 0.0;
+        }
+    }
+    let bg_v = dot(params.background.xyz, v);
+    // Colour behind the current splat, over the transmittance in front of it.
+    var behind = vec3<f32>(0.0);
+    var hi = end;
+    while hi > 0u {
+        let lo = hi - min(hi, BATCH);
+        workgroupBarrier();
+        if lid < hi - lo {
+            let s = splats[isect_gaussian[isect_value[range.x + lo + lid]]];
+            rec_mean_ab[lid] = vec4<f32>(s.mean_x, s.mean_y, s.conic_a, s.conic_b);
+            rec_c_rgb[lid] = vec4<f32>(s.conic_c, s.colour_r, s.colour_g, s.colour_b);
+            rec_opacity[lid] = s.opacity;
+        }
+        workgroupBarrier();
+        for (var j = hi - lo; j > 0u; j = j - 1u) {
+            let pos = lo + j - 1u;
+            var g0 = vec4<f32>(0.0);
+            var g1 = vec4<f32>(0.0);
+            var g2 = 0.0;
+            if pos < last {
+                let mab = rec_mean_ab[j - 1u];
+                let crgb = rec_c_rgb[j - 1u];
+                let o = rec_opacity[j - 1u];
+                let d = centre - mab.xy;
+                let q = mab.z * d.x * d.x + 2.0 * mab.w * d.x * d.y + crgb.x * d.y * d.y;
+                let falloff = exp(-0.5 * q);
+                let raw = o * falloff;
+                let alpha = min(MAX_ALPHA, raw);
+                if q >= 0.0 && alpha >= MIN_ALPHA {
+                    let one_minus = 1.0 - alpha;
+                    t = t / one_minus;
+                    let rgb = crgb.yzw;
+                    let v_alpha = t * dot(rgb - behind, v) - t_final * bg_v / one_minus;
+                    behind = alpha * rgb + one_minus * behind;
+                    g1 = vec4<f32>(0.0, alpha * t * v);
+                    if raw <= MAX_ALPHA {
+                        g2 = falloff * v_alpha;
+                        let v_q = -0.5 * raw * v_alpha;
+                        g0 = vec4<f32>(
+                            -2.0 * v_q * (mab.z * d.x + mab.w * d.y),
+                            -2.0 * v_q * (mab.w * d.x + crgb.x * d.y),
+                            v_q * d.x * d.x,
+                            2.0 * v_q * d.x * d.y,
+                        );
+                        g1.x = v_q * d.y * d.y;
+                    }
+                }
+            }
+            red0[lid] = g0;
+            red1[lid] = g1;
+            red2[lid] = g2;
+            // Unrolled, so a splat costs one loop iteration (llvmpipe's
+            // 65,535-iteration budget per invocation).
+            fold(lid, 128u);
+            fold(lid, 64u);
+            fold(lid, 32u);
+            fold(lid, 16u);
+            fold(lid, 8u);
+            fold(lid, 4u);
+            fold(lid, 2u);
+            fold(lid, 1u);
+            workgroupBarrier();
+            if lid == 0u {
+                let base = SLOT * isect_value[range.x + pos];
+                let a = red0[0];
+                let b = red1[0];
+                slot_grads[base] = a.x;
+                slot_grads[base + 1u] = a.y;
+                slot_grads[base + 2u] = a.z;
+                slot_grads[base + 3u] = a.w;
+                slot_grads[base + 4u] = b.x;
+                slot_grads[base + 5u] = b.y;
+                slot_grads[base + 6u] = b.z;
+                slot_grads[base + 7u] = b.w;
+                slot_grads[base + 8u] = red2[0];
+            }
+        }
+        hi = lo;
+    }
+}
+
+@compute @workgroup_size(64)
+fn sum_slots(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let r = workgroup_from_folded(wid, nwg);
+    if r >= params.tiles {
+        return;
+    }
+    let first = offsets[r];
+    let count = counts[r];
+    var a = vec4<f32>(0.0);
+    var b = vec4<f32>(0.0);
+    var c = 0.0;
+    for (var k = lid; k < count; k = k + LANES) {
+        let at = SLOT * (first + k);
+        a = a + vec4<f32>(slots_in[at], slots_in[at + 1u], slots_in[at + 2u], slots_in[at + 3u]);
+        b = b + vec4<f32>(slots_in[at + 4u], slots_in[at + 5u], slots_in[at + 6u], slots_in[at + 7u]);
+        c = c + slots_in[at + 8u];
+    }
+    red0[lid] = a;
+    red1[lid] = b;
+    red2[lid] = c;
+    fold(lid, 32u);
+    fold(lid, 16u);
+    fold(lid, 8u);
+    fold(lid, 4u);
+    fold(lid, 2u);
+    fold(lid, 1u);
+    workgroupBarrier();
+    if lid == 0u {
+        let base = SLOT * ranked[r];
+        let a = red0[0];
+        let b = red1[0];
+        grads[base] = a.x;
+        grads[base + 1u] = a.y;
+        grads[base + 2u] = a.z;
+        grads[base + 3u] = a.w;
+        grads[base + 4u] = b.x;
+        grads[base + 5u] = b.y;
+        grads[base + 6u] = b.z;
+        grads[base + 7u] = b.w;
+        grads[base + 8u] = red2[0];
+    }
+}

@@ -1,0 +1,147 @@
+// Forward rasterization of depth-sorted 2D Gaussian splats, one 16 x 16
+// workgroup per tile (host: src/kernels/splat_raster_fwd.rs).
+//
+//   rasterize : each invocation owns one pixel and composites the tile's
+//               intersections front to back: alpha = min(MAX_ALPHA,
+//               opacity exp(-q / 2)), skipped below MIN_ALPHA; compositing
+//               stops before a splat that would take the transmittance under
+//               MIN_TRANSMITTANCE. The tile's records are loaded into
+//               workgroup memory 256 at a time, each invocation loading one,
+//               and the workgroup stops loading once all its pixels are done.
+//               Writes the image with the background composited, the final
+//               transmittance and one past the last composited position
+//               (relative to the tile's range start) per pixel.
+//
+// Intersections reach a record through two indices: `isect_value[k]` is the
+// pre-sort emission index of sorted intersection k, `isect_gaussian[e]` the
+// Gaussian of emission e (the backward pass writes one gradient slot per
+// emission index, so it needs both).
+
+const TILE: u32 = 16u;
+const BATCH: u32 = 256u;
+const MIN_ALPHA: f32 = 0.003921568627450980; // 1 / 255
+const MAX_ALPHA: f32 = 0.99;
+const MIN_TRANSMITTANCE: f32 = 1e-4;
+
+struct Params {
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles: u32,
+    background: vec4<f32>, // rgb, w unused
+}
+
+// Layout of omnisplat::splat::Splat2d (48 bytes).
+struct Splat2d {
+    mean_x: f32,
+    mean_y: f32,
+    conic_a: f32,
+    conic_b: f32,
+    conic_c: f32,
+    depth: f32,
+    colour_r: f32,
+    colour_g: f32,
+    colour_b: f32,
+    opacity: f32,
+    extent_x: f32,
+    extent_y: f32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> splats: array<Splat2d>;
+@group(0) @binding(2) var<storage, read> isect_value: array<u32>;
+@group(0) @binding(3) var<storage, read> isect_gaussian: array<u32>;
+@group(0) @binding(4) var<storage, read> ranges: array<u32>;
+@group(0) @binding(5) var<storage, read_write> image: array<f32>;
+@group(0) @binding(6) var<storage, read_write> final_t: array<f32>;
+@group(0) @binding(7) var<storage, read_write> last_contributor: array<u32>;
+
+var<workgroup> rec_mean_ab: array<vec4<f32>, 256>; // mean.xy, conic a, b
+var<workgroup> rec_c_rgb: array<vec4<f32>, 256>;   // conic c, colour
+var<workgroup> rec_opacity: array<f32, 256>;
+var<workgroup> done_count: atomic<u32>;
+var<workgroup> broadcast: u32;
+var<workgroup> tile_range: vec2<u32>;
+
+@compute @workgroup_size(16, 16)
+fn rasterize(
+    @builtin(local_invocation_id) lxy: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let tile = workgroup_from_folded(wid, nwg);
+    if tile >= params.tiles {
+        return;
+    }
+    let px = (tile % params.tiles_x) * TILE + lxy.x;
+    let py = (tile / params.tiles_x) * TILE + lxy.y;
+    let inside = px < params.width && py < params.height;
+    let centre = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    if lid == 0u {
+        atomicStore(&done_count, 0u);
+        tile_range = vec2<u32>(ranges[2u * tile], ranges[2u * tile + 1u]);
+    }
+    let range = workgroupUniformLoad(&tile_range);
+    var done = !inside;
+    if done {
+        atomicAdd(&done_count, 1u);
+    }
+    var t = 1.0;
+    var colour = vec3<f32>(0.0);
+    var last = 0u;
+    for (var base = range.x; base < range.y; base = base + BATCH) {
+        // Everyone is past the previous batch (and has counted itself done).
+        workgroupBarrier();
+        if lid == 0u {
+            broadcast = atomicLoad(&done_count);
+        }
+        if workgroupUniformLoad(&broadcast) == TILE * TILE {
+            break;
+        }
+        let k = base + lid;
+        if k < range.y {
+            let s = splats[isect_gaussian[isect_value[k]]];
+            rec_mean_ab[lid] = vec4<f32>(s.mean_x, s.mean_y, s.conic_a, s.conic_b);
+            rec_c_rgb[lid] = vec4<f32>(s.conic_c, s.colour_r, s.colour_g, s.colour_b);
+            rec_opacity[lid] = s.opacity;
+        }
+        workgroupBarrier();
+        if !done {
+            let count = min(BATCH, range.y - base);
+            for (var j = 0u; j < count; j = j + 1u) {
+                let mab = rec_mean_ab[j];
+                let crgb = rec_c_rgb[j];
+                let d = centre - mab.xy;
+                let q = mab.z * d.x * d.x + 2.0 * mab.w * d.x * d.y + crgb.x * d.y * d.y;
+                if q < 0.0 {
+                    continue; // not positive definite here
+                }
+                let alpha = min(MAX_ALPHA, rec_opacity[j] * exp(-0.5 * q));
+                if alpha < MIN_ALPHA {
+                    continue;
+                }
+                let t_next = t * (1.0 - alpha);
+                if t_next < MIN_TRANSMITTANCE {
+                    done = true;
+                    break;
+                }
+                colour = colour + crgb.yzw * (alpha * t);
+                t = t_next;
+                last = base - range.x + j + 1u;
+            }
+            if done {
+                atomicAdd(&done_count, 1u);
+            }
+        }
+    }
+    if inside {
+        let p = py * params.width + px;
+        let c = colour + t * params.background.xyz;
+        image[3u * p] = c.x;
+        image[3u * p + 1u] = c.y;
+        image[3u * p + 2u] = c.z;
+        final_t[p] = t;
+        last_contributor[p] = last;
+    }
+}

@@ -1,0 +1,493 @@
+//! Tile binning of 2D splats: which 16 x 16 tiles each Gaussian touches, and
+//! each tile's Gaussians front to back. Host wrapper of
+//! `shaders/splat_intersect.wgsl` and its CPU reference side by side.
+//!
+//! A Gaussian touches a tile when some pixel centre of the tile could get
+//! alpha >= `MIN_ALPHA`: the minimum over the tile's rectangle of pixel
+//! centres of `q(d) = dᵀ conic d` is at most `q_max = 2 ln(opacity /
+//! MIN_ALPHA)` (the conservative ellipse-tile test: exact over the continuous
+//! rectangle, plus a margin of 1e-4 of the magnitude of q's terms and 1e-4
+//! absolute so that f32 rounding never drops a pair that contributes). Only
+//! the tiles within `mean ± extent` are tested; culled records (extent 0)
+//! touch nothing. Within a tile the order is by depth, ties by Gaussian
+//! index.
+//!
+//! Device plan, all in the caller's batches: depth keys and a stable radix
+//! sort of the N Gaussians by depth (32-bit keys, culled last); the tile
+//! count of each depth-ranked Gaussian; an exclusive scan of the counts; then
+//! one host read of the total (the tile sort must be sized), which is the
+//! only host wait of a render; then every (tile id, intersection index) pair
+//! emitted at its Gaussian's offset, a stable radix sort by tile id on
+//! `ceil(log2(tiles))` bits, and the `[start, end)` of each tile.
+//!
+//! Device memory per intersection: the tile key and the emission index (4 +
+//! 4 bytes), their sort ping-pong copies (8), and the Gaussian of each
+//! emission index (4): 20 bytes, plus 16 per Gaussian for the depth sort
+//! and 8 for the counts and offsets. Every per-intersection array must fit
+//! one storage binding (an error otherwise): 32 M intersections at
+//! lavapipe's 128 MiB.
+
+use super::prefix_sum::{self, ScanMode};
+use super::radix_sort::{self, SortOptions};
+use super::wgsl::splat_intersect::{Params, SOURCE};
+use crate::error::{Error, Result};
+use crate::gpu::{fold_workgroups, Batch, Compute, GpuContext, SegmentedBuffer, TrackedBuffer};
+use crate::splat::types::{Camera, Splat2d, MIN_ALPHA, TILE};
+
+pub const SHADER: &str = super::wgsl::splat_intersect::NAME;
+const WG: u64 = 256;
+/// Relative slack of the tile test (times the magnitude of q's terms).
+pub const MARGIN_REL: f64 = 1e-4;
+/// Absolute slack of the tile test.
+pub const MARGIN_ABS: f64 = 1e-4;
+
+/// Each tile's Gaussians, front to back: tile `t = ty * tiles_x + tx` holds
+/// `gaussian_ids[tile_ranges[t][0]..tile_ranges[t][1]]`.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct TileBins {
+    pub gaussian_ids: Vec<u32>,
+    pub tile_ranges: Vec<[u32; 2]>,
+}
+
+impl TileBins {
+    pub fn intersections(&self) -> usize {
+        self.gaussian_ids.len()
+    }
+
+    /// The Gaussians of tile `t`, front to back.
+    pub fn tile(&self, t: usize) -> &[u32] {
+        let [s, e] = self.tile_ranges[t];
+        &self.gaussian_ids[s as usize..e as usize]
+    }
+}
+
+/// Whether a record is culled (the projection marks it with extent 0).
+pub fn is_culled(s: &Splat2d) -> bool {
+    !(s.extent[0] > 0.0 || s.extent[1] > 0.0)
+}
+
+/// Bad input is an error, never a panic: a zero-size camera, non-finite
+/// fields, or a live record with a non-positive depth (the depth sort orders
+/// positive f32 bits), an opacity outside [0, 1] or a negative extent.
+pub fn validate(splats: &[Splat2d], cam: &Camera) -> Result<()> {
+    if cam.width == 0 || cam.height == 0 {
+        return Err(Error::InvalidArgument(format!(
+            "rasterizing a {}x{} image: both sides must be positive",
+            cam.width, cam.height
+        )));
+    }
+    if splats.len() as u64 >= u32::MAX as u64 {
+        return Err(Error::InvalidArgument(format!(
+            "{} splats: indices are u32",
+            splats.len()
+        )));
+    }
+    for (i, s) in splats.iter().enumerate() {
+        let floats: &[f32; 12] = bytemuck::cast_ref(s);
+        if let Some(x) = floats.iter().find(|x| !x.is_finite()) {
+            return Err(Error::InvalidArgument(format!(
+                "splat {i} holds {x}: every field must be finite"
+            )));
+        }
+        if is_culled(s) {
+            continue;
+        }
+        if !(s.depth > 0.0) || !(0.0..=1.0).contains(&s.opacity) || s.extent.iter().any(|&e| e < 0.0)
+        {
+            return Err(Error::InvalidArgument(format!(
+                "splat {i}: depth {} must be positive, opacity {} in [0, 1], extent {:?} non-negative",
+                s.depth, s.opacity, s.extent
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The tiles within `mean ± extent` as (x0, y0, columns, rows), or None when
+/// the record touches nothing (culled, too faint to reach `MIN_ALPHA`
+/// anywhere, or off the image). In f32 exactly as the shader computes it
+/// (scaling by 1/16 is exact), so both paths test the same tiles.
+pub fn tile_box(s: &Splat2d, cam: &Camera) -> Option<[u32; 4]> {
+    if is_culled(s) || !(s.opacity >= MIN_ALPHA) {
+        return None;
+    }
+    let inv = 1.0f32 / TILE as f32;
+    let last = [(cam.tiles_x() - 1) as f32, (cam.tiles_y() - 1) as f32];
+    let mut a = [0u32; 2];
+    let mut b = [0u32; 2];
+    for k in 0..2 {
+        let lo = (s.mean[k] - s.extent[k]) * inv;
+        let hi = (s.mean[k] + s.extent[k]) * inv;
+        if hi < 0.0 || lo >= last[k] + 1.0 {
+            return None;
+        }
+        a[k] = lo.floor().max(0.0) as u32;
+        b[k] = hi.floor().min(last[k]) as u32;
+    }
+    Some([a[0], a[1], b[0] - a[0] + 1, b[1] - a[1] + 1])
+}
+
+/// The tile test's terms in f64: (min of q over the tile's pixel centres
+/// minus the margin, q_max). The pair is binned when the first is at most
+/// the second. A conic that is not positive definite gives (-inf, q_max):
+/// such a pair is always kept (harmless; the rasterizer skips q < 0).
+pub fn tile_test(s: &Splat2d, cam: &Camera, tx: u32, ty: u32) -> (f64, f64) {
+    let (mx, my) = (s.mean[0] as f64, s.mean[1] as f64);
+    let x0 = (tx * TILE) as f64 + 0.5 - mx;
+    let x1 = ((tx * TILE + TILE).min(cam.width)) as f64 - 0.5 - mx;
+    let y0 = (ty * TILE) as f64 + 0.5 - my;
+    let y1 = ((ty * TILE + TILE).min(cam.height)) as f64 - 0.5 - my;
+    let (a, b, c) = (s.conic[0] as f64, s.conic[1] as f64, s.conic[2] as f64);
+    let q_max = 2.0 * (s.opacity as f64 / MIN_ALPHA as f64).ln();
+    if !(a > 0.0 && c > 0.0 && a * c - b * b > 0.0) {
+        return (f64::NEG_INFINITY, q_max);
+    }
+    if x0 <= 0.0 && 0.0 <= x1 && y0 <= 0.0 && 0.0 <= y1 {
+        return (0.0, q_max);
+    }
+    // Along the edge `fixed` (p: its diagonal entry, r: the free one's).
+    let edge = |p: f64, r: f64, fixed: f64, lo: f64, hi: f64| -> f64 {
+        let t = (-b * fixed / r).clamp(lo, hi);
+        let q = p * fixed * fixed + 2.0 * b * fixed * t + r * t * t;
+        let mag = p * fixed * fixed + 2.0 * (b * fixed * t).abs() + r * t * t;
+        q - MARGIN_REL * mag - MARGIN_ABS
+    };
+    let q_min = edge(a, c, x0, y0, y1)
+        .min(edge(a, c, x1, y0, y1))
+        .min(edge(c, a, y0, x0, x1))
+        .min(edge(c, a, y1, x0, x1));
+    (q_min, q_max)
+}
+
+/// Whether Gaussian `s` is binned to tile (tx, ty) (inside its tile box).
+pub fn touches(s: &Splat2d, cam: &Camera, tx: u32, ty: u32) -> bool {
+    let (q_min, q_max) = tile_test(s, cam, tx, ty);
+    q_min <= q_max
+}
+
+/// The tiles one Gaussian touches, row-major within its tile box.
+pub fn tiles_of(s: &Splat2d, cam: &Camera) -> Vec<u32> {
+    let Some([x0, y0, w, h]) = tile_box(s, cam) else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    for ty in y0..y0 + h {
+        for tx in x0..x0 + w {
+            if touches(s, cam, tx, ty) {
+                out.push(ty * cam.tiles_x() + tx);
+            }
+        }
+    }
+    out
+}
+
+/// The depth order: live records by (depth bits, index), which is the
+/// device's stable sort of positive f32 depth bits.
+pub fn depth_order(splats: &[Splat2d]) -> Vec<u32> {
+    let mut order: Vec<u32> = (0..splats.len() as u32)
+        .filter(|&i| !is_culled(&splats[i as usize]))
+        .collect();
+    order.sort_by_key(|&i| (splats[i as usize].depth.to_bits(), i));
+    order
+}
+
+/// CPU reference (inputs as [`validate`] accepts them).
+pub fn bin_reference(splats: &[Splat2d], cam: &Camera) -> TileBins {
+    use rayon::prelude::*;
+    let order = depth_order(splats);
+    let lists: Vec<Vec<u32>> = order
+        .par_iter()
+        .map(|&g| tiles_of(&splats[g as usize], cam))
+        .collect();
+    let tiles = (cam.tiles_x() * cam.tiles_y()) as usize;
+    let mut per_tile = vec![0u32; tiles];
+    for l in &lists {
+        for &t in l {
+            per_tile[t as usize] += 1;
+        }
+    }
+    let mut tile_ranges = Vec::with_capacity(tiles);
+    let mut at = 0u32;
+    for &c in &per_tile {
+        tile_ranges.push([at, at + c]);
+        at += c;
+    }
+    let mut next: Vec<u32> = tile_ranges.iter().map(|r| r[0]).collect();
+    let mut gaussian_ids = vec![0u32; at as usize];
+    for (&g, l) in order.iter().zip(&lists) {
+        for &t in l {
+            gaussian_ids[next[t as usize] as usize] = g;
+            next[t as usize] += 1;
+        }
+    }
+    TileBins {
+        gaussian_ids,
+        tile_ranges,
+    }
+}
+
+/// Bin on whichever device `compute` holds.
+pub fn bin(compute: &Compute, splats: &[Splat2d], cam: &Camera) -> Result<TileBins> {
+    validate(splats, cam)?;
+    match compute {
+        Compute::Cpu => Ok(bin_reference(splats, cam)),
+        Compute::Gpu(ctx) => bin_gpu(ctx, splats, cam),
+    }
+}
+
+fn bin_gpu(ctx: &GpuContext, splats: &[Splat2d], cam: &Camera) -> Result<TileBins> {
+    let buf = upload_splats(ctx, splats)?;
+    let mut batch = ctx.batch("splat_intersect count");
+    let ranked = record_rank_and_count(&mut batch, &buf, splats.len() as u32, cam)?;
+    let total = batch.read_words(&ranked.total, 0, 1);
+    let intersections = batch.finish()?.words(total)[0];
+    let mut batch = ctx.batch("splat_intersect emit");
+    let bins = record_bins(&mut batch, &buf, cam, ranked, intersections)?;
+    let n = intersections as u64;
+    let values = batch.read_words(bins.isect_value(), 0, n);
+    let gaussians = batch.read_words(bins.gaussian_of(), 0, n);
+    let ranges = batch.read_words(&bins.ranges, 0, 2 * bins.tiles as u64);
+    let back = batch.finish()?;
+    let gaussian_of = back.words(gaussians);
+    Ok(TileBins {
+        gaussian_ids: back
+            .words(values)
+            .iter()
+            .map(|&e| gaussian_of[e as usize])
+            .collect(),
+        tile_ranges: back
+            .words(ranges)
+            .chunks_exact(2)
+            .map(|r| [r[0], r[1]])
+            .collect(),
+    })
+}
+
+/// Splat records on the device, at least one record long (a binding of an
+/// array of 48-byte structs may not be shorter).
+pub fn upload_splats(ctx: &GpuContext, splats: &[Splat2d]) -> Result<TrackedBuffer> {
+    if splats.is_empty() {
+        crate::splat::device::upload_splats(ctx, "splats", &[Splat2d::default()])
+    } else {
+        crate::splat::device::upload_splats(ctx, "splats", splats)
+    }
+}
+
+/// The depth ranking and tile counts, valid once their batch has run.
+pub struct RankedCounts {
+    pub n: u32,
+    /// Gaussian indices by depth (culled ones last).
+    pub ranked: SegmentedBuffer,
+    /// Tiles touched per depth rank.
+    pub counts: SegmentedBuffer,
+    /// Exclusive scan of `counts`: each rank's first intersection index.
+    pub offsets: SegmentedBuffer,
+    /// One word: the intersection count.
+    pub total: TrackedBuffer,
+}
+
+/// Bins on the device (see [`record_bins`]).
+pub struct DeviceBins {
+    pub n: u32,
+    pub tiles: u32,
+    pub intersections: u32,
+    pub ranked: SegmentedBuffer,
+    pub counts: SegmentedBuffer,
+    pub offsets: SegmentedBuffer,
+    /// Intersection emission indices sorted by tile (then depth).
+    pub sorted_values: SegmentedBuffer,
+    /// The Gaussian of each emission index.
+    pub isect_gaussian: SegmentedBuffer,
+    /// `[start, end)` per tile into `sorted_values`.
+    pub ranges: TrackedBuffer,
+}
+
+impl DeviceBins {
+    /// The sorted emission indices as one binding.
+    pub fn isect_value(&self) -> &TrackedBuffer {
+        self.sorted_values.segment(0)
+    }
+
+    /// The Gaussian of each emission index as one binding.
+    pub fn gaussian_of(&self) -> &TrackedBuffer {
+        self.isect_gaussian.segment(0)
+    }
+
+    /// Device bytes held.
+    pub fn bytes(&self) -> u64 {
+        let seg = |s: &SegmentedBuffer| -> u64 {
+            (0..s.segment_count()).map(|i| s.segment(i).size()).sum()
+        };
+        seg(&self.ranked)
+            + seg(&self.counts)
+            + seg(&self.offsets)
+            + seg(&self.sorted_values)
+            + seg(&self.isect_gaussian)
+            + self.ranges.size()
+    }
+}
+
+/// One binding of `len.max(1)` words (kernels bind segment 0).
+fn one_segment(batch: &mut Batch<'_>, label: &str, len: u64) -> Result<SegmentedBuffer> {
+    let b = SegmentedBuffer::scratch(batch, label, len.max(1))?;
+    if b.segment_count() > 1 {
+        return Err(Error::OverLimit {
+            what: format!("{label} ({len} words)"),
+            requested: len * 4,
+            limit: batch.ctx().segment_elems() * 4,
+            limit_name: "max_storage_buffer_binding_size",
+        });
+    }
+    Ok(b)
+}
+
+fn params(n: u32, cam: &Camera, intersections: u32) -> Params {
+    Params {
+        n,
+        width: cam.width,
+        height: cam.height,
+        tiles_x: cam.tiles_x(),
+        tiles_y: cam.tiles_y(),
+        intersections,
+        _pad0: 0,
+        _pad1: 0,
+    }
+}
+
+/// Record the depth sort, the tile counts and their scan of `n` records of
+/// `splats` (at least one record long). Read `total` to size
+/// [`record_bins`]. No host wait.
+pub fn record_rank_and_count(
+    batch: &mut Batch<'_>,
+    splats: &TrackedBuffer,
+    n: u32,
+    cam: &Camera,
+) -> Result<RankedCounts> {
+    if cam.width == 0 || cam.height == 0 {
+        return Err(Error::InvalidArgument("binning a zero-size image".into()));
+    }
+    if splats.size() < (n.max(1) as u64) * 48 {
+        return Err(Error::InvalidArgument(format!(
+            "a splat buffer of {} bytes holds fewer than {} records",
+            splats.size(),
+            n.max(1)
+        )));
+    }
+    let ctx = batch.ctx();
+    let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
+    let p = params(n, cam, 0);
+    let keys = one_segment(batch, "splat depth keys", n as u64)?;
+    let values = one_segment(batch, "splat depth order", n as u64)?;
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "depth_keys")?,
+        &p,
+        &[
+            splats.as_entire_binding(),
+            keys.segment(0).as_entire_binding(),
+            values.segment(0).as_entire_binding(),
+        ],
+        fold_workgroups((n as u64).div_ceil(WG), max_dim)?,
+    )?;
+    let (_, ranked) = if n > 1 {
+        radix_sort::record(batch, keys, values, SortOptions::default())?
+    } else {
+        (keys, values)
+    };
+    let counts = one_segment(batch, "splat tile counts", n as u64)?;
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "count_tiles")?,
+        &p,
+        &[
+            splats.as_entire_binding(),
+            ranked.segment(0).as_entire_binding(),
+            counts.segment(0).as_entire_binding(),
+        ],
+        fold_workgroups(n as u64, max_dim)?,
+    )?;
+    let (offsets, total) = if n > 0 {
+        prefix_sum::record(batch, &counts, ScanMode::Raw)?
+    } else {
+        let total = batch.scratch("splat intersections", 4)?;
+        batch.clear(&total, 4);
+        (one_segment(batch, "splat offsets", 0)?, total)
+    };
+    Ok(RankedCounts {
+        n,
+        ranked,
+        counts,
+        offsets,
+        total,
+    })
+}
+
+/// Record the emission, the tile sort and the tile ranges, given the
+/// intersection count the host read from `ranked.total`. No host wait.
+pub fn record_bins(
+    batch: &mut Batch<'_>,
+    splats: &TrackedBuffer,
+    cam: &Camera,
+    ranked: RankedCounts,
+    intersections: u32,
+) -> Result<DeviceBins> {
+    let ctx = batch.ctx();
+    let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
+    let tiles = cam.tiles_x() * cam.tiles_y();
+    let n = ranked.n;
+    let m = intersections as u64;
+    let p = params(n, cam, intersections);
+    let keys = one_segment(batch, "splat tile keys", m)?;
+    let values = one_segment(batch, "splat intersections", m)?;
+    let isect_gaussian = one_segment(batch, "splat intersection gaussians", m)?;
+    if m > 0 {
+        batch.dispatch(
+            &*ctx.kernel(SHADER, SOURCE, "emit")?,
+            &p,
+            &[
+                splats.as_entire_binding(),
+                ranked.ranked.segment(0).as_entire_binding(),
+                ranked.offsets.segment(0).as_entire_binding(),
+                keys.segment(0).as_entire_binding(),
+                values.segment(0).as_entire_binding(),
+                isect_gaussian.segment(0).as_entire_binding(),
+            ],
+            fold_workgroups(n as u64, max_dim)?,
+        )?;
+    }
+    let key_bits = (32 - (tiles.max(2) - 1).leading_zeros()).max(1);
+    let (sorted_keys, sorted_values) = if m > 1 {
+        radix_sort::record(
+            batch,
+            keys,
+            values,
+            SortOptions {
+                key_bits,
+                ..SortOptions::default()
+            },
+        )?
+    } else {
+        (keys, values)
+    };
+    ctx.check_binding("splat tile ranges", 8 * tiles as u64)?;
+    let ranges = batch.scratch("splat tile ranges", 8 * tiles as u64)?;
+    batch.clear(&ranges, 8 * tiles as u64);
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "tile_ranges")?,
+        &p,
+        &[
+            sorted_keys.segment(0).as_entire_binding(),
+            ranges.as_entire_binding(),
+        ],
+        fold_workgroups(m.div_ceil(WG), max_dim)?,
+    )?;
+    Ok(DeviceBins {
+        n,
+        tiles,
+        intersections,
+        ranked: ranked.ranked,
+        counts: ranked.counts,
+        offsets: ranked.offsets,
+        sorted_values,
+        isect_gaussian,
+        ranges,
+    })
+}

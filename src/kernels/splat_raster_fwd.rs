@@ -1,0 +1,214 @@
+//! Forward rasterization of 2D splats: front-to-back alpha compositing per
+//! pixel over its tile's depth-sorted Gaussians. Host wrapper of
+//! `shaders/splat_raster_fwd.wgsl` and its CPU reference side by side.
+//!
+//! Per pixel centre `p` and splat `i` in tile order: `q = dᵀ conic d` with
+//! `d = p - mean`, `alpha = min(MAX_ALPHA, opacity exp(-q / 2))`, skipped
+//! when `alpha < MIN_ALPHA` (or `q < 0`, a conic that is not positive
+//! definite); `T_next = T (1 - alpha)`; when `T_next < MIN_TRANSMITTANCE`
+//! compositing stops *before* splat i; else `C += colour alpha T` and
+//! `T = T_next`. The image is `C + T background`; the backward pass also
+//! needs the final `T` and the last composited position (one past it,
+//! relative to the tile's range start: 0 when nothing was composited).
+//!
+//! The device runs one 16 x 16 workgroup per tile (folded past 65,535
+//! tiles), loading the tile's records into workgroup memory 256 at a time;
+//! the workgroup stops loading when all its pixels are done. A pixel loops
+//! once per intersection of its tile, so on llvmpipe (65,535 loop iterations
+//! per invocation) a tile may hold at most about 65 k intersections; real
+//! GPUs have no such limit.
+
+use super::splat_intersect::{self, DeviceBins, TileBins};
+use super::wgsl::splat_raster_fwd::{Params, SOURCE};
+use crate::error::{Error, Result};
+use crate::gpu::{fold_workgroups, Batch, Compute, TrackedBuffer, Vec4f};
+use crate::splat::types::{
+    Camera, RasterOutput, Splat2d, MAX_ALPHA, MIN_ALPHA, MIN_TRANSMITTANCE, TILE,
+};
+
+pub const SHADER: &str = super::wgsl::splat_raster_fwd::NAME;
+
+/// The forward reference in f64 (what [`rasterize_reference`] rounds to f32).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RasterF64 {
+    pub image: Vec<f64>,
+    pub final_transmittance: Vec<f64>,
+    pub last_contributor: Vec<u32>,
+}
+
+/// Alpha of splat `s` at pixel centre (x, y) before the `MIN_ALPHA` skip:
+/// `min(MAX_ALPHA, opacity exp(-q / 2))`, or 0 where `q < 0`.
+pub fn alpha_at(s: &Splat2d, x: f64, y: f64) -> f64 {
+    let (dx, dy) = (x - s.mean[0] as f64, y - s.mean[1] as f64);
+    let (a, b, c) = (s.conic[0] as f64, s.conic[1] as f64, s.conic[2] as f64);
+    let q = a * dx * dx + 2.0 * b * dx * dy + c * dy * dy;
+    if q < 0.0 {
+        return 0.0;
+    }
+    (s.opacity as f64 * (-0.5 * q).exp()).min(MAX_ALPHA as f64)
+}
+
+/// Composite `ids` (front to back) at pixel (px, py): (colour with the
+/// background, final transmittance, one past the last composited position
+/// in `ids`).
+pub fn composite_pixel(
+    splats: &[Splat2d],
+    ids: &[u32],
+    px: u32,
+    py: u32,
+    background: [f32; 3],
+) -> ([f64; 3], f64, u32) {
+    let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
+    let mut t = 1.0f64;
+    let mut c = [0.0f64; 3];
+    let mut last = 0u32;
+    for (k, &g) in ids.iter().enumerate() {
+        let s = &splats[g as usize];
+        let alpha = alpha_at(s, x, y);
+        if alpha < MIN_ALPHA as f64 {
+            continue;
+        }
+        let t_next = t * (1.0 - alpha);
+        if t_next < MIN_TRANSMITTANCE as f64 {
+            break;
+        }
+        for (ch, cc) in c.iter_mut().enumerate() {
+            *cc += s.colour[ch] as f64 * alpha * t;
+        }
+        t = t_next;
+        last = k as u32 + 1;
+    }
+    for (ch, cc) in c.iter_mut().enumerate() {
+        *cc += t * background[ch] as f64;
+    }
+    (c, t, last)
+}
+
+/// CPU reference in f64, rows in parallel.
+pub fn rasterize_reference_f64(
+    splats: &[Splat2d],
+    bins: &TileBins,
+    cam: &Camera,
+    background: [f32; 3],
+) -> RasterF64 {
+    use rayon::prelude::*;
+    let (w, h) = (cam.width, cam.height);
+    let rows: Vec<(Vec<f64>, Vec<f64>, Vec<u32>)> = (0..h)
+        .into_par_iter()
+        .map(|py| {
+            let mut row = (
+                Vec::with_capacity(3 * w as usize),
+                Vec::with_capacity(w as usize),
+                Vec::with_capacity(w as usize),
+            );
+            for px in 0..w {
+                let tile = (py / TILE) * cam.tiles_x() + px / TILE;
+                let (c, t, last) =
+                    composite_pixel(splats, bins.tile(tile as usize), px, py, background);
+                row.0.extend_from_slice(&c);
+                row.1.push(t);
+                row.2.push(last);
+            }
+            row
+        })
+        .collect();
+    let mut out = RasterF64::default();
+    for (c, t, l) in rows {
+        out.image.extend(c);
+        out.final_transmittance.extend(t);
+        out.last_contributor.extend(l);
+    }
+    out
+}
+
+/// CPU reference: [`rasterize_reference_f64`] rounded to f32.
+pub fn rasterize_reference(
+    splats: &[Splat2d],
+    bins: &TileBins,
+    cam: &Camera,
+    background: [f32; 3],
+) -> RasterOutput {
+    let r = rasterize_reference_f64(splats, bins, cam, background);
+    RasterOutput {
+        image: r.image.iter().map(|&x| x as f32).collect(),
+        final_transmittance: r.final_transmittance.iter().map(|&x| x as f32).collect(),
+        last_contributor: r.last_contributor,
+    }
+}
+
+pub(crate) fn validate_background(background: [f32; 3]) -> Result<()> {
+    if background.iter().any(|x| !x.is_finite()) {
+        return Err(Error::InvalidArgument(format!(
+            "background {background:?} must be finite"
+        )));
+    }
+    Ok(())
+}
+
+/// Bin and rasterize on whichever device `compute` holds.
+pub fn rasterize(
+    compute: &Compute,
+    splats: &[Splat2d],
+    cam: &Camera,
+    background: [f32; 3],
+) -> Result<RasterOutput> {
+    splat_intersect::validate(splats, cam)?;
+    validate_background(background)?;
+    match compute {
+        Compute::Cpu => {
+            let bins = splat_intersect::bin_reference(splats, cam);
+            Ok(rasterize_reference(splats, &bins, cam, background))
+        }
+        Compute::Gpu(ctx) => {
+            let buf = splat_intersect::upload_splats(ctx, splats)?;
+            let mut renderer = crate::splat::render::Renderer::new();
+            let (mut batch, _) = renderer.forward(
+                ctx.batch("splat render"),
+                &buf,
+                splats.len() as u32,
+                cam,
+                background,
+            )?;
+            let read = renderer.read_output(&mut batch)?;
+            let back = batch.finish()?;
+            Ok(read.decode(&back))
+        }
+    }
+}
+
+/// Record the forward rasterization of `bins` into `image` (3 w h f32),
+/// `final_t` (w h f32) and `last` (w h u32). No host wait.
+#[allow(clippy::too_many_arguments)]
+pub fn record(
+    batch: &mut Batch<'_>,
+    splats: &TrackedBuffer,
+    bins: &DeviceBins,
+    cam: &Camera,
+    background: [f32; 3],
+    image: &TrackedBuffer,
+    final_t: &TrackedBuffer,
+    last: &TrackedBuffer,
+) -> Result<()> {
+    let ctx = batch.ctx();
+    let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "rasterize")?,
+        &Params {
+            width: cam.width,
+            height: cam.height,
+            tiles_x: cam.tiles_x(),
+            tiles: bins.tiles,
+            background: Vec4f([background[0], background[1], background[2], 0.0]),
+        },
+        &[
+            splats.as_entire_binding(),
+            bins.isect_value().as_entire_binding(),
+            bins.gaussian_of().as_entire_binding(),
+            bins.ranges.as_entire_binding(),
+            image.as_entire_binding(),
+            final_t.as_entire_binding(),
+            last.as_entire_binding(),
+        ],
+        fold_workgroups(bins.tiles as u64, max_dim)?,
+    )
+}
