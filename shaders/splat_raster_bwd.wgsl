@@ -10,8 +10,9 @@
 //       alpha <= MAX_ALPHA = 0.99 divides by at least 0.01. It keeps the
 //       colour composited behind the splat (normalised by T_(i+1)) to form
 //       dC/dalpha, background term included. The 256 pixels' contributions
-//       to one splat are summed in workgroup memory by a fixed tree (eight
-//       halving steps), and the sum is written to the gradient slot of the
+//       to one splat are summed in workgroup memory in a fixed order (16
+//       pixels at a time per field, then the 16 partials: two barriers per
+//       splat), and the sum is written to the gradient slot of the
 //       intersection's emission index: one 9-float slot per intersection
 //       (36 bytes), every slot of the tile written (zeros where no pixel of
 //       the tile reached the splat).
@@ -77,13 +78,34 @@ struct Splat2d {
 var<workgroup> rec_mean_ab: array<vec4<f32>, 128>; // mean.xy, conic a, b
 var<workgroup> rec_c_rgb: array<vec4<f32>, 128>;   // conic c, colour
 var<workgroup> rec_opacity: array<f32, 128>;
-// Per-invocation terms being summed: (mean.xy, conic a, b), (conic c, rgb), opacity.
-var<workgroup> red0: array<vec4<f32>, 256>;
-var<workgroup> red1: array<vec4<f32>, 256>;
-var<workgroup> red2: array<f32, 256>;
+// rasterize_backward: each invocation's 9 terms for the current splat,
+// field-major (terms[f * 256 + pixel]), then 16 partial sums per field.
+var<workgroup> terms: array<f32, 2304>;
+var<workgroup> partial: array<f32, 144>;
+// sum_slots: per-lane sums being folded, (mean.xy, conic a, b), (conic c, rgb), opacity.
+var<workgroup> red0: array<vec4<f32>, 64>;
+var<workgroup> red1: array<vec4<f32>, 64>;
+var<workgroup> red2: array<f32, 64>;
 var<workgroup> max_last: atomic<u32>;
 var<workgroup> broadcast: u32;
 var<workgroup> tile_range: vec2<u32>;
+
+// Sixteen consecutive terms, in order (unrolled: no loop iterations).
+fn sum16(at: u32) -> f32 {
+    let a = (terms[at] + terms[at + 1u]) + (terms[at + 2u] + terms[at + 3u]);
+    let b = (terms[at + 4u] + terms[at + 5u]) + (terms[at + 6u] + terms[at + 7u]);
+    let c = (terms[at + 8u] + terms[at + 9u]) + (terms[at + 10u] + terms[at + 11u]);
+    let d = (terms[at + 12u] + terms[at + 13u]) + (terms[at + 14u] + terms[at + 15u]);
+    return (a + b) + (c + d);
+}
+
+fn sum16_partial(at: u32) -> f32 {
+    let a = (partial[at] + partial[at + 1u]) + (partial[at + 2u] + partial[at + 3u]);
+    let b = (partial[at + 4u] + partial[at + 5u]) + (partial[at + 6u] + partial[at + 7u]);
+    let c = (partial[at + 8u] + partial[at + 9u]) + (partial[at + 10u] + partial[at + 11u]);
+    let d = (partial[at + 12u] + partial[at + 13u]) + (partial[at + 14u] + partial[at + 15u]);
+    return (a + b) + (c + d);
+}
 
 fn fold(lid: u32, stride: u32) {
     workgroupBarrier();
@@ -186,33 +208,26 @@ fn rasterize_backward(
                     }
                 }
             }
-            red0[lid] = g0;
-            red1[lid] = g1;
-            red2[lid] = g2;
-            // Unrolled, so a splat costs one loop iteration (llvmpipe's
-            // 65,535-iteration budget per invocation).
-            fold(lid, 128u);
-            fold(lid, 64u);
-            fold(lid, 32u);
-            fold(lid, 16u);
-            fold(lid, 8u);
-            fold(lid, 4u);
-            fold(lid, 2u);
-            fold(lid, 1u);
+            terms[lid] = g0.x;
+            terms[256u + lid] = g0.y;
+            terms[512u + lid] = g0.z;
+            terms[768u + lid] = g0.w;
+            terms[1024u + lid] = g1.x;
+            terms[1280u + lid] = g1.y;
+            terms[1536u + lid] = g1.z;
+            terms[1792u + lid] = g1.w;
+            terms[2048u + lid] = g2;
+            // A fixed two-level sum: 144 invocations add 16 pixels of one
+            // field each, then 9 add the 16 partials of their field. Two
+            // barriers per splat, and no loop (llvmpipe's budget of 65,535
+            // loop iterations per invocation is one per splat here).
             workgroupBarrier();
-            if lid == 0u {
-                let base = SLOT * isect_value[range.x + pos];
-                let a = red0[0];
-                let b = red1[0];
-                slot_grads[base] = a.x;
-                slot_grads[base + 1u] = a.y;
-                slot_grads[base + 2u] = a.z;
-                slot_grads[base + 3u] = a.w;
-                slot_grads[base + 4u] = b.x;
-                slot_grads[base + 5u] = b.y;
-                slot_grads[base + 6u] = b.z;
-                slot_grads[base + 7u] = b.w;
-                slot_grads[base + 8u] = red2[0];
+            if lid < 144u {
+                partial[lid] = sum16((lid / 16u) * 256u + (lid % 16u) * 16u);
+            }
+            workgroupBarrier();
+            if lid < SLOT {
+                slot_grads[SLOT * isect_value[range.x + pos] + lid] = sum16_partial(lid * 16u);
             }
         }
         hi = lo;

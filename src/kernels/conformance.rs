@@ -18,7 +18,8 @@ use serde::Deserialize;
 
 use super::{
     colorize, compact, cubemap_erp, erp_cubemap, fpfh, fpfh_match, icp, orb_describe, orb_fast,
-    orb_match, orb_pyramid, orb_select, prefix_sum, prism, radix_sort, voxel_grid,
+    orb_match, orb_pyramid, orb_select, prefix_sum, prism, radix_sort, splat_intersect,
+    splat_raster_bwd, splat_raster_fwd, voxel_grid,
 };
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
@@ -412,6 +413,15 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     }),
     ("orb_pyramid", |ctx, spec, case| {
         orb_pyramid::cases::conformance_case(ctx, spec, case)
+    }),
+    ("splat_intersect", |ctx, _, case| {
+        splat_intersect::cases::conformance_case(ctx, case)
+    }),
+    ("splat_raster_fwd", |ctx, _, case| {
+        splat_raster_fwd::cases::conformance_case(ctx, case)
+    }),
+    ("splat_raster_bwd", |ctx, _, case| {
+        splat_raster_bwd::cases::conformance_case(ctx, case)
     }),
 ];
 

@@ -491,3 +491,229 @@ pub fn record_bins(
         ranges,
     })
 }
+
+// ---------- conformance ----------
+
+/// Test splats and this kernel's conformance cases
+/// (`kernels-spec/splat_intersect.toml`), with the `conformance` feature.
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
+    use std::sync::Arc;
+
+    use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
+
+    /// A camera of `width x height` (only the size matters to the rasterizer).
+    pub fn camera(width: u32, height: u32) -> Camera {
+        Camera {
+            width,
+            height,
+            fx: width as f32,
+            fy: width as f32,
+            cx: width as f32 / 2.0,
+            cy: height as f32 / 2.0,
+            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            translation: [0.0; 3],
+        }
+    }
+
+    /// A splat from its 2D covariance (standard deviations and correlation),
+    /// with the exact extent of its `alpha >= MIN_ALPHA` ellipse (a hair
+    /// wider, so the extent never cuts a contributing pixel off).
+    pub fn splat(
+        mean: [f32; 2],
+        sigma: [f32; 2],
+        rho: f32,
+        depth: f32,
+        colour: [f32; 3],
+        opacity: f32,
+    ) -> Splat2d {
+        let (sx, sy, r) = (sigma[0] as f64, sigma[1] as f64, rho as f64);
+        let (xx, xy, yy) = (sx * sx, r * sx * sy, sy * sy);
+        let det = xx * yy - xy * xy;
+        let q_max = (2.0 * (opacity as f64 / MIN_ALPHA as f64).ln()).max(0.0);
+        let half = |v: f64| ((q_max * v).sqrt() * 1.0001 + 1e-3) as f32;
+        Splat2d {
+            mean,
+            conic: [(yy / det) as f32, (-xy / det) as f32, (xx / det) as f32],
+            depth,
+            colour,
+            opacity,
+            extent: [half(xx), half(yy)],
+        }
+    }
+
+    /// `n` splats for a `w x h` image:
+    /// - `random`: means over the image and a margin around it, sizes from
+    ///   sub-pixel to a quarter of the image (log-uniform), correlations in
+    ///   ±0.9, depths on a 1/8 grid (ties), opacities 0.05..0.95, 1 in 20
+    ///   culled;
+    /// - `extremes`: in turn a huge splat covering every tile, a sub-pixel
+    ///   one, opacity 0.999 (clamped to MAX_ALPHA), opacity 1.02 MIN_ALPHA,
+    ///   a culled record, and a random one;
+    /// - `stack`: large opaque (0.5..0.95) splats around the centre, deep
+    ///   enough that compositing stops early.
+    pub fn splats(data: &str, n: u64, w: u32, h: u32, seed: u64) -> Result<Vec<Splat2d>> {
+        let words = random_words(n * 10, seed);
+        let unit = |i: usize, k: usize| (words[i * 10 + k] >> 8) as f32 / (1u32 << 24) as f32;
+        let (wf, hf) = (w as f32, h as f32);
+        let random = |i: usize| -> Splat2d {
+            let mean = [
+                (unit(i, 0) * 1.2 - 0.1) * wf,
+                (unit(i, 1) * 1.2 - 0.1) * hf,
+            ];
+            let top = (wf.min(hf) / 4.0).max(1.0);
+            let size = |u: f32| 0.3 * (top / 0.3).powf(u);
+            let depth = 0.5 + (unit(i, 5) * 400.0).floor() / 8.0;
+            let colour = [unit(i, 6), unit(i, 7), unit(i, 8)];
+            let opacity = 0.05 + 0.9 * unit(i, 9);
+            let rho = (unit(i, 4) - 0.5) * 1.8;
+            splat(mean, [size(unit(i, 2)), size(unit(i, 3))], rho, depth, colour, opacity)
+        };
+        let culled = Splat2d::default();
+        let mut out = Vec::with_capacity(n as usize);
+        for i in 0..n as usize {
+            let s = match data {
+                "random" => {
+                    if words[i * 10] % 20 == 0 {
+                        culled
+                    } else {
+                        random(i)
+                    }
+                }
+                "extremes" => {
+                    let mut s = random(i);
+                    match i % 6 {
+                        0 => {
+                            let big = 2.0 * wf.max(hf);
+                            s = splat(s.mean, [big, big * 0.8], 0.3, s.depth, s.colour, 0.3);
+                        }
+                        1 => {
+                            let sub = 0.05 + 0.25 * unit(i, 2);
+                            s = splat(s.mean, [sub, sub], 0.0, s.depth, s.colour, s.opacity);
+                        }
+                        2 => s = splat(s.mean, [4.0, 3.0], 0.5, s.depth, s.colour, 0.999),
+                        3 => {
+                            s = splat(s.mean, [6.0, 6.0], -0.2, s.depth, s.colour, 1.02 * MIN_ALPHA)
+                        }
+                        4 => s = culled,
+                        _ => {}
+                    }
+                    s
+                }
+                "stack" => {
+                    let mean = [
+                        wf / 2.0 + (unit(i, 0) - 0.5) * 4.0,
+                        hf / 2.0 + (unit(i, 1) - 0.5) * 4.0,
+                    ];
+                    let sigma = [wf.max(hf) * (0.5 + unit(i, 2)), hf.max(wf) * (0.5 + unit(i, 3))];
+                    let opacity = 0.5 + 0.45 * unit(i, 9);
+                    splat(mean, sigma, 0.1, 1.0 + i as f32, random(i).colour, opacity)
+                }
+                other => {
+                    return Err(Error::InvalidArgument(format!(
+                        "unknown splat data '{other}'"
+                    )))
+                }
+            };
+            out.push(s);
+        }
+        Ok(out)
+    }
+
+    /// The share of extreme splats: culled, huge (wider than the image),
+    /// sub-pixel, or opacity at MAX_ALPHA or within 2x of MIN_ALPHA.
+    pub fn extreme_share(splats: &[Splat2d], cam: &Camera) -> f64 {
+        let side = cam.width.max(cam.height) as f32;
+        share_of(splats, |s| {
+            is_culled(s)
+                || s.extent[0] > side
+                || s.extent[1] > side
+                || s.extent[0].max(s.extent[1]) < 1.0
+                || s.opacity >= 0.99
+                || s.opacity <= 2.0 * MIN_ALPHA
+        })
+    }
+
+    /// Case inputs: (splats, camera, background) from `n`, `data`, `seed`
+    /// and the `width` / `height` keys.
+    pub fn inputs(case: &CaseSpec) -> Result<(Vec<Splat2d>, Camera, [f32; 3])> {
+        let cam = camera(case.u32_or("width", 37)?, case.u32_or("height", 23)?);
+        let s = splats(&case.data, case.n, cam.width, cam.height, case.seed)?;
+        Ok((s, cam, [0.2, 0.5, 0.8]))
+    }
+
+    /// Whether pair (g, t) is on the tile test's boundary, where f32 and
+    /// f64 may decide differently (such a pair contributes nothing).
+    pub fn borderline(s: &Splat2d, cam: &Camera, t: u32) -> bool {
+        let (q_min, q_max) = tile_test(s, cam, t % cam.tiles_x(), t / cam.tiles_x());
+        (q_min - q_max).abs() <= 1e-3 * (1.0 + q_max.abs())
+    }
+
+    /// The first difference of two binnings that is not a borderline pair.
+    pub fn compare_bins(
+        got: &TileBins,
+        want: &TileBins,
+        splats: &[Splat2d],
+        cam: &Camera,
+    ) -> Option<String> {
+        if got.tile_ranges.len() != want.tile_ranges.len() {
+            return Some(format!(
+                "{} tile ranges for {} tiles",
+                got.tile_ranges.len(),
+                want.tile_ranges.len()
+            ));
+        }
+        let mut at = 0;
+        for (t, r) in got.tile_ranges.iter().enumerate() {
+            if r[0] != at || r[1] < r[0] {
+                return Some(format!("tile {t}: range {r:?} after {at}"));
+            }
+            at = r[1];
+        }
+        if at as usize != got.gaussian_ids.len() {
+            return Some(format!(
+                "ranges end at {at} of {} intersections",
+                got.gaussian_ids.len()
+            ));
+        }
+        for t in 0..want.tile_ranges.len() {
+            let keep = |ids: &[u32]| -> Vec<u32> {
+                ids.iter()
+                    .copied()
+                    .filter(|&g| !borderline(&splats[g as usize], cam, t as u32))
+                    .collect()
+            };
+            let (g, w) = (keep(got.tile(t)), keep(want.tile(t)));
+            if g != w {
+                return Some(format!(
+                    "tile {t}: gpu {:?}.. ({}), reference {:?}.. ({})",
+                    &g[..g.len().min(8)],
+                    g.len(),
+                    &w[..w.len().min(8)],
+                    w.len()
+                ));
+            }
+        }
+        None
+    }
+
+    pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["width", "height"])?;
+        let (splats, cam, _) = inputs(case)?;
+        let gpu = Compute::Gpu(ctx.clone());
+        let got = bin(&gpu, &splats, &cam)?;
+        let want = bin_reference(&splats, &cam);
+        let mut mismatch = compare_bins(&got, &want, &splats, &cam);
+        if mismatch.is_none() && splats.len() <= 100_000 && bin(&gpu, &splats, &cam)? != got {
+            mismatch = Some("two runs differ".into());
+        }
+        Ok(CaseReport {
+            elements: case.n,
+            compared: want.intersections() as u64 + want.tile_ranges.len() as u64,
+            extreme_share: extreme_share(&splats, &cam),
+            mismatch,
+            ..Default::default()
+        })
+    }
+}

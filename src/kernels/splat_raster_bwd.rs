@@ -16,7 +16,8 @@
 //! appears twice in q) and `∂q/∂mean = -2 conic d`.
 //!
 //! Deterministic without float atomics: the device sums each splat's 256
-//! per-pixel terms inside the tile's workgroup by a fixed tree and writes
+//! per-pixel terms inside the tile's workgroup in a fixed order (16 pixels
+//! per field, then the 16 partials: two barriers per splat) and writes
 //! one 9-float slot per intersection at its emission index (36 bytes per
 //! intersection), so one Gaussian's slots are contiguous; a second kernel
 //! sums each Gaussian's slots in order (a fixed tree over 64 lanes). The
@@ -297,4 +298,84 @@ pub fn record(
         ],
         fold_workgroups(bins.n as u64, max_dim)?,
     )
+}
+
+// ---------- conformance ----------
+
+/// This kernel's conformance cases (`kernels-spec/splat_raster_bwd.toml`).
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
+    use std::sync::Arc;
+
+    use crate::gpu::GpuContext;
+    use crate::kernels::conformance::{random_words, CaseReport, CaseSpec};
+    use crate::kernels::splat_intersect::cases::{extreme_share, inputs};
+
+    /// A deterministic dL/dimage in [-1, 1].
+    pub fn v_image(cam: &Camera, seed: u64) -> Vec<f32> {
+        random_words(3 * cam.pixels() as u64, seed)
+            .iter()
+            .map(|&w| (w >> 8) as f32 / (1u32 << 23) as f32 - 1.0)
+            .collect()
+    }
+
+    fn fields(g: &Splat2dGrad) -> [f32; 9] {
+        bytemuck::cast(*g)
+    }
+
+    /// Each field within 1e-3 relative of the reference plus 1e-4 of that
+    /// field's largest magnitude over all splats (the device sums in f32 by
+    /// a tree, the reference in f64 in order).
+    pub fn compare_grads(got: &[Splat2dGrad], want: &[Splat2dGrad]) -> Option<String> {
+        if got.len() != want.len() {
+            return Some(format!("{} gradients for {} splats", got.len(), want.len()));
+        }
+        let mut scale = [0.0f64; 9];
+        for w in want {
+            for (s, x) in scale.iter_mut().zip(fields(w)) {
+                *s = s.max((x as f64).abs());
+            }
+        }
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            let (g, w) = (fields(g), fields(w));
+            for f in 0..9 {
+                let (a, b) = (g[f] as f64, w[f] as f64);
+                if !((a - b).abs() <= 1e-3 * b.abs() + 1e-4 * scale[f]) {
+                    return Some(format!(
+                        "splat {i} field {f}: gpu {a} vs reference {b} (scale {}; the sentinel is an unwritten output)",
+                        scale[f]
+                    ));
+                }
+            }
+        }
+        None
+    }
+
+    pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["width", "height"])?;
+        let (splats, cam, bg) = inputs(case)?;
+        let v = v_image(&cam, case.seed ^ 0x5EED);
+        let gpu = Compute::Gpu(ctx.clone());
+        // The reference walks the device's bins and forward output (both
+        // checked by their own kernels' cases).
+        let bins = splat_intersect::bin(&gpu, &splats, &cam)?;
+        let out = super::super::splat_raster_fwd::rasterize(&gpu, &splats, &cam, bg)?;
+        let got = rasterize_backward(&gpu, &splats, &cam, bg, &v)?;
+        let want = rasterize_backward_reference(&splats, &bins, &cam, bg, &out, &v);
+        let mut mismatch = compare_grads(&got, &want);
+        if mismatch.is_none()
+            && cam.pixels() <= 1 << 20
+            && rasterize_backward(&gpu, &splats, &cam, bg, &v)? != got
+        {
+            mismatch = Some("two runs differ".into());
+        }
+        Ok(CaseReport {
+            elements: case.n,
+            compared: 9 * splats.len() as u64,
+            extreme_share: extreme_share(&splats, &cam),
+            mismatch,
+            ..Default::default()
+        })
+    }
 }

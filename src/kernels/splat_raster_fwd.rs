@@ -212,3 +212,132 @@ pub fn record(
         fold_workgroups(bins.tiles as u64, max_dim)?,
     )
 }
+
+// ---------- conformance ----------
+
+/// This kernel's conformance cases (`kernels-spec/splat_raster_fwd.toml`).
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use super::*;
+    use std::sync::Arc;
+
+    use crate::gpu::GpuContext;
+    use crate::kernels::conformance::{CaseReport, CaseSpec};
+    use crate::kernels::splat_intersect::cases::{extreme_share, inputs};
+
+    /// Image channels within this of the reference (f32 against f64 over a
+    /// few hundred composited splats).
+    pub const IMAGE_TOL: f64 = 1e-4;
+    /// Final transmittance within this.
+    pub const T_TOL: f64 = 1e-5;
+
+    /// Whether pixel (px, py) meets a compositing threshold so closely that
+    /// f32 and f64 may decide differently: some splat's alpha within 1e-5
+    /// (relative) of MIN_ALPHA, or a transmittance within 1e-4 of
+    /// MIN_TRANSMITTANCE.
+    pub fn borderline_pixel(splats: &[Splat2d], ids: &[u32], px: u32, py: u32) -> bool {
+        let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
+        let mut t = 1.0f64;
+        for &g in ids {
+            let alpha = alpha_at(&splats[g as usize], x, y);
+            if (alpha - MIN_ALPHA as f64).abs() <= 1e-5 * MIN_ALPHA as f64 {
+                return true;
+            }
+            if alpha < MIN_ALPHA as f64 {
+                continue;
+            }
+            let t_next = t * (1.0 - alpha);
+            if (t_next - MIN_TRANSMITTANCE as f64).abs() <= 1e-4 * MIN_TRANSMITTANCE as f64 {
+                return true;
+            }
+            if t_next < MIN_TRANSMITTANCE as f64 {
+                break;
+            }
+            t = t_next;
+        }
+        false
+    }
+
+    /// The first pixel where `got` differs from `want` beyond the
+    /// tolerances and is not borderline; and how many were borderline.
+    pub fn compare_output(
+        got: &RasterOutput,
+        want: &RasterOutput,
+        splats: &[Splat2d],
+        bins: &TileBins,
+        cam: &Camera,
+    ) -> (Option<String>, u64) {
+        let p = cam.pixels();
+        if got.image.len() != 3 * p
+            || got.final_transmittance.len() != p
+            || got.last_contributor.len() != p
+        {
+            return (
+                Some(format!(
+                    "output sizes {} / {} / {} for {p} pixels",
+                    got.image.len(),
+                    got.final_transmittance.len(),
+                    got.last_contributor.len()
+                )),
+                0,
+            );
+        }
+        let mut skipped = 0;
+        for i in 0..p {
+            let di = (0..3)
+                .map(|c| (got.image[3 * i + c] as f64 - want.image[3 * i + c] as f64).abs())
+                .fold(0.0, f64::max);
+            let dt = (got.final_transmittance[i] as f64 - want.final_transmittance[i] as f64).abs();
+            let ok = di <= IMAGE_TOL
+                && dt <= T_TOL
+                && got.last_contributor[i] == want.last_contributor[i];
+            if ok {
+                continue;
+            }
+            let (px, py) = (i as u32 % cam.width, i as u32 / cam.width);
+            let tile = (py / TILE) * cam.tiles_x() + px / TILE;
+            if borderline_pixel(splats, bins.tile(tile as usize), px, py) {
+                skipped += 1;
+                continue;
+            }
+            return (
+                Some(format!(
+                    "pixel ({px}, {py}): rgb {:?} vs {:?}, T {} vs {}, last {} vs {} (or the sentinel: an unwritten output)",
+                    &got.image[3 * i..3 * i + 3],
+                    &want.image[3 * i..3 * i + 3],
+                    got.final_transmittance[i],
+                    want.final_transmittance[i],
+                    got.last_contributor[i],
+                    want.last_contributor[i]
+                )),
+                skipped,
+            );
+        }
+        (None, skipped)
+    }
+
+    pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&["width", "height"])?;
+        let (splats, cam, bg) = inputs(case)?;
+        let gpu = Compute::Gpu(ctx.clone());
+        // The reference composites the device's own bins (splat_intersect
+        // checks those), so positions and last contributors line up.
+        let bins = splat_intersect::bin(&gpu, &splats, &cam)?;
+        let got = rasterize(&gpu, &splats, &cam, bg)?;
+        let want = rasterize_reference(&splats, &bins, &cam, bg);
+        let (mut mismatch, skipped) = compare_output(&got, &want, &splats, &bins, &cam);
+        if mismatch.is_none() && skipped * 1000 > cam.pixels() as u64 {
+            mismatch = Some(format!("{skipped} borderline pixels of {}", cam.pixels()));
+        }
+        if mismatch.is_none() && cam.pixels() <= 1 << 20 && rasterize(&gpu, &splats, &cam, bg)? != got {
+            mismatch = Some("two runs differ".into());
+        }
+        Ok(CaseReport {
+            elements: case.n,
+            compared: 5 * cam.pixels() as u64,
+            extreme_share: extreme_share(&splats, &cam),
+            mismatch,
+            ..Default::default()
+        })
+    }
+}
