@@ -26,5 +26,8 @@ pub mod prism_cpu;
 pub mod radix_sort;
 pub mod splat_project_bwd;
 pub mod splat_project_fwd;
+pub mod splat_intersect;
+pub mod splat_raster_bwd;
+pub mod splat_raster_fwd;
 pub mod voxel_grid;
 pub mod wgsl;
