@@ -20,6 +20,7 @@ use super::{
     colorize, compact, cubemap_erp, erp_cubemap, fpfh, fpfh_match, icp, orb_describe, orb_fast,
     orb_match, orb_pyramid, orb_select, prefix_sum, prism, radix_sort, voxel_grid,
 };
+use super::{splat_adam, splat_loss};
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
 use crate::gpu::{Compute, GpuContext, GpuOptions, SegmentedBuffer};
@@ -412,6 +413,12 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     }),
     ("orb_pyramid", |ctx, spec, case| {
         orb_pyramid::cases::conformance_case(ctx, spec, case)
+    }),
+    ("splat_loss", |ctx, _, case| {
+        splat_loss::cases::conformance_case(ctx, case)
+    }),
+    ("splat_adam", |ctx, _, case| {
+        splat_adam::cases::conformance_case(ctx, case)
     }),
 ];
 

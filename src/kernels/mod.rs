@@ -24,5 +24,7 @@ pub mod prefix_sum;
 pub mod prism;
 pub mod prism_cpu;
 pub mod radix_sort;
+pub mod splat_adam;
+pub mod splat_loss;
 pub mod voxel_grid;
 pub mod wgsl;

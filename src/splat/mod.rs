@@ -4,6 +4,8 @@
 //! its CPU reference.
 
 pub mod device;
+pub mod metrics;
+pub mod optim;
 pub mod types;
 
 pub use device::DeviceGaussians;
