@@ -21,6 +21,7 @@ use super::{
     orb_match, orb_pyramid, orb_select, prefix_sum, prism, radix_sort, splat_intersect,
     splat_raster_bwd, splat_raster_fwd, voxel_grid,
 };
+use super::{splat_adam, splat_loss};
 use crate::error::{Error, Result};
 use crate::geometry::cubemap::Face;
 use crate::gpu::{Compute, GpuContext, GpuOptions, SegmentedBuffer};
@@ -419,6 +420,7 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     }),
     ("splat_project_bwd", |ctx, _, case| {
         super::splat_project_bwd::cases::conformance_case(ctx, case)
+    }),
     ("splat_intersect", |ctx, _, case| {
         splat_intersect::cases::conformance_case(ctx, case)
     }),
@@ -427,6 +429,12 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     }),
     ("splat_raster_bwd", |ctx, _, case| {
         splat_raster_bwd::cases::conformance_case(ctx, case)
+    }),
+    ("splat_loss", |ctx, _, case| {
+        splat_loss::cases::conformance_case(ctx, case)
+    }),
+    ("splat_adam", |ctx, _, case| {
+        splat_adam::cases::conformance_case(ctx, case)
     }),
 ];
 
