@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use omnisplat::gpu::{Compute, DeviceChoice};
 use omnisplat::kernels::erp_cubemap::Filter;
-use omnisplat::stages::{self, Context};
+use omnisplat::stages::{self, Context, Stage as _};
 
 #[derive(Parser)]
 #[command(

@@ -161,9 +161,9 @@ pub fn train_into(
     for _ in 0..iterations {
         if let Some(row) = trainer.step()? {
             bar.set_message(format!(
-                "loss {:.4} psnr {:.2} dB, {} Gaussians, peak {} MB",
+                "loss {:.4} ssim {:.3}, {} Gaussians, peak {} MB",
                 row.loss,
-                row.psnr,
+                row.ssim,
                 trainer.len(),
                 compute.peak_device_bytes() / 1_000_000
             ));
@@ -185,14 +185,13 @@ pub fn train_into(
     save(writer, &model, iterations)?;
     writer.write_csv(
         &format!("{prefix}train_log.csv"),
-        &["iteration", "loss", "l1", "ssim", "psnr", "seconds"],
+        &["iteration", "loss", "l1", "ssim", "seconds"],
         log.iter().map(|r| {
             vec![
                 r.iteration.to_string(),
                 format!("{:.6}", r.loss),
                 format!("{:.6}", r.l1),
                 format!("{:.6}", r.ssim),
-                format!("{:.4}", r.psnr),
                 format!("{:.3}", r.seconds),
             ]
         }),
