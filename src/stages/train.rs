@@ -154,7 +154,10 @@ pub fn train_into(
     let t = std::time::Instant::now();
     let save = |writer: &mut StageWriter, model: &Model, it: u32| -> Result<()> {
         let name = format!("{prefix}point_cloud/iteration_{it}/point_cloud.ply");
-        model.write(&writer.dir().join(&name))?;
+        let path = writer.dir().join(&name);
+        let parent = path.parent().expect("a file in a folder");
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        model.write(&path)?;
         writer.record_output(&name);
         Ok(())
     };
@@ -204,7 +207,7 @@ pub fn train_into(
         params.train.background,
         Some(&writer.dir().join(format!("{prefix}test"))),
     )?;
-    record_renders(writer, prefix, &scores)?;
+    record_renders(writer, &format!("{prefix}test"), &scores)?;
     write_scores(writer, &format!("{prefix}eval.csv"), &scores)?;
     let (test_psnr, test_ssim) = eval::means(&scores);
     Ok(TrainResult {
@@ -228,11 +231,13 @@ fn png_name(view: &str) -> String {
     Path::new(view).with_extension("png").to_string_lossy().into_owned()
 }
 
-fn record_renders(writer: &mut StageWriter, prefix: &str, scores: &[ViewScore]) -> Result<()> {
+/// Note the renders [`eval::evaluate`] saved under `dir` (relative to the
+/// stage folder) and their images under `dir/gt`.
+fn record_renders(writer: &mut StageWriter, dir: &str, scores: &[ViewScore]) -> Result<()> {
     for s in scores {
         let f = png_name(&s.name);
-        writer.record_output(&format!("{prefix}test/{f}"));
-        writer.record_output(&format!("{prefix}test/gt/{f}"));
+        writer.record_output(&format!("{dir}/{f}"));
+        writer.record_output(&format!("{dir}/gt/{f}"));
     }
     Ok(())
 }
@@ -478,7 +483,7 @@ impl Stage for EvalStage {
             self.background,
             Some(&writer.dir().join("renders")),
         )?;
-        record_renders(writer, "renders/", &scores)?;
+        record_renders(writer, "renders", &scores)?;
         write_scores(writer, "eval.csv", &scores)?;
         let (psnr, ssim) = eval::means(&scores);
         writer.count("views", scores.len());
