@@ -79,7 +79,10 @@ fn binning_keeps_every_pixel_a_gaussian_reaches() {
     let bins = bin_reference(&[thin], &cam);
     assert_eq!(splat_intersect::tile_box(&thin, &cam), Some([0, 0, 4, 4]));
     assert!(bins.tile(0).contains(&0) && bins.tile(15).contains(&0));
-    assert!(bins.tile(3).is_empty() && bins.tile(12).is_empty(), "{bins:?}");
+    assert!(
+        bins.tile(3).is_empty() && bins.tile(12).is_empty(),
+        "{bins:?}"
+    );
 }
 
 #[test]
@@ -103,7 +106,16 @@ fn rendering_with_bins_equals_brute_force() {
 fn tiles_are_ordered_by_depth_then_index() {
     let cam = camera(32, 32);
     let mut s: Vec<Splat2d> = (0..6)
-        .map(|i| splat([16.0, 16.0], [8.0, 8.0], 0.0, [3.0, 1.0, 2.0, 1.0, 3.0, 0.5][i], [0.5; 3], 0.5))
+        .map(|i| {
+            splat(
+                [16.0, 16.0],
+                [8.0, 8.0],
+                0.0,
+                [3.0, 1.0, 2.0, 1.0, 3.0, 0.5][i],
+                [0.5; 3],
+                0.5,
+            )
+        })
         .collect();
     s.push(Splat2d::default()); // culled: in no tile
     let want = vec![5, 1, 3, 2, 0, 4];
@@ -126,7 +138,11 @@ fn one_gaussian_and_background_closed_forms() {
         let p = 10 * cam.width as usize + 10;
         for c in 0..3 {
             let want = colour[c] * 0.8 + 0.2 * BG[c];
-            assert!((out.image[3 * p + c] - want).abs() < 1e-6, "{}", compute.device_name());
+            assert!(
+                (out.image[3 * p + c] - want).abs() < 1e-6,
+                "{}",
+                compute.device_name()
+            );
         }
         assert!((out.final_transmittance[p] - 0.2).abs() < 1e-6);
         assert_eq!(out.last_contributor[p], 1);
@@ -146,13 +162,20 @@ fn deep_stacks_stop_compositing_before_transmittance_runs_out() {
     let s: Vec<Splat2d> = (0..20)
         .map(|k| {
             let c = (k as f32 + 1.0) / 20.0;
-            splat([9.5, 9.5], [30.0, 30.0], 0.0, 1.0 + k as f32, [c, 1.0 - c, 0.5], 0.8)
+            splat(
+                [9.5, 9.5],
+                [30.0, 30.0],
+                0.0,
+                1.0 + k as f32,
+                [c, 1.0 - c, 0.5],
+                0.8,
+            )
         })
         .collect();
     let mut want = [0.0f64; 3];
-    for k in 0..5 {
-        for c in 0..3 {
-            want[c] += s[k].colour[c] as f64 * 0.8 * 0.2f64.powi(k as i32);
+    for (k, layer) in s.iter().take(5).enumerate() {
+        for (w, &c) in want.iter_mut().zip(&layer.colour) {
+            *w += c as f64 * 0.8 * 0.2f64.powi(k as i32);
         }
     }
     let t5 = 0.2f64.powi(5);
@@ -209,7 +232,10 @@ fn backward_matches_central_finite_differences() {
         }
         assert!(sp.opacity < 0.99, "splat {g} would be clamped");
     }
-    assert!(f.final_transmittance.iter().all(|&t| t > 10.0 * MIN_TRANSMITTANCE as f64));
+    assert!(f
+        .final_transmittance
+        .iter()
+        .all(|&t| t > 10.0 * MIN_TRANSMITTANCE as f64));
     assert!(f.last_contributor.iter().all(|&l| l == 4));
     let w = weights(&cam);
     let out = rasterize_reference(&s, &bins, &cam, BG);
@@ -329,7 +355,10 @@ fn renderer_reuses_its_buffers_across_frames() {
             .zip(&want.image)
             .all(|(a, b)| (a - b).abs() < 1e-4));
         let grads = omnisplat::splat::device::decode_splat_grads(back.bytes(g), s.len());
-        assert_eq!(grads, rasterize_backward(&Compute::Gpu(ctx.clone()), &s, &cam, BG, &w).unwrap());
+        assert_eq!(
+            grads,
+            rasterize_backward(&Compute::Gpu(ctx.clone()), &s, &cam, BG, &w).unwrap()
+        );
         // The image buffer is the same one every frame.
         let image = renderer.image().unwrap().buffer().clone();
         assert!(image_ptr.as_ref().is_none_or(|p| *p == image));
@@ -348,7 +377,10 @@ fn bad_input_is_an_error() {
     let w = vec![0.0f32; 3 * cam.pixels()];
     for compute in common::all_devices("bad splat input") {
         for s in [&nan, &negative_depth] {
-            assert!(matches!(bin(&compute, s, &cam), Err(Error::InvalidArgument(_))));
+            assert!(matches!(
+                bin(&compute, s, &cam),
+                Err(Error::InvalidArgument(_))
+            ));
             assert!(matches!(
                 rasterize(&compute, s, &cam, BG),
                 Err(Error::InvalidArgument(_))

@@ -92,7 +92,7 @@ pub fn validate(splats: &[Splat2d], cam: &Camera) -> Result<()> {
         if is_culled(s) {
             continue;
         }
-        if !(s.depth > 0.0) || !(0.0..=1.0).contains(&s.opacity) || s.extent.iter().any(|&e| e < 0.0)
+        if s.depth <= 0.0 || !(0.0..=1.0).contains(&s.opacity) || s.extent.iter().any(|&e| e < 0.0)
         {
             return Err(Error::InvalidArgument(format!(
                 "splat {i}: depth {} must be positive, opacity {} in [0, 1], extent {:?} non-negative",
@@ -108,7 +108,7 @@ pub fn validate(splats: &[Splat2d], cam: &Camera) -> Result<()> {
 /// anywhere, or off the image). In f32 exactly as the shader computes it
 /// (scaling by 1/16 is exact), so both paths test the same tiles.
 pub fn tile_box(s: &Splat2d, cam: &Camera) -> Option<[u32; 4]> {
-    if is_culled(s) || !(s.opacity >= MIN_ALPHA) {
+    if is_culled(s) || s.opacity.is_nan() || s.opacity < MIN_ALPHA {
         return None;
     }
     let inv = 1.0f32 / TILE as f32;
@@ -558,24 +558,28 @@ pub mod cases {
         let unit = |i: usize, k: usize| (words[i * 10 + k] >> 8) as f32 / (1u32 << 24) as f32;
         let (wf, hf) = (w as f32, h as f32);
         let random = |i: usize| -> Splat2d {
-            let mean = [
-                (unit(i, 0) * 1.2 - 0.1) * wf,
-                (unit(i, 1) * 1.2 - 0.1) * hf,
-            ];
+            let mean = [(unit(i, 0) * 1.2 - 0.1) * wf, (unit(i, 1) * 1.2 - 0.1) * hf];
             let top = (wf.min(hf) / 4.0).max(1.0);
             let size = |u: f32| 0.3 * (top / 0.3).powf(u);
             let depth = 0.5 + (unit(i, 5) * 400.0).floor() / 8.0;
             let colour = [unit(i, 6), unit(i, 7), unit(i, 8)];
             let opacity = 0.05 + 0.9 * unit(i, 9);
             let rho = (unit(i, 4) - 0.5) * 1.8;
-            splat(mean, [size(unit(i, 2)), size(unit(i, 3))], rho, depth, colour, opacity)
+            splat(
+                mean,
+                [size(unit(i, 2)), size(unit(i, 3))],
+                rho,
+                depth,
+                colour,
+                opacity,
+            )
         };
         let culled = Splat2d::default();
         let mut out = Vec::with_capacity(n as usize);
         for i in 0..n as usize {
             let s = match data {
                 "random" => {
-                    if words[i * 10] % 20 == 0 {
+                    if words[i * 10].is_multiple_of(20) {
                         culled
                     } else {
                         random(i)
@@ -594,7 +598,14 @@ pub mod cases {
                         }
                         2 => s = splat(s.mean, [4.0, 3.0], 0.5, s.depth, s.colour, 0.999),
                         3 => {
-                            s = splat(s.mean, [6.0, 6.0], -0.2, s.depth, s.colour, 1.02 * MIN_ALPHA)
+                            s = splat(
+                                s.mean,
+                                [6.0, 6.0],
+                                -0.2,
+                                s.depth,
+                                s.colour,
+                                1.02 * MIN_ALPHA,
+                            )
                         }
                         4 => s = culled,
                         _ => {}
@@ -606,7 +617,10 @@ pub mod cases {
                         wf / 2.0 + (unit(i, 0) - 0.5) * 4.0,
                         hf / 2.0 + (unit(i, 1) - 0.5) * 4.0,
                     ];
-                    let sigma = [wf.max(hf) * (0.5 + unit(i, 2)), hf.max(wf) * (0.5 + unit(i, 3))];
+                    let sigma = [
+                        wf.max(hf) * (0.5 + unit(i, 2)),
+                        hf.max(wf) * (0.5 + unit(i, 3)),
+                    ];
                     let opacity = 0.5 + 0.45 * unit(i, 9);
                     splat(mean, sigma, 0.1, 1.0 + i as f32, random(i).colour, opacity)
                 }

@@ -341,7 +341,8 @@ pub mod cases {
             let (g, w) = (fields(g), fields(w));
             for f in 0..9 {
                 let (a, b) = (g[f] as f64, w[f] as f64);
-                if !((a - b).abs() <= 1e-3 * b.abs() + 1e-4 * scale[f]) {
+                let err = (a - b).abs();
+                if err.is_nan() || err > 1e-3 * b.abs() + 1e-4 * scale[f] {
                     return Some(format!(
                         "splat {i} field {f}: gpu {a} vs reference {b} (scale {}; the sentinel is an unwritten output)",
                         scale[f]

@@ -329,7 +329,10 @@ pub mod cases {
         if mismatch.is_none() && skipped * 1000 > cam.pixels() as u64 {
             mismatch = Some(format!("{skipped} borderline pixels of {}", cam.pixels()));
         }
-        if mismatch.is_none() && cam.pixels() <= 1 << 20 && rasterize(&gpu, &splats, &cam, bg)? != got {
+        if mismatch.is_none()
+            && cam.pixels() <= 1 << 20
+            && rasterize(&gpu, &splats, &cam, bg)? != got
+        {
             mismatch = Some("two runs differ".into());
         }
         Ok(CaseReport {

@@ -119,7 +119,12 @@ impl Renderer {
         let bins = splat_intersect::record_bins(&mut batch, splats, cam, ranked, intersections)?;
         let pixels = cam.pixels() as u64;
         ensure(ctx, &mut self.image, "splat image", 12 * pixels)?;
-        ensure(ctx, &mut self.final_t, "splat final transmittance", 4 * pixels)?;
+        ensure(
+            ctx,
+            &mut self.final_t,
+            "splat final transmittance",
+            4 * pixels,
+        )?;
         ensure(ctx, &mut self.last, "splat last contributor", 4 * pixels)?;
         splat_raster_fwd::record(
             &mut batch,
