@@ -25,13 +25,18 @@
 //! Memory: the image (12 bytes per pixel), final transmittance and last
 //! contributor (4 + 4) are the renderer's own buffers, kept across calls
 //! and reallocated only when the image size changes. The bins (about 20
-//! bytes per intersection and 32 per Gaussian, see
+//! bytes per intersection and 24 per Gaussian, see
 //! `kernels::splat_intersect`) and the backward's gradient slots (36 bytes
 //! per intersection) come from the context's buffer pool each call: their
 //! lengths follow the intersection count, and the pool hands the same
 //! buffers back while the count stays within a size class (12.5 %) and
 //! under its idle cap. [`Renderer::device_bytes`] counts what the renderer
 //! holds.
+//!
+//! Limits: every per-intersection array must fit one storage binding (the
+//! gradient slots, 36 bytes each, are the largest: 3.7 M intersections at
+//! lavapipe's 128 MiB); on llvmpipe a tile may hold at most about 65 k
+//! intersections (its loop limit per invocation; hardware has none).
 
 use crate::error::{Error, Result};
 use crate::gpu::{Batch, ReadSlot, Readback, TrackedBuffer};
