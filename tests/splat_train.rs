@@ -299,3 +299,97 @@ fn cli_train_eval_render() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/ds"));
     assert!(!tmp.path().join("never").exists());
 }
+
+/// The whole chain the trainer differentiates, projection → binning →
+/// rasterization, against central differences of the forward chain: this
+/// is where the two slices' conventions meet (the conic's off-diagonal `b`
+/// appears twice in the quadratic form; the rasterizer's gradient is with
+/// respect to that one stored value, so the projection must halve it into
+/// the symmetric matrix's two entries). A factor-2 or sign slip in any
+/// shared term shows up here, though each slice passes its own test.
+#[test]
+fn chain_gradient_matches_finite_differences() {
+    use omnisplat::kernels::{splat_intersect, splat_project_bwd, splat_project_fwd};
+    use omnisplat::kernels::{splat_raster_bwd, splat_raster_fwd};
+    let mut g = truth();
+    g.means.truncate(6);
+    g.log_scales.truncate(6);
+    g.quats.truncate(6);
+    g.opacity_logits.truncate(6);
+    g.sh_dc.truncate(6);
+    g.sh_rest.truncate(6 * SH_REST);
+    for (i, o) in g.opacity_logits.iter_mut().enumerate() {
+        *o = -0.5 + 0.2 * i as f32; // alphas well inside (MIN_ALPHA, MAX_ALPHA)
+    }
+    // Big enough that every splat reaches every pixel well above
+    // MIN_ALPHA: the cutoff is a step in the forward model (a pixel leaves
+    // a splat's support with a jump of MIN_ALPHA·colour) that no analytic
+    // gradient sees, and finite differences across it would measure it.
+    for (i, s) in g.log_scales.iter_mut().enumerate() {
+        *s = [0.4 - 0.05 * i as f32, 0.3, 0.35];
+    }
+    for (i, v) in g.sh_rest.iter_mut().enumerate() {
+        *v = 0.05 * (((i * 37) % 11) as f32 / 10.0 - 0.5);
+    }
+    let cam = camera(&look_at(DVec3::new(2.6, 0.9, 0.5)));
+    let degree = 2;
+    let bg = [0.2, 0.1, 0.3];
+    let weights: Vec<f64> = (0..3 * cam.pixels())
+        .map(|i| (((i * 7919) % 101) as f64 / 100.0) - 0.5)
+        .collect();
+    let loss = |g: &Gaussians| -> f64 {
+        let splats = splat_project_fwd::project_reference(g, &cam, degree);
+        let bins = splat_intersect::bin_reference(&splats, &cam);
+        let out = splat_raster_fwd::rasterize_reference_f64(&splats, &bins, &cam, bg);
+        out.image.iter().zip(&weights).map(|(a, b)| a * b).sum()
+    };
+    let splats = splat_project_fwd::project_reference(&g, &cam, degree);
+    assert!(splats.iter().all(|s| s.extent != [0.0, 0.0]), "all in view");
+    for s in &splats {
+        for (x, y) in [(0.5, 0.5), (W as f64 - 0.5, 0.5), (0.5, H as f64 - 0.5), (W as f64 - 0.5, H as f64 - 0.5)] {
+            let a = splat_raster_fwd::alpha_at(s, x, y);
+            assert!(a > 3.0 / 255.0 && a < 0.9, "alpha {a} at a corner");
+        }
+    }
+    let bins = splat_intersect::bin_reference(&splats, &cam);
+    let out = splat_raster_fwd::rasterize_reference(&splats, &bins, &cam, bg);
+    let v_image: Vec<f32> = weights.iter().map(|&w| w as f32).collect();
+    let v_splats =
+        splat_raster_bwd::rasterize_backward_reference(&splats, &bins, &cam, bg, &out, &v_image);
+    let grad = splat_project_bwd::project_backward_reference(&g, &cam, degree, &v_splats);
+
+    // Every parameter of every group, by a flat view of both.
+    fn slots(g: &mut Gaussians) -> Vec<(&'static str, &mut f32)> {
+        let mut v: Vec<(&'static str, &mut f32)> = Vec::new();
+        v.extend(g.means.iter_mut().flatten().map(|x| ("means", x)));
+        v.extend(g.log_scales.iter_mut().flatten().map(|x| ("log_scales", x)));
+        v.extend(g.quats.iter_mut().flatten().map(|x| ("quats", x)));
+        v.extend(g.opacity_logits.iter_mut().map(|x| ("opacity", x)));
+        v.extend(g.sh_dc.iter_mut().flatten().map(|x| ("sh_dc", x)));
+        v.extend(g.sh_rest.iter_mut().map(|x| ("sh_rest", x)));
+        v
+    }
+    let mut grad = grad;
+    let analytic: Vec<(&str, f64)> = slots(&mut grad).into_iter().map(|(n, x)| (n, *x as f64)).collect();
+    let n_params = analytic.len();
+    let scale = analytic.iter().map(|a| a.1.abs()).fold(0.0, f64::max);
+    let (mut checked, mut worst) = (0, 0.0f64);
+    for k in 0..n_params {
+        let (name, a) = analytic[k];
+        let h = 1e-3f32;
+        let mut plus = g.clone();
+        *slots(&mut plus)[k].1 += h;
+        let mut minus = g.clone();
+        *slots(&mut minus)[k].1 -= h;
+        let fd = (loss(&plus) - loss(&minus)) / (2.0 * h as f64);
+        // sh_rest above the active degree must be exactly zero both ways.
+        let err = (fd - a).abs() / (a.abs().max(fd.abs()) + 1e-3 * scale);
+        if a.abs() > 1e-2 * scale {
+            checked += 1;
+        }
+        worst = worst.max(err);
+        assert!(err < 2e-2, "{name} #{k}: analytic {a}, finite difference {fd}");
+    }
+    eprintln!("{checked} non-trivial of {n_params} parameters, worst relative error {worst:.2e}");
+    assert!(checked >= 40, "only {checked} parameters carry a gradient");
+}
