@@ -4,6 +4,8 @@
 //! checks, on the CPU and (where there is one) the GPU adapter. The GPU
 //! against the references case by case is `tests/conformance.rs`.
 
+#![allow(clippy::needless_range_loop)] // per-component checks read best indexed
+
 mod common;
 
 use omnisplat::kernels::splat_project_bwd::{
@@ -99,9 +101,39 @@ fn backward_reference_matches_central_differences_of_the_forward_reference() {
     let cam = case_camera();
     let c = CameraF64::new(&cam);
     let mut clamped_seen = 0;
-    for deg in 0..=3u32 {
+    // One record field at a time, so that a small chain term (the
+    // Jacobian's, in a large splat's conic) is not hidden in the norm of a
+    // large one (the mean's).
+    let masks: [fn(&mut Splat2dGrad); 4] = [
+        |g| {
+            *g = Splat2dGrad {
+                mean: g.mean,
+                ..Default::default()
+            }
+        },
+        |g| {
+            *g = Splat2dGrad {
+                conic: g.conic,
+                ..Default::default()
+            }
+        },
+        |g| {
+            *g = Splat2dGrad {
+                colour: g.colour,
+                ..Default::default()
+            }
+        },
+        |g| {
+            *g = Splat2dGrad {
+                opacity: g.opacity,
+                ..Default::default()
+            }
+        },
+    ];
+    for (deg, mask) in (0..=3u32).flat_map(|d| masks.iter().map(move |m| (d, m))) {
         let g = fd_gaussians(11 + deg as u64);
-        let grads = grads_of(5 + deg as u64, g.len());
+        let mut grads = grads_of(5 + deg as u64, g.len());
+        grads.iter_mut().for_each(mask);
         let analytic = project_backward_reference(&g, &cam, deg, &grads);
         for i in 0..g.len() {
             let p = project_one(&g, i, &c, deg).expect("every FD Gaussian is visible");
@@ -112,7 +144,11 @@ fn backward_reference_matches_central_differences_of_the_forward_reference() {
                 let mut fd = vec![0.0f64; floats];
                 let scale = match group {
                     // The quaternion's own size (norms far from 1 are in the data).
-                    2 => g.quats[i].iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt(),
+                    2 => g.quats[i]
+                        .iter()
+                        .map(|&x| (x as f64).powi(2))
+                        .sum::<f64>()
+                        .sqrt(),
                     _ => 1.0,
                 };
                 for j in 0..floats {
@@ -133,7 +169,10 @@ fn backward_reference_matches_central_differences_of_the_forward_reference() {
                     // Coefficients above the degree: exactly zero, and truly so.
                     if group == 5 && j / 3 + 1 >= sh_coeffs(deg) {
                         assert_eq!(an[j], 0.0, "degree {deg}: inactive {name}[{j}]");
-                        assert_eq!(fd[j], 0.0, "degree {deg}: inactive {name}[{j}] moves the loss");
+                        assert_eq!(
+                            fd[j], 0.0,
+                            "degree {deg}: inactive {name}[{j}] moves the loss"
+                        );
                         continue;
                     }
                     let err = (an[j] - fd[j]).abs();
@@ -195,7 +234,10 @@ fn isotropic_gaussian_on_the_axis_has_the_closed_form_record() {
             let opacity = 1.0 / (1.0 + (-1.5f64).exp());
             let q_max = 2.0 * (opacity * 255.0).ln();
             let what = format!("{} quat {quat:?}: {s:?}", compute.device_name());
-            assert!(close(s.mean[0], 31.5, 1e-6) && close(s.mean[1], 24.25, 1e-6), "{what}");
+            assert!(
+                close(s.mean[0], 31.5, 1e-6) && close(s.mean[1], 24.25, 1e-6),
+                "{what}"
+            );
             assert!(close(s.conic[0], 1.0 / var, 1e-5), "{what}");
             assert!(close(s.conic[2], 1.0 / var, 1e-5), "{what}");
             assert!(s.conic[1].abs() < 1e-5 / var as f32, "{what}");
@@ -271,9 +313,15 @@ fn quaternion_scale_does_not_matter_and_its_gradient_is_orthogonal_to_it() {
                     assert_eq!(scaled[i], base[i], "{what}");
                 }
                 let d = |a: &[f32], b: &[f32]| {
-                    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+                    a.iter()
+                        .zip(b)
+                        .map(|(x, y)| (x - y).abs())
+                        .fold(0.0f32, f32::max)
                 };
-                assert!(d(&scaled[i].conic, &base[i].conic) <= 1e-5 * d(&base[i].conic, &[0.0; 3]), "{what}");
+                assert!(
+                    d(&scaled[i].conic, &base[i].conic) <= 1e-5 * d(&base[i].conic, &[0.0; 3]),
+                    "{what}"
+                );
                 assert!(d(&scaled[i].mean, &base[i].mean) <= 1e-4, "{what}");
                 let (q, dq) = (g.quats[i], gb.quats[i]);
                 let nq = q.iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -303,13 +351,34 @@ fn culled_gaussians_give_zero_records_and_zero_gradients() {
     let cam = identity_camera(50.0);
     let visible = ([0.1, -0.1, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0);
     let cases = [
-        ("behind", ([0.0, 0.0, -2.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
-        ("before the near plane", ([0.0, 0.0, 0.005], -6.0, [1.0, 0.0, 0.0, 0.0], 0.0)),
-        ("beyond far", ([0.0, 0.0, 3e10], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
-        ("outside the frustum", ([30.0, 0.0, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
-        ("below the image", ([0.0, 8.0, 3.0], 0.1f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0)),
-        ("too faint", ([0.0, 0.0, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], -6.0)),
-        ("zero quaternion", ([0.0, 0.0, 3.0], 0.2f32.ln(), [0.0; 4], 0.0)),
+        (
+            "behind",
+            ([0.0, 0.0, -2.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0),
+        ),
+        (
+            "before the near plane",
+            ([0.0, 0.0, 0.005], -6.0, [1.0, 0.0, 0.0, 0.0], 0.0),
+        ),
+        (
+            "beyond far",
+            ([0.0, 0.0, 3e10], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0),
+        ),
+        (
+            "outside the frustum",
+            ([30.0, 0.0, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0),
+        ),
+        (
+            "below the image",
+            ([0.0, 8.0, 3.0], 0.1f32.ln(), [1.0, 0.0, 0.0, 0.0], 0.0),
+        ),
+        (
+            "too faint",
+            ([0.0, 0.0, 3.0], 0.2f32.ln(), [1.0, 0.0, 0.0, 0.0], -6.0),
+        ),
+        (
+            "zero quaternion",
+            ([0.0, 0.0, 3.0], 0.2f32.ln(), [0.0; 4], 0.0),
+        ),
     ];
     let mut g = Gaussians::default();
     for (_, (m, s, q, o)) in std::iter::once(&("visible", visible)).chain(cases.iter()) {
@@ -335,7 +404,12 @@ fn culled_gaussians_give_zero_records_and_zero_gradients() {
             assert_eq!(d.quats[i], [0.0; 4], "{name}: {what}");
             assert_eq!(d.opacity_logits[i], 0.0, "{name}: {what}");
             assert_eq!(d.sh_dc[i], [0.0; 3], "{name}: {what}");
-            assert!(d.sh_rest[i * SH_REST..(i + 1) * SH_REST].iter().all(|&x| x == 0.0), "{name}: {what}");
+            assert!(
+                d.sh_rest[i * SH_REST..(i + 1) * SH_REST]
+                    .iter()
+                    .all(|&x| x == 0.0),
+                "{name}: {what}"
+            );
         }
     }
 }
@@ -367,8 +441,14 @@ fn bad_input_is_refused() {
         for bad in [
             Camera { width: 0, ..cam },
             Camera { fx: -1.0, ..cam },
-            Camera { fy: f32::NAN, ..cam },
-            Camera { cx: f32::INFINITY, ..cam },
+            Camera {
+                fy: f32::NAN,
+                ..cam
+            },
+            Camera {
+                cx: f32::INFINITY,
+                ..cam
+            },
         ] {
             invalid(project(&compute, &g, &bad, 3), "bad camera");
             assert!(matches!(
@@ -389,7 +469,9 @@ fn bad_input_is_refused() {
         // Empty is fine.
         let empty = Gaussians::default();
         assert!(project(&compute, &empty, &cam, 3).unwrap().is_empty());
-        assert!(project_backward(&compute, &empty, &cam, 3, &[]).unwrap().is_empty());
+        assert!(project_backward(&compute, &empty, &cam, 3, &[])
+            .unwrap()
+            .is_empty());
     }
 }
 
@@ -401,7 +483,10 @@ fn results_are_deterministic_and_the_cpu_path_is_the_reference() {
     let g = case_gaussians("extremes", 777, 21, &cam).unwrap();
     let grads = grads_of(8, g.len());
     let cpu = omnisplat::gpu::Compute::Cpu;
-    assert_eq!(project(&cpu, &g, &cam, 3).unwrap(), project_reference(&g, &cam, 3));
+    assert_eq!(
+        project(&cpu, &g, &cam, 3).unwrap(),
+        project_reference(&g, &cam, 3)
+    );
     assert_eq!(
         project_backward(&cpu, &g, &cam, 3, &grads).unwrap(),
         project_backward_reference(&g, &cam, 3, &grads)
@@ -409,7 +494,10 @@ fn results_are_deterministic_and_the_cpu_path_is_the_reference() {
     if let Some(gpu) = common::gpu_or_skip("determinism") {
         let a = project(&gpu, &g, &cam, 3).unwrap();
         let b = project(&gpu, &g, &cam, 3).unwrap();
-        assert_eq!(bytemuck::cast_slice::<_, u32>(&a), bytemuck::cast_slice::<_, u32>(&b));
+        assert_eq!(
+            bytemuck::cast_slice::<_, u32>(&a),
+            bytemuck::cast_slice::<_, u32>(&b)
+        );
         let da = project_backward(&gpu, &g, &cam, 3, &grads).unwrap();
         let db = project_backward(&gpu, &g, &cam, 3, &grads).unwrap();
         assert_eq!(da, db);
@@ -444,18 +532,32 @@ fn over_65535_workgroups_fold() {
     let d = project_backward(&compute, &g, &cam, 3, &grads).unwrap();
     assert_eq!(s.len(), n as usize);
     let sentinel = 0xDEAD_BEEFu32;
-    assert!(bytemuck::cast_slice::<_, u32>(&s).iter().all(|&w| w != sentinel));
+    assert!(bytemuck::cast_slice::<_, u32>(&s)
+        .iter()
+        .all(|&w| w != sentinel));
     assert!(d.sh_rest.iter().all(|x| x.to_bits() != sentinel));
     let c = CameraF64::new(&cam);
     for i in (0..n as usize).step_by(997).chain([n as usize - 1]) {
-        let want = project_one(&g, i, &c, 3).map(|p| p.record()).unwrap_or_default();
-        assert_eq!(s[i] == Splat2d::default(), want == Splat2d::default(), "Gaussian {i}");
-        assert!((s[i].depth - want.depth).abs() <= 1e-5 * want.depth.abs(), "Gaussian {i}");
+        let want = project_one(&g, i, &c, 3)
+            .map(|p| p.record())
+            .unwrap_or_default();
+        assert_eq!(
+            s[i] == Splat2d::default(),
+            want == Splat2d::default(),
+            "Gaussian {i}"
+        );
+        assert!(
+            (s[i].depth - want.depth).abs() <= 1e-5 * want.depth.abs(),
+            "Gaussian {i}"
+        );
         let gg = bwd::backward_one(&g, i, &c, 3, &grads[i]);
         let want_mean = gg.map(|x| x.mean).unwrap_or_default();
         let norm = want_mean.iter().map(|x| x * x).sum::<f64>().sqrt();
         for a in 0..3 {
-            assert!((d.means[i][a] as f64 - want_mean[a]).abs() <= 1e-3 * norm + 1e-30, "Gaussian {i}");
+            assert!(
+                (d.means[i][a] as f64 - want_mean[a]).abs() <= 1e-3 * norm + 1e-30,
+                "Gaussian {i}"
+            );
         }
     }
 }

@@ -37,9 +37,7 @@ use crate::splat::math::{
     dot3, mat_vec, normalize_quat_backward, quat_to_rotation_backward, sh_basis_gradient, sigmoid,
     transpose, Mat3,
 };
-use crate::splat::types::{
-    sh_coeffs, Camera, Gaussians, Splat2dGrad, MAX_SH_DEGREE, SH_REST,
-};
+use crate::splat::types::{sh_coeffs, Camera, Gaussians, Splat2dGrad, MAX_SH_DEGREE, SH_REST};
 
 pub const SHADER: &str = super::wgsl::splat_project_bwd::NAME;
 /// Invocations per workgroup (one Gaussian each).
@@ -76,8 +74,13 @@ pub fn backward_one(
     let mut sh = [[0.0; 3]; 16];
     let mut d_dir = [0.0; 3];
     let basis_grad = sh_basis_gradient(sh_degree, f.dir);
-    let d_sh: [f64; 3] =
-        std::array::from_fn(|c| if f.sh_shifted[c] >= 0.0 { d_colour[c] } else { 0.0 });
+    let d_sh: [f64; 3] = std::array::from_fn(|c| {
+        if f.sh_shifted[c] >= 0.0 {
+            d_colour[c]
+        } else {
+            0.0
+        }
+    });
     for (k, shk) in sh.iter_mut().enumerate().take(sh_coeffs(sh_degree)) {
         let coeff = sh_coefficient(g, i, k);
         for c in 0..3 {
@@ -109,8 +112,9 @@ pub fn backward_one(
     let cgc = mul2(mul2(c, gm), c);
     let h = cgc.map(|row| row.map(|x| -x));
     // Σ2d = K Kᵀ + blur: dL/dK = 2 H K (rows of K are f.k).
-    let d_k: [[f64; 3]; 2] =
-        std::array::from_fn(|r| std::array::from_fn(|j| 2.0 * (h[r][0] * f.k[0][j] + h[r][1] * f.k[1][j])));
+    let d_k: [[f64; 3]; 2] = std::array::from_fn(|r| {
+        std::array::from_fn(|j| 2.0 * (h[r][0] * f.k[0][j] + h[r][1] * f.k[1][j]))
+    });
     // K = T M: dL/dM = Tᵀ dL/dK (3x3), dL/dT = dL/dK Mᵀ (rows).
     let mut d_m: Mat3 = [[0.0; 3]; 3];
     for (a, row) in d_m.iter_mut().enumerate() {
@@ -120,7 +124,10 @@ pub fn backward_one(
     }
     let d_t = [mat_vec(&f.m, d_k[0]), mat_vec(&f.m, d_k[1])];
     // T = J W: dL/dJ = dL/dT Wᵀ (row r: W dL/dT_r).
-    let d_j = [mat_vec(&cam.rotation, d_t[0]), mat_vec(&cam.rotation, d_t[1])];
+    let d_j = [
+        mat_vec(&cam.rotation, d_t[0]),
+        mat_vec(&cam.rotation, d_t[1]),
+    ];
 
     // M = R diag(s).
     let mut d_rot: Mat3 = [[0.0; 3]; 3];
@@ -416,7 +423,7 @@ pub mod cases {
                 diff / (scale + 1e-30)
             };
             worst[k] = worst[k].max(err);
-            if !(err <= BWD_TOLERANCE) && bad.is_none() {
+            if (err.is_nan() || err > BWD_TOLERANCE) && bad.is_none() {
                 bad = Some(format!(
                     "{} error {err:.3e} over {BWD_TOLERANCE:.0e}: gpu {:?} vs reference {:?}",
                     GROUP_NAMES[k], a[k], b[k]
@@ -505,7 +512,8 @@ pub mod cases {
             // The host wrapper (its own batch) gives the same bits.
             let again = project_backward(&Compute::Gpu(ctx.clone()), &g, &cam, sh_degree, &grads)?;
             if again != got {
-                report.mismatch = Some("project_backward() differs from record() in a batch".into());
+                report.mismatch =
+                    Some("project_backward() differs from record() in a batch".into());
             }
         }
         Ok(report)

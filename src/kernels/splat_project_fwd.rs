@@ -33,8 +33,7 @@ use crate::splat::math::{
     dot3, mat_vec, normalize_quat, quat_to_rotation, sh_basis, sigmoid, to_f64, transpose, Mat3,
 };
 use crate::splat::types::{
-    sh_coeffs, Camera, Gaussians, Splat2d, COV2D_BLUR, FAR, MAX_SH_DEGREE, MIN_ALPHA, NEAR,
-    SH_REST,
+    sh_coeffs, Camera, Gaussians, Splat2d, COV2D_BLUR, FAR, MAX_SH_DEGREE, MIN_ALPHA, NEAR, SH_REST,
 };
 
 pub const SHADER: &str = super::wgsl::splat_project_fwd::NAME;
@@ -199,13 +198,14 @@ pub fn project_one(g: &Gaussians, i: usize, cam: &CameraF64, sh_degree: u32) -> 
     ];
     let blur = COV2D_BLUR as f64;
     let det = dot3(minors, minors) + blur * (a0 + c0) + blur * blur;
-    if !(det > 0.0) {
+    // NaN culls too.
+    if det.is_nan() || det <= 0.0 {
         return None;
     }
     let cov2d = [a0 + blur, b0, c0 + blur];
     let conic = [cov2d[2] / det, -cov2d[1] / det, cov2d[0] / det];
     let opacity = sigmoid(g.opacity_logits[i] as f64);
-    if !(opacity > MIN_ALPHA as f64) {
+    if opacity.is_nan() || opacity <= MIN_ALPHA as f64 {
         return None;
     }
     let q_max = 2.0 * (opacity / MIN_ALPHA as f64).ln();
@@ -306,7 +306,11 @@ pub fn validate(g: &Gaussians, cam: &Camera, sh_degree: u32) -> Result<()> {
     }
     let groups: [(&str, usize, &[f32]); 6] = [
         (GROUP_NAMES[0], g.means.len(), g.means.as_flattened()),
-        (GROUP_NAMES[1], g.log_scales.len(), g.log_scales.as_flattened()),
+        (
+            GROUP_NAMES[1],
+            g.log_scales.len(),
+            g.log_scales.as_flattened(),
+        ),
         (GROUP_NAMES[2], g.quats.len(), g.quats.as_flattened()),
         (GROUP_NAMES[3], g.opacity_logits.len(), &g.opacity_logits),
         (GROUP_NAMES[4], g.sh_dc.len(), g.sh_dc.as_flattened()),
@@ -535,10 +539,14 @@ pub mod cases {
         "x/z (and on odd ones y/z) past the Jacobian clamp",
     ];
 
+    /// One Gaussian's mean, log scales, quaternion, opacity logit, SH DC
+    /// and SH rest.
+    type OneGaussian = ([f32; 3], [f32; 3], [f32; 4], f32, [f32; 3], [f32; SH_REST]);
+
     /// One Gaussian of `kind` (`None`: an ordinary visible one) for `cam`,
     /// built in the camera frame and moved to the world. Every value is
     /// far from the cull thresholds, so f32 and f64 cull the same ones.
-    fn one(rng: &mut Rng, kind: Option<usize>, cam: &Camera) -> ([f32; 3], [f32; 3], [f32; 4], f32, [f32; 3], [f32; 45]) {
+    fn one(rng: &mut Rng, kind: Option<usize>, cam: &Camera) -> OneGaussian {
         let mut z = rng.uniform(0.5, 10.0);
         let mut u = rng.uniform(-0.45, 0.45);
         let mut v = rng.uniform(-0.35, 0.35);
@@ -591,7 +599,9 @@ pub mod cases {
         for c in q.iter_mut() {
             *c = rng.uniform(-1.0, 1.0);
         }
-        let qn = normalize_quat(q).map(|(n, _)| n).unwrap_or([1.0, 0.0, 0.0, 0.0]);
+        let qn = normalize_quat(q)
+            .map(|(n, _)| n)
+            .unwrap_or([1.0, 0.0, 0.0, 0.0]);
         let quat = qn.map(|c| (c * qscale) as f32);
         let dc = [0; 3].map(|_| rng.uniform(sh_dc_range.0, sh_dc_range.1) as f32);
         let rest = [0; 45].map(|_| rng.uniform(-sh_rest, sh_rest) as f32);
@@ -665,7 +675,7 @@ pub mod cases {
     /// Tolerances (see the spec): each field's error relative to its scale.
     pub const FWD_TOLERANCE: FwdErrors = FwdErrors {
         mean: 1e-5,
-        conic: 1e-4,
+        conic: 1e-5,
         depth: 1e-6,
         colour: 1e-5,
         opacity: 1e-6,
@@ -677,7 +687,10 @@ pub mod cases {
     }
 
     fn diff(a: &[f32], b: &[f32]) -> Vec<f64> {
-        a.iter().zip(b).map(|(&x, &y)| x as f64 - y as f64).collect()
+        a.iter()
+            .zip(b)
+            .map(|(&x, &y)| x as f64 - y as f64)
+            .collect()
     }
 
     fn f64s(a: &[f32]) -> Vec<f64> {
@@ -694,9 +707,8 @@ pub mod cases {
     ) -> Option<String> {
         let culled = |s: &Splat2d| *s == Splat2d::default();
         if culled(want) || culled(got) {
-            return (culled(want) != culled(got)).then(|| {
-                format!("gpu {got:?} vs reference {want:?} (one culled, the other not)")
-            });
+            return (culled(want) != culled(got))
+                .then(|| format!("gpu {got:?} vs reference {want:?} (one culled, the other not)"));
         }
         let rel = |d: Vec<f64>, scale: f64| norm(&d) / scale;
         let e = FwdErrors {
@@ -705,20 +717,28 @@ pub mod cases {
             depth: rel(diff(&[got.depth], &[want.depth]), want.depth.abs() as f64),
             colour: rel(diff(&got.colour, &want.colour), scale_colour),
             opacity: rel(diff(&[got.opacity], &[want.opacity]), 1.0),
-            extent: rel(diff(&got.extent, &want.extent), norm(&f64s(&want.extent)) + 1.0),
+            extent: rel(
+                diff(&got.extent, &want.extent),
+                norm(&f64s(&want.extent)) + 1.0,
+            ),
         };
         let pairs = [
             ("mean", e.mean, &mut errors.mean, FWD_TOLERANCE.mean),
             ("conic", e.conic, &mut errors.conic, FWD_TOLERANCE.conic),
             ("depth", e.depth, &mut errors.depth, FWD_TOLERANCE.depth),
             ("colour", e.colour, &mut errors.colour, FWD_TOLERANCE.colour),
-            ("opacity", e.opacity, &mut errors.opacity, FWD_TOLERANCE.opacity),
+            (
+                "opacity",
+                e.opacity,
+                &mut errors.opacity,
+                FWD_TOLERANCE.opacity,
+            ),
             ("extent", e.extent, &mut errors.extent, FWD_TOLERANCE.extent),
         ];
         let mut bad = None;
         for (name, err, worst, tol) in pairs {
             *worst = worst.max(err);
-            if !(err <= tol) && bad.is_none() {
+            if (err.is_nan() || err > tol) && bad.is_none() {
                 bad = Some(format!(
                     "{name} error {err:.3e} over {tol:.0e}: gpu {got:?} vs reference {want:?}"
                 ));
@@ -779,7 +799,9 @@ pub mod cases {
                 .map(|p| p.record())
                 .unwrap_or_default();
             culled += (want == Splat2d::default()) as u64;
-            if let Some(m) = compare_record(&got[i], &want, colour_scale(&g, i, sh_degree), &mut errors) {
+            if let Some(m) =
+                compare_record(&got[i], &want, colour_scale(&g, i, sh_degree), &mut errors)
+            {
                 report.mismatch = Some(format!("Gaussian {i}: {m}"));
                 break;
             }

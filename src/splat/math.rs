@@ -94,13 +94,16 @@ pub fn quat_to_rotation(q: [f64; 4]) -> Mat3 {
 /// (the formula differentiated as written, before any normalisation).
 pub fn quat_to_rotation_backward(q: [f64; 4], g: &Mat3) -> [f64; 4] {
     let [w, x, y, z] = q;
-    let gw = 2.0 * (-z * g[0][1] + y * g[0][2] + z * g[1][0] - x * g[1][2] - y * g[2][0] + x * g[2][1]);
+    let gw =
+        2.0 * (-z * g[0][1] + y * g[0][2] + z * g[1][0] - x * g[1][2] - y * g[2][0] + x * g[2][1]);
     let gx = 2.0
-        * (y * g[0][1] + z * g[0][2] + y * g[1][0] - 2.0 * x * g[1][1] - w * g[1][2] + z * g[2][0]
+        * (y * g[0][1] + z * g[0][2] + y * g[1][0] - 2.0 * x * g[1][1] - w * g[1][2]
+            + z * g[2][0]
             + w * g[2][1]
             - 2.0 * x * g[2][2]);
     let gy = 2.0
-        * (-2.0 * y * g[0][0] + x * g[0][1] + w * g[0][2] + x * g[1][0] + z * g[1][2] - w * g[2][0]
+        * (-2.0 * y * g[0][0] + x * g[0][1] + w * g[0][2] + x * g[1][0] + z * g[1][2]
+            - w * g[2][0]
             + z * g[2][1]
             - 2.0 * y * g[2][2]);
     let gz = 2.0
@@ -171,11 +174,7 @@ pub fn sh_basis_gradient(degree: u32, d: [f64; 3]) -> [[f64; 3]; 16] {
     if degree >= 2 {
         g[4] = [SH_C2[0] * y, SH_C2[0] * x, 0.0];
         g[5] = [0.0, SH_C2[1] * z, SH_C2[1] * y];
-        g[6] = [
-            -2.0 * SH_C2[2] * x,
-            -2.0 * SH_C2[2] * y,
-            4.0 * SH_C2[2] * z,
-        ];
+        g[6] = [-2.0 * SH_C2[2] * x, -2.0 * SH_C2[2] * y, 4.0 * SH_C2[2] * z];
         g[7] = [SH_C2[3] * z, 0.0, SH_C2[3] * x];
         g[8] = [2.0 * SH_C2[4] * x, -2.0 * SH_C2[4] * y, 0.0];
     }
@@ -217,6 +216,7 @@ pub fn sh_basis_gradient(degree: u32, d: [f64; 3]) -> [[f64; 3]; 16] {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)] // per-component checks read best indexed
 mod tests {
     use super::*;
 
@@ -234,7 +234,10 @@ mod tests {
         let g = [[0.3, -1.2, 0.5], [0.8, 0.1, -0.7], [-0.4, 0.9, 0.6]];
         let loss = |q: [f64; 4]| -> f64 {
             let r = quat_to_rotation(q);
-            (0..3).flat_map(|i| (0..3).map(move |j| (i, j))).map(|(i, j)| g[i][j] * r[i][j]).sum()
+            (0..3)
+                .flat_map(|i| (0..3).map(move |j| (i, j)))
+                .map(|(i, j)| g[i][j] * r[i][j])
+                .sum()
         };
         let got = quat_to_rotation_backward(q, &g);
         for k in 0..4 {
@@ -242,7 +245,11 @@ mod tests {
             a[k] += 1e-6;
             b[k] -= 1e-6;
             let fd = (loss(a) - loss(b)) / 2e-6;
-            assert!((fd - got[k]).abs() < 1e-7, "component {k}: {fd} vs {}", got[k]);
+            assert!(
+                (fd - got[k]).abs() < 1e-7,
+                "component {k}: {fd} vs {}",
+                got[k]
+            );
         }
     }
 
@@ -256,7 +263,11 @@ mod tests {
                 p[a] += 1e-6;
                 m[a] -= 1e-6;
                 let fd = (sh_basis(3, p)[k] - sh_basis(3, m)[k]) / 2e-6;
-                assert!((fd - g[k][a]).abs() < 1e-7, "basis {k} axis {a}: {fd} vs {}", g[k][a]);
+                assert!(
+                    (fd - g[k][a]).abs() < 1e-7,
+                    "basis {k} axis {a}: {fd} vs {}",
+                    g[k][a]
+                );
             }
         }
         // Coefficients above the degree are neither produced nor differentiated.
