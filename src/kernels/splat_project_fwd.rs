@@ -20,8 +20,10 @@
 //! (no rotation defined) culls.
 //!
 //! One invocation per Gaussian, 32 to a workgroup: 236 bytes in and 48 out
-//! each, a memory-bound pass of a few hundred FLOPs, so a 4080 projects a
-//! million Gaussians in well under a millisecond.
+//! each (at SH degree 3) and a few hundred FLOPs, so the pass is
+//! memory-bound: a million Gaussians move 284 MB, about 0.4 ms at a 4080's
+//! ~700 GB/s. A workgroup is one warp of the users' GPU (32): the
+//! invocations share nothing, so a larger group would buy nothing.
 
 use rayon::prelude::*;
 
