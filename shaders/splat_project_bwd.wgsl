@@ -245,9 +245,13 @@ fn project_backward(
     let coeffs = (params.sh_degree + 1u) * (params.sh_degree + 1u);
     let dc = vec3<f32>(sh_dc[3u * i], sh_dc[3u * i + 1u], sh_dc[3u * i + 2u]);
     var sh = dc * basis[0];
-    for (var k = 1u; k < coeffs; k = k + 1u) {
-        let o = i * SH_REST + 3u * (k - 1u);
-        sh = sh + vec3<f32>(sh_rest[o], sh_rest[o + 1u], sh_rest[o + 2u]) * basis[k];
+    // A constant trip count, so the compiler can unroll the loop and keep
+    // `basis` in registers; the degree only masks.
+    for (var k = 1u; k < 16u; k = k + 1u) {
+        if k < coeffs {
+            let o = i * SH_REST + 3u * (k - 1u);
+            sh = sh + vec3<f32>(sh_rest[o], sh_rest[o + 1u], sh_rest[o + 2u]) * basis[k];
+        }
     }
     let shifted = sh + vec3<f32>(0.5);
 

@@ -183,9 +183,13 @@ fn project(
     let basis = sh_basis(params.sh_degree, d);
     var sh = vec3<f32>(sh_dc[3u * i], sh_dc[3u * i + 1u], sh_dc[3u * i + 2u]) * basis[0];
     let coeffs = (params.sh_degree + 1u) * (params.sh_degree + 1u);
-    for (var k = 1u; k < coeffs; k = k + 1u) {
-        let o = i * SH_REST + 3u * (k - 1u);
-        sh = sh + vec3<f32>(sh_rest[o], sh_rest[o + 1u], sh_rest[o + 2u]) * basis[k];
+    // A constant trip count, so the compiler can unroll the loop and keep
+    // `basis` in registers; the degree only masks.
+    for (var k = 1u; k < 16u; k = k + 1u) {
+        if k < coeffs {
+            let o = i * SH_REST + 3u * (k - 1u);
+            sh = sh + vec3<f32>(sh_rest[o], sh_rest[o + 1u], sh_rest[o + 2u]) * basis[k];
+        }
     }
     let colour = max(sh + vec3<f32>(0.5), vec3<f32>(0.0));
 
