@@ -5,15 +5,15 @@
 // every pass runs one invocation per element, 256 to a workgroup.
 //
 //   blur_rows_fwd : the 11-tap Gaussian along x (zero outside the image) of
-//                   r, t, r², t² and r t, into the five planes of `rows`.
+//                   r, t, r², t² and r t, into the planes rows0..rows4.
 //   blur_cols_fwd : the same along y, giving mu_r, mu_t, E[r²], E[t²],
 //                   E[rt]; from them the SSIM map S and its partials with
-//                   respect to mu_r, E[r²] and E[rt], into the three planes
-//                   of `grads`; each workgroup's sums of S and |r - t|, by a
+//                   respect to mu_r, E[r²] and E[rt], into grad_mu,
+//                   grad_rr and grad_rt; each workgroup's sums of S and |r - t|, by a
 //                   fixed tree, into `partials` (two words per group).
 //   blur_rows_bwd : the transposed blur, along x, of the three partial maps
 //                   (the blur is symmetric with zero padding, so its
-//                   transpose is itself), into planes 0..2 of `rows`.
+//                   transpose is itself), into rows0..rows2.
 //   blur_cols_bwd : the same along y, then dL/dr per element.
 //   reduce        : one workgroup sums the partials in a fixed order (each
 //                   invocation a strided run, then a tree) and writes
@@ -51,16 +51,23 @@ struct Params {
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> render: array<f32>;
 @group(0) @binding(2) var<storage, read> truth: array<f32>;
-// Five planes of `elements` floats: the row-blurred maps (forward), then
-// the row-blurred partials in planes 0..2 (backward).
-@group(0) @binding(3) var<storage, read_write> rows: array<f32>;
-// Three planes: dS/dmu_r, dS/dE[r²], dS/dE[rt] per element.
-@group(0) @binding(4) var<storage, read_write> grads: array<f32>;
+// The row-blurred maps, one plane (buffer) each, so that no buffer is
+// larger than an image: r, t, r², t², r t (forward); the row-blurred
+// partials reuse the first three (backward).
+@group(0) @binding(3) var<storage, read_write> rows0: array<f32>;
+@group(0) @binding(4) var<storage, read_write> rows1: array<f32>;
+@group(0) @binding(5) var<storage, read_write> rows2: array<f32>;
+@group(0) @binding(6) var<storage, read_write> rows3: array<f32>;
+@group(0) @binding(7) var<storage, read_write> rows4: array<f32>;
+// dS/dmu_r, dS/dE[r²], dS/dE[rt] per element.
+@group(0) @binding(8) var<storage, read_write> grad_mu: array<f32>;
+@group(0) @binding(9) var<storage, read_write> grad_rr: array<f32>;
+@group(0) @binding(10) var<storage, read_write> grad_rt: array<f32>;
 // (sum of S, sum of |r - t|) per workgroup of blur_cols_fwd.
-@group(0) @binding(5) var<storage, read_write> partials: array<f32>;
-@group(0) @binding(6) var<storage, read_write> v_render: array<f32>;
+@group(0) @binding(11) var<storage, read_write> partials: array<f32>;
+@group(0) @binding(12) var<storage, read_write> v_render: array<f32>;
 // loss, l1, ssim, 0.
-@group(0) @binding(7) var<storage, read_write> totals: array<f32>;
+@group(0) @binding(13) var<storage, read_write> totals: array<f32>;
 
 var<workgroup> sum_s: array<f32, 256>;
 var<workgroup> sum_l1: array<f32, 256>;
@@ -109,11 +116,11 @@ fn blur_rows_fwd(
             acc_rt = acc_rt + g * (r * t);
         }
     }
-    rows[e] = acc.x;
-    rows[n + e] = acc.y;
-    rows[2u * n + e] = acc.z;
-    rows[3u * n + e] = acc.w;
-    rows[4u * n + e] = acc_rt;
+    rows0[e] = acc.x;
+    rows1[e] = acc.y;
+    rows2[e] = acc.z;
+    rows3[e] = acc.w;
+    rows4[e] = acc_rt;
 }
 
 @compute @workgroup_size(256)
@@ -138,8 +145,8 @@ fn blur_cols_fwd(
             if yy >= 0 && yy < h {
                 let i = u32(i32(e) + k * i32(stride));
                 let g = weight(k);
-                acc = acc + g * vec4<f32>(rows[i], rows[n + i], rows[2u * n + i], rows[3u * n + i]);
-                acc_rt = acc_rt + g * rows[4u * n + i];
+                acc = acc + g * vec4<f32>(rows0[i], rows1[i], rows2[i], rows3[i]);
+                acc_rt = acc_rt + g * rows4[i];
             }
         }
         let mu_r = acc.x;
@@ -152,9 +159,9 @@ fn blur_cols_fwd(
         let a = (2.0 * mu_r * mu_t + C1) / a_den;
         let b = (2.0 * (acc_rt - mu_r * mu_t) + C2) / b_den;
         s = a * b;
-        grads[e] = b * (2.0 * mu_t - 2.0 * a * mu_r) / a_den + a * (2.0 * b * mu_r - 2.0 * mu_t) / b_den;
-        grads[n + e] = -a * b / b_den;
-        grads[2u * n + e] = 2.0 * a / b_den;
+        grad_mu[e] = b * (2.0 * mu_t - 2.0 * a * mu_r) / a_den + a * (2.0 * b * mu_r - 2.0 * mu_t) / b_den;
+        grad_rr[e] = -a * b / b_den;
+        grad_rt[e] = 2.0 * a / b_den;
         l1 = abs(render[e] - truth[e]);
     }
     sum_s[lid] = s;
@@ -185,12 +192,12 @@ fn blur_rows_bwd(
         let xx = x + k;
         if xx >= 0 && xx < w {
             let i = u32(i32(e) + 3 * k);
-            acc = acc + weight(k) * vec3<f32>(grads[i], grads[n + i], grads[2u * n + i]);
+            acc = acc + weight(k) * vec3<f32>(grad_mu[i], grad_rr[i], grad_rt[i]);
         }
     }
-    rows[e] = acc.x;
-    rows[n + e] = acc.y;
-    rows[2u * n + e] = acc.z;
+    rows0[e] = acc.x;
+    rows1[e] = acc.y;
+    rows2[e] = acc.z;
 }
 
 @compute @workgroup_size(256)
@@ -212,7 +219,7 @@ fn blur_cols_bwd(
         let yy = y + k;
         if yy >= 0 && yy < h {
             let i = u32(i32(e) + k * i32(stride));
-            acc = acc + weight(k) * vec3<f32>(rows[i], rows[n + i], rows[2u * n + i]);
+            acc = acc + weight(k) * vec3<f32>(rows0[i], rows1[i], rows2[i]);
         }
     }
     let r = render[e];
