@@ -47,7 +47,12 @@ fn window_is_the_normalised_gaussian_of_sigma_1_5() {
     let total: f64 = g[0] + 2.0 * g[1..].iter().sum::<f64>();
     assert!((total - 1.0).abs() < 1e-15, "weights sum to {total}");
     for k in 0..6 {
-        assert!((g[k] - want[k]).abs() < 1e-16, "tap {k}: {} vs {}", g[k], want[k]);
+        assert!(
+            (g[k] - want[k]).abs() < 1e-16,
+            "tap {k}: {} vs {}",
+            g[k],
+            want[k]
+        );
     }
     // exp(-1/4.5) between neighbours at the centre, exp(-9/4.5) at 4 -> 5.
     assert!((g[1] / g[0] - (-1.0f64 / 4.5).exp()).abs() < 1e-15);
@@ -62,10 +67,18 @@ fn loss_gradient_matches_central_differences() {
     let picks = random_words(24, 99);
     for lambda in [LAMBDA_DSSIM, 1.0, 0.0] {
         let out = splat_loss::loss_reference(&render, &target, w, h, lambda);
-        let scale = out.v_render.iter().fold(0.0f64, |m, &g| m.max(g.abs() as f64));
+        let scale = out
+            .v_render
+            .iter()
+            .fold(0.0f64, |m, &g| m.max(g.abs() as f64));
         let mut checked = 0;
         // Random elements, and the four corners (the window's zero padding).
-        let corners = [0, 3 * (w as usize - 1), 3 * (w * (h - 1)) as usize + 1, n - 1];
+        let corners = [
+            0,
+            3 * (w as usize - 1),
+            3 * (w * (h - 1)) as usize + 1,
+            n - 1,
+        ];
         for e in picks.iter().map(|&p| p as usize % n).chain(corners) {
             let step = 1e-3f32;
             // The L1 kink: stay on one side of it.
@@ -87,7 +100,10 @@ fn loss_gradient_matches_central_differences() {
             );
             checked += 1;
         }
-        assert!(checked >= 20, "only {checked} elements away from the L1 kink");
+        assert!(
+            checked >= 20,
+            "only {checked} elements away from the L1 kink"
+        );
     }
 }
 
@@ -98,13 +114,27 @@ fn identical_images_have_ssim_one_and_zero_loss() {
     for compute in common::all_devices("identical images") {
         let out = splat_loss::loss(&compute, &image, &image, w, h, LAMBDA_DSSIM).unwrap();
         let tol = if compute.gpu().is_some() { 1e-6 } else { 1e-12 };
-        assert!((out.ssim - 1.0).abs() <= tol, "{}: ssim {}", compute.device_name(), out.ssim);
-        assert!(out.loss.abs() <= tol, "{}: loss {}", compute.device_name(), out.loss);
+        assert!(
+            (out.ssim - 1.0).abs() <= tol,
+            "{}: ssim {}",
+            compute.device_name(),
+            out.ssim
+        );
+        assert!(
+            out.loss.abs() <= tol,
+            "{}: loss {}",
+            compute.device_name(),
+            out.loss
+        );
         assert_eq!(out.l1, 0.0);
         // A minimum: the gradient vanishes (up to f32 rounding on the device).
         let n = image.len() as f64;
         let worst = out.v_render.iter().fold(0.0f32, |m, &g| m.max(g.abs()));
-        assert!(worst as f64 <= tol / n, "{}: |dL/dr| up to {worst:e}", compute.device_name());
+        assert!(
+            worst as f64 <= tol / n,
+            "{}: |dL/dr| up to {worst:e}",
+            compute.device_name()
+        );
     }
     assert!((metrics::ssim(&image, &image, w, h) - 1.0).abs() < 1e-12);
 }
@@ -124,7 +154,11 @@ fn constant_shift_matches_the_hand_computation() {
     // so mu_r = a W, E[r²] = a² W, sigma_r² = a² (W - W²), and so on.
     let g = normalised_window();
     let (c1, c2) = (1e-4f64, 9e-4f64);
-    for (w, h, a, c) in [(1u32, 1u32, 0.5f32, 0.25f32), (4, 3, 0.3, 0.2), (17, 12, 0.6, -0.1)] {
+    for (w, h, a, c) in [
+        (1u32, 1u32, 0.5f32, 0.25f32),
+        (4, 3, 0.3, 0.2),
+        (17, 12, 0.6, -0.1),
+    ] {
         let n = 3 * (w * h) as usize;
         let render = vec![a; n];
         let target = vec![a + c; n];
@@ -141,7 +175,10 @@ fn constant_shift_matches_the_hand_computation() {
         }
         let want = sum / (w * h) as f64;
         let got = metrics::ssim(&render, &target, w, h);
-        assert!((got - want).abs() < 1e-12, "{w}x{h}: ssim {got} vs hand {want}");
+        assert!(
+            (got - want).abs() < 1e-12,
+            "{w}x{h}: ssim {got} vs hand {want}"
+        );
         for compute in common::all_devices("constant shift") {
             let out = splat_loss::loss(&compute, &render, &target, w, h, LAMBDA_DSSIM).unwrap();
             // f32 variances of a flat image are E[x²] - μ² of nearly equal
@@ -149,8 +186,17 @@ fn constant_shift_matches_the_hand_computation() {
             let tol = if compute.gpu().is_some() { 1e-4 } else { 1e-12 };
             let lambda = LAMBDA_DSSIM as f64;
             let want_loss = (1.0 - lambda) * (t - a).abs() + lambda * (1.0 - want);
-            assert!((out.ssim - want).abs() < tol, "{w}x{h} {}: {} vs {want}", compute.device_name(), out.ssim);
-            assert!((out.loss - want_loss).abs() < tol, "{w}x{h}: loss {} vs {want_loss}", out.loss);
+            assert!(
+                (out.ssim - want).abs() < tol,
+                "{w}x{h} {}: {} vs {want}",
+                compute.device_name(),
+                out.ssim
+            );
+            assert!(
+                (out.loss - want_loss).abs() < tol,
+                "{w}x{h}: loss {} vs {want_loss}",
+                out.loss
+            );
         }
     }
 }
@@ -252,13 +298,28 @@ fn matches_an_independent_numpy_implementation() {
             .args([w.to_string(), h.to_string()])
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let text = String::from_utf8(out.stdout).unwrap();
-        let v: Vec<f64> = text.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        let v: Vec<f64> = text
+            .split_whitespace()
+            .map(|x| x.parse().unwrap())
+            .collect();
         let (ssim, l1) = (v[0], v[1]);
         let ours = splat_loss::loss_reference(&render, &target, w, h, LAMBDA_DSSIM);
-        assert!((ours.ssim - ssim).abs() < 1e-12, "{w}x{h}: ssim {} vs numpy {ssim}", ours.ssim);
-        assert!((ours.l1 - l1).abs() < 1e-12, "{w}x{h}: l1 {} vs numpy {l1}", ours.l1);
+        assert!(
+            (ours.ssim - ssim).abs() < 1e-12,
+            "{w}x{h}: ssim {} vs numpy {ssim}",
+            ours.ssim
+        );
+        assert!(
+            (ours.l1 - l1).abs() < 1e-12,
+            "{w}x{h}: l1 {} vs numpy {l1}",
+            ours.l1
+        );
         let lambda = LAMBDA_DSSIM as f64;
         let loss = (1.0 - lambda) * l1 + lambda * (1.0 - ssim);
         assert!((ours.loss - loss).abs() < 1e-12);
@@ -281,8 +342,12 @@ fn device_loss_matches_the_reference_and_buffers_are_reusable() {
     // may leak into the second.
     for seed in [1u64, 2] {
         let (render, target) = pair(w, h, seed);
-        let r = ctx.upload_bytes("r", bytemuck::cast_slice(&render)).unwrap();
-        let t = ctx.upload_bytes("t", bytemuck::cast_slice(&target)).unwrap();
+        let r = ctx
+            .upload_bytes("r", bytemuck::cast_slice(&render))
+            .unwrap();
+        let t = ctx
+            .upload_bytes("t", bytemuck::cast_slice(&target))
+            .unwrap();
         let mut batch = ctx.batch("loss twice");
         splat_loss::record(&mut batch, &bufs, &r, &t, w, h, LAMBDA_DSSIM, &v).unwrap();
         let slot = bufs.read_totals(&mut batch);
@@ -290,11 +355,22 @@ fn device_loss_matches_the_reference_and_buffers_are_reusable() {
         let back = batch.finish().unwrap();
         let totals = LossBuffers::decode_totals(&back, slot);
         let want = splat_loss::loss_reference(&render, &target, w, h, LAMBDA_DSSIM);
-        assert!((totals.loss - want.loss).abs() < 1e-5 * want.loss, "{totals:?} vs {}", want.loss);
-        assert!((totals.ssim - want.ssim).abs() < 1e-5, "{totals:?} vs {}", want.ssim);
+        assert!(
+            (totals.loss - want.loss).abs() < 1e-5 * want.loss,
+            "{totals:?} vs {}",
+            want.loss
+        );
+        assert!(
+            (totals.ssim - want.ssim).abs() < 1e-5,
+            "{totals:?} vs {}",
+            want.ssim
+        );
         assert!((totals.l1 - want.l1).abs() < 1e-5 * want.l1);
         let (err, at) = gradient_error(&back.floats(grad), &want.v_render, 1.0 / n as f64);
-        assert!(err < 2e-4, "seed {seed}: gradient element {at} off by {err:e} of the largest");
+        assert!(
+            err < 2e-4,
+            "seed {seed}: gradient element {at} off by {err:e} of the largest"
+        );
     }
     // Buffers for another size are refused, not misread.
     let other = LossBuffers::new(&ctx, w + 1, h).unwrap();
@@ -322,7 +398,10 @@ fn bad_loss_input_is_refused() {
         assert!(refused(&nan, &target, w, h, 0.2), "NaN pixel");
         assert!(refused(&huge, &target, w, h, 0.2), "pixel past MAX_ABS");
         assert!(refused(&render[1..], &target, w, h, 0.2), "short render");
-        assert!(refused(&render, &target, w + 1, h, 0.2), "size does not match");
+        assert!(
+            refused(&render, &target, w + 1, h, 0.2),
+            "size does not match"
+        );
         assert!(refused(&[], &[], 0, 3, 0.2), "zero width");
         assert!(refused(&render, &target, w, h, 1.5), "lambda past 1");
         assert!(refused(&render, &target, w, h, f32::NAN), "NaN lambda");
@@ -347,7 +426,9 @@ fn psnr_of_known_errors() {
         assert!((got - db).abs() < 1e-4, "d = {d}: {got} dB vs {db}");
     }
     // Half the channels off by 0.2: MSE 0.02, 16.99 dB.
-    let render: Vec<f32> = (0..300).map(|i| if i % 2 == 0 { 0.7 } else { 0.5 }).collect();
+    let render: Vec<f32> = (0..300)
+        .map(|i| if i % 2 == 0 { 0.7 } else { 0.5 })
+        .collect();
     let mse = (0.7f32 as f64 - 0.5).powi(2) / 2.0;
     assert!((metrics::psnr(&render, &target) - 10.0 * (1.0 / mse).log10()).abs() < 1e-9);
     assert_eq!(metrics::psnr(&target, &target), f64::INFINITY);
@@ -441,13 +522,26 @@ fn first_step_moves_each_parameter_by_lr_sign() {
     for compute in common::all_devices("adam first step") {
         let mut p = params.clone();
         let (mut m, mut v) = (params.zeros_like(), params.zeros_like());
-        splat_adam::step_gaussians(&compute, &mut p, &grads, &mut m, &mut v, lrs, 1, &AdamConfig::default())
-            .unwrap();
+        splat_adam::step_gaussians(
+            &compute,
+            &mut p,
+            &grads,
+            &mut m,
+            &mut v,
+            lrs,
+            1,
+            &AdamConfig::default(),
+        )
+        .unwrap();
         let (before, after, g) = (flat(&params), flat(&p), flat(&grads));
         for i in 0..before.len() {
             let lr = lrs[group_of(i, n)] as f64;
             let moved = after[i] as f64 - before[i] as f64;
-            let want = if g[i] == 0.0 { 0.0 } else { -lr * (g[i] as f64).signum() };
+            let want = if g[i] == 0.0 {
+                0.0
+            } else {
+                -lr * (g[i] as f64).signum()
+            };
             // f32 parameters near 1 resolve a step to about 1e-7.
             assert!(
                 (moved - want).abs() <= 1e-3 * lr + 2e-7,
@@ -478,8 +572,17 @@ fn device_adam_matches_the_reference_over_several_steps() {
         let grads = gaussians(n, 100 + step as u64, 1e-2);
         for (k, compute) in [Compute::Cpu, gpu.clone()].iter().enumerate() {
             let [m, v] = &mut moments[k];
-            splat_adam::step_gaussians(compute, &mut on[k], &grads, m, v, schedule.at(step), step, &cfg)
-                .unwrap();
+            splat_adam::step_gaussians(
+                compute,
+                &mut on[k],
+                &grads,
+                m,
+                v,
+                schedule.at(step),
+                step,
+                &cfg,
+            )
+            .unwrap();
         }
     }
     for (what, a, b) in [
@@ -515,11 +618,20 @@ fn bad_adam_input_is_refused() {
         assert!(refused(run(&nan, &zeros, lrs, 1, &cfg)), "NaN gradient");
         let mut short = p.clone();
         short.quats.pop();
-        assert!(refused(run(&short, &zeros, lrs, 1, &cfg)), "short gradient group");
-        assert!(refused(run(&p, &gaussians(2, 1, 1.0), lrs, 1, &cfg)), "m of another size");
+        assert!(
+            refused(run(&short, &zeros, lrs, 1, &cfg)),
+            "short gradient group"
+        );
+        assert!(
+            refused(run(&p, &gaussians(2, 1, 1.0), lrs, 1, &cfg)),
+            "m of another size"
+        );
         let mut negative = lrs;
         negative[3] = -1.0;
-        assert!(refused(run(&p, &zeros, negative, 1, &cfg)), "negative learning rate");
+        assert!(
+            refused(run(&p, &zeros, negative, 1, &cfg)),
+            "negative learning rate"
+        );
         let bad = AdamConfig { beta2: 1.0, ..cfg };
         assert!(refused(run(&p, &zeros, lrs, 1, &bad)), "beta2 = 1");
         assert!(run(&p, &zeros, lrs, 1, &cfg).is_ok());
@@ -536,14 +648,20 @@ fn learning_rates_follow_the_original_schedule() {
     let first = lr.at(0);
     assert!(close(first[0], 1.6e-4 * scale as f64), "{}", first[0]);
     assert!(close(lr.at(30_000)[0], 1.6e-6 * scale as f64));
-    assert!(close(lr.at(90_000)[0], 1.6e-6 * scale as f64), "clamped past max_steps");
+    assert!(
+        close(lr.at(90_000)[0], 1.6e-6 * scale as f64),
+        "clamped past max_steps"
+    );
     // Log-linear: the midpoint is the geometric mean, a quarter in is
     // init^(3/4) final^(1/4), and each step multiplies by the same factor.
     let (a, b) = (1.6e-4 * scale as f64, 1.6e-6 * scale as f64);
     assert!(close(lr.at(15_000)[0], (a * b).sqrt()));
     assert!(close(lr.at(7_500)[0], a.powf(0.75) * b.powf(0.25)));
     let ratio = lr.at(1001)[0] as f64 / lr.at(1000)[0] as f64;
-    assert!((ratio - (b / a).powf(1.0 / 30_000.0)).abs() < 1e-6, "{ratio}");
+    assert!(
+        (ratio - (b / a).powf(1.0 / 30_000.0)).abs() < 1e-6,
+        "{ratio}"
+    );
     // The other groups are constant, at the original's values.
     for step in [0, 1, 12_345, 30_000] {
         let r = lr.at(step);

@@ -58,7 +58,7 @@ impl Default for AdamConfig {
 impl AdamConfig {
     fn check(&self) -> Result<()> {
         let unit = |b: f32| (0.0..1.0).contains(&b);
-        if !unit(self.beta1) || !unit(self.beta2) || !(self.eps.is_finite() && self.eps > 0.0) {
+        if !(unit(self.beta1) && unit(self.beta2) && self.eps.is_finite() && self.eps > 0.0) {
             return Err(Error::InvalidArgument(format!(
                 "Adam {self:?}: betas must be within [0, 1) and eps finite and positive"
             )));
@@ -91,7 +91,15 @@ fn check_step(lr: f32, step: u32, cfg: &AdamConfig) -> Result<()> {
 
 /// One parameter's update, f32 in the device's order.
 #[inline]
-fn update(p: &mut f32, g: f32, m: &mut f32, v: &mut f32, step_size: f32, bias2_sqrt: f32, cfg: &AdamConfig) {
+fn update(
+    p: &mut f32,
+    g: f32,
+    m: &mut f32,
+    v: &mut f32,
+    step_size: f32,
+    bias2_sqrt: f32,
+    cfg: &AdamConfig,
+) {
     let g = g.clamp(-GRAD_LIMIT, GRAD_LIMIT);
     *m = cfg.beta1 * *m + (1.0 - cfg.beta1) * g;
     *v = cfg.beta2 * *v + (1.0 - cfg.beta2) * g * g;
@@ -284,7 +292,9 @@ pub fn step_gaussians(
     match compute {
         Compute::Cpu => {
             let (p, g, mm, vv) = (flat_mut(params), flat(grads), flat_mut(m), flat_mut(v));
-            for (k, ((p, g), (mm, vv))) in p.into_iter().zip(g).zip(mm.into_iter().zip(vv)).enumerate() {
+            for (k, ((p, g), (mm, vv))) in
+                p.into_iter().zip(g).zip(mm.into_iter().zip(vv)).enumerate()
+            {
                 adam_reference(p, g, mm, vv, lrs[k], step, cfg);
             }
             Ok(())
@@ -310,7 +320,11 @@ fn step_gaussians_gpu(
     let dv = DeviceGaussians::upload(ctx, "adam v", v)?;
     let mut batch = ctx.batch("splat_adam");
     record_gaussians(&mut batch, &dp, &dg, &dm, &dv, lrs, step, cfg)?;
-    let (rp, rm, rv) = (dp.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+    let (rp, rm, rv) = (
+        dp.read(&mut batch),
+        dm.read(&mut batch),
+        dv.read(&mut batch),
+    );
     let back = batch.finish()?;
     *params = rp.decode(&back);
     *m = rm.decode(&back);
@@ -344,7 +358,9 @@ pub mod cases {
         let param: Vec<f32> = (0..n).map(|i| signed(w[i]) * 1e-2).collect();
         let mut grad: Vec<f32> = (0..n).map(|i| signed(w[n + i]) * 1e-3).collect();
         let mut m: Vec<f32> = (0..n).map(|i| signed(w[2 * n + i]) * 1e-4).collect();
-        let mut v: Vec<f32> = (0..n).map(|i| (signed(w[3 * n + i]) * 1e-4).powi(2)).collect();
+        let mut v: Vec<f32> = (0..n)
+            .map(|i| (signed(w[3 * n + i]) * 1e-4).powi(2))
+            .collect();
         match data {
             "random" => {}
             "extremes" => {
@@ -400,7 +416,12 @@ pub mod cases {
         let up = |label: &str, x: &[f32]| -> Result<TrackedBuffer> {
             ctx.upload_bytes(label, bytemuck::cast_slice(x))
         };
-        let (dp, dg, dm, dv) = (up("p", &param)?, up("g", &grad)?, up("m", &m)?, up("v", &v)?);
+        let (dp, dg, dm, dv) = (
+            up("p", &param)?,
+            up("g", &grad)?,
+            up("m", &m)?,
+            up("v", &v)?,
+        );
         let mut batch = ctx.batch("adam conformance");
         for s in 1..=steps {
             record(&mut batch, &dp, &dg, &dm, &dv, n, lr, s, &cfg)?;
@@ -416,7 +437,11 @@ pub mod cases {
         for s in 1..=steps {
             adam_reference(&mut wp, &grad, &mut wm, &mut wv, lr, s, &cfg);
         }
-        for (what, g, w) in [("param", &got[0], &wp), ("m", &got[1], &wm), ("v", &got[2], &wv)] {
+        for (what, g, w) in [
+            ("param", &got[0], &wp),
+            ("m", &got[1], &wm),
+            ("v", &got[2], &wv),
+        ] {
             if g.len() != w.len() {
                 report.mismatch = Some(format!("{what}: {} floats for {}", g.len(), w.len()));
                 break;

@@ -146,7 +146,13 @@ fn check_image(what: &str, image: &[f32], n: u64, width: u32, height: u32) -> Re
     Ok(())
 }
 
-fn check_inputs(render: &[f32], target: &[f32], width: u32, height: u32, lambda: f32) -> Result<u64> {
+fn check_inputs(
+    render: &[f32],
+    target: &[f32],
+    width: u32,
+    height: u32,
+    lambda: f32,
+) -> Result<u64> {
     let n = check_size(width, height)?;
     check_lambda(lambda)?;
     check_image("render", render, n, width, height)?;
@@ -158,7 +164,12 @@ fn check_inputs(render: &[f32], target: &[f32], width: u32, height: u32, lambda:
 
 /// One channel of an image as an f64 plane, row-major.
 fn plane(image: &[f32], c: usize, f: impl Fn(f64) -> f64 + Sync) -> Vec<f64> {
-    image.iter().skip(c).step_by(3).map(|&x| f(x as f64)).collect()
+    image
+        .iter()
+        .skip(c)
+        .step_by(3)
+        .map(|&x| f(x as f64))
+        .collect()
 }
 
 /// `G * src` for a `w x h` plane: the separable window along x then y,
@@ -203,7 +214,8 @@ pub fn ssim_terms(mu_r: f64, mu_t: f64, e_rr: f64, e_tt: f64, e_rt: f64) -> (f64
     let b_den = (e_rr - mu_r * mu_r) + (e_tt - mu_t * mu_t) + SSIM_C2;
     let a = (2.0 * mu_r * mu_t + SSIM_C1) / a_den;
     let b = (2.0 * (e_rt - mu_r * mu_t) + SSIM_C2) / b_den;
-    let d_mu = b * (2.0 * mu_t - 2.0 * a * mu_r) / a_den + a * (2.0 * b * mu_r - 2.0 * mu_t) / b_den;
+    let d_mu =
+        b * (2.0 * mu_t - 2.0 * a * mu_r) / a_den + a * (2.0 * b * mu_r - 2.0 * mu_t) / b_den;
     (a * b, [d_mu, -a * b / b_den, 2.0 * a / b_den])
 }
 
@@ -288,7 +300,12 @@ pub fn loss_reference(
     let l1_rows: Vec<f64> = render
         .par_chunks(3 * w)
         .zip(target.par_chunks(3 * w))
-        .map(|(a, b)| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum())
+        .map(|(a, b)| {
+            a.iter()
+                .zip(b)
+                .map(|(&x, &y)| (x as f64 - y as f64).abs())
+                .sum()
+        })
         .collect();
     let l1 = l1_rows.iter().sum::<f64>() / n as f64;
     let inv_n = 1.0 / n as f64;
@@ -372,11 +389,7 @@ impl LossBuffers {
                 plane("rows tt")?,
                 plane("rows rt")?,
             ],
-            grads: [
-                plane("dS/dmu_r")?,
-                plane("dS/dE_rr")?,
-                plane("dS/dE_rt")?,
-            ],
+            grads: [plane("dS/dmu_r")?, plane("dS/dE_rr")?, plane("dS/dE_rt")?],
             partials: make("partial sums", groups * 2 * 4)?,
             totals: make("totals", 16)?,
         })
@@ -573,7 +586,8 @@ pub mod cases {
                     .map(|e| {
                         let (p, c) = (e / 3, e % 3);
                         let (x, y) = ((p % width as usize) as f32, (p / width as usize) as f32);
-                        let smooth = 0.5 + 0.3 * (0.11 * x + 0.7 * c as f32).sin() * (0.07 * y).cos();
+                        let smooth =
+                            0.5 + 0.3 * (0.11 * x + 0.7 * c as f32).sin() * (0.07 * y).cos();
                         (smooth + 0.2 * (unit(a[e]) - 0.5)).clamp(0.0, 1.0)
                     })
                     .collect();
@@ -588,7 +602,13 @@ pub mod cases {
                 let bit = |w: u32| if w & 0x100 != 0 { 1.0 } else { 0.0 };
                 let target: Vec<f32> = a.iter().map(|&w| bit(w)).collect();
                 let render = (0..n as usize)
-                    .map(|e| if (e / 3) % 3 == 0 { target[e] } else { bit(b[e]) })
+                    .map(|e| {
+                        if (e / 3) % 3 == 0 {
+                            target[e]
+                        } else {
+                            bit(b[e])
+                        }
+                    })
                     .collect();
                 Ok((render, target))
             }
@@ -657,25 +677,32 @@ pub mod cases {
             elements: n / 3,
             compared: n + 3,
             // Channels at 0 or 1, and pixels equal in both images.
-            extreme_share: share_of(
-                &render.iter().zip(&target).collect::<Vec<_>>(),
-                |(r, t)| **r == 0.0 || **r == 1.0 || r == t,
-            ),
+            extreme_share: share_of(&render.iter().zip(&target).collect::<Vec<_>>(), |(r, t)| {
+                **r == 0.0 || **r == 1.0 || r == t
+            }),
             ..Default::default()
         };
         // 1 / N: the size of the L1 term's gradient, the natural unit.
         let (err, at) = gradient_error(&got.v_render, &want.v_render, 1.0 / n as f64);
         let weight = lambda as f64;
         for (what, g, w, tol) in [
-            ("loss", got.loss, want.loss, weight * SSIM_TOLERANCE + L1_TOLERANCE * want.loss),
+            (
+                "loss",
+                got.loss,
+                want.loss,
+                weight * SSIM_TOLERANCE + L1_TOLERANCE * want.loss,
+            ),
             ("l1", got.l1, want.l1, L1_TOLERANCE * want.l1),
             ("ssim", got.ssim, want.ssim, SSIM_TOLERANCE),
         ] {
-            if !((g - w).abs() <= tol) {
+            // Written so that NaN fails.
+            let within = (g - w).abs() <= tol;
+            if !within {
                 report.mismatch = Some(format!("{what} {g} vs reference {w}"));
             }
         }
-        if report.mismatch.is_none() && !(err <= GRADIENT_TOLERANCE) {
+        let gradient_within = err <= GRADIENT_TOLERANCE;
+        if report.mismatch.is_none() && !gradient_within {
             report.mismatch = Some(format!(
                 "dL/dr element {at}: {:?} vs reference {:?} ({err:.2e} of the largest |dL/dr|)",
                 got.v_render.get(at),
