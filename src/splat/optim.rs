@@ -13,7 +13,9 @@
 //! means follow `utils/general_utils.get_expon_lr_func` with
 //! `lr_delay_steps` left at 0, so the delay multiplier has no effect and the
 //! schedule is a pure log-linear decay, clamped at `max_steps`. Older
-//! versions of that file had `opacity_lr = 0.05`; the current one halves it.
+//! versions of `arguments/__init__.py` (before the exposure parameters)
+//! had `opacity_lr = 0.05`, and one `scaling_lr = 0.001`; these are the
+//! values of the version that goes with the current `gaussian_model.py`.
 
 use super::device::GROUP_NAMES;
 
