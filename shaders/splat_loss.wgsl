@@ -71,6 +71,7 @@ struct Params {
 
 var<workgroup> sum_s: array<f32, 256>;
 var<workgroup> sum_l1: array<f32, 256>;
+var<workgroup> sum_sq: array<f32, 256>;
 
 fn weight(k: i32) -> f32 {
     let a = u32(abs(k));
@@ -85,6 +86,7 @@ fn tree_sum(lid: u32) {
         if lid < half {
             sum_s[lid] = sum_s[lid] + sum_s[lid + half];
             sum_l1[lid] = sum_l1[lid] + sum_l1[lid + half];
+            sum_sq[lid] = sum_sq[lid] + sum_sq[lid + half];
         }
         workgroupBarrier();
     }
@@ -134,6 +136,7 @@ fn blur_cols_fwd(
     let n = params.elements;
     var s = 0.0;
     var l1 = 0.0;
+    var sq = 0.0;
     if e < n {
         let stride = 3u * params.width;
         let y = i32(e / stride);
@@ -162,15 +165,20 @@ fn blur_cols_fwd(
         grad_mu[e] = b * (2.0 * mu_t - 2.0 * a * mu_r) / a_den + a * (2.0 * b * mu_r - 2.0 * mu_t) / b_den;
         grad_rr[e] = -a * b / b_den;
         grad_rt[e] = 2.0 * a / b_den;
-        l1 = abs(render[e] - truth[e]);
+        let d = render[e] - truth[e];
+        l1 = abs(d);
+        // The squared error, for the training view's PSNR in the log.
+        sq = d * d;
     }
     sum_s[lid] = s;
     sum_l1[lid] = l1;
+    sum_sq[lid] = sq;
     tree_sum(lid);
     // A folded grid launches a few groups past the last: they write nothing.
     if lid == 0u && group < params.groups {
-        partials[2u * group] = sum_s[0];
-        partials[2u * group + 1u] = sum_l1[0];
+        partials[3u * group] = sum_s[0];
+        partials[3u * group + 1u] = sum_l1[0];
+        partials[3u * group + 2u] = sum_sq[0];
     }
 }
 
@@ -234,12 +242,15 @@ fn blur_cols_bwd(
 fn reduce(@builtin(local_invocation_index) lid: u32) {
     var s = 0.0;
     var l1 = 0.0;
+    var sq = 0.0;
     for (var g = lid; g < params.groups; g = g + WG) {
-        s = s + partials[2u * g];
-        l1 = l1 + partials[2u * g + 1u];
+        s = s + partials[3u * g];
+        l1 = l1 + partials[3u * g + 1u];
+        sq = sq + partials[3u * g + 2u];
     }
     sum_s[lid] = s;
     sum_l1[lid] = l1;
+    sum_sq[lid] = sq;
     tree_sum(lid);
     if lid == 0u {
         let ssim = sum_s[0] * params.inv_elements;
@@ -247,6 +258,6 @@ fn reduce(@builtin(local_invocation_index) lid: u32) {
         totals[0] = (1.0 - params.lambda) * l1_mean + params.lambda * (1.0 - ssim);
         totals[1] = l1_mean;
         totals[2] = ssim;
-        totals[3] = 0.0;
+        totals[3] = sum_sq[0] * params.inv_elements;
     }
 }

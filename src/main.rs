@@ -803,8 +803,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             checkpoints,
             white_background,
         } => {
-            let absolute =
-                |p: &std::path::Path| std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e));
+            let absolute = |p: &std::path::Path| {
+                std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e))
+            };
             let stage = stages::train::TrainDatasetStage {
                 dataset: absolute(&dataset)?,
                 init: match init {
@@ -844,7 +845,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             downscale,
             split,
             white_background,
-        } => eval_command(&compute, model, dataset, out, downscale, split, white_background, false)?,
+        } => eval_command(
+            &compute,
+            model,
+            dataset,
+            out,
+            downscale,
+            split,
+            white_background,
+            false,
+        )?,
         Command::Render {
             model,
             dataset,

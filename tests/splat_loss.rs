@@ -366,6 +366,18 @@ fn device_loss_matches_the_reference_and_buffers_are_reusable() {
             want.ssim
         );
         assert!((totals.l1 - want.l1).abs() < 1e-5 * want.l1);
+        assert!(
+            (totals.mse - want.mse).abs() < 1e-5 * want.mse,
+            "{totals:?} vs {}",
+            want.mse
+        );
+        let direct: f64 = render
+            .iter()
+            .zip(&target)
+            .map(|(&a, &b)| (a as f64 - b as f64).powi(2))
+            .sum::<f64>()
+            / n as f64;
+        assert!((want.mse - direct).abs() <= 1e-12 * direct);
         let (err, at) = gradient_error(&back.floats(grad), &want.v_render, 1.0 / n as f64);
         assert!(
             err < 2e-4,

@@ -32,8 +32,10 @@ fn truth() -> Gaussians {
         let a = i as f32 * 2.399_963; // golden angle: spread on a sphere
         let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
         let r = (1.0 - z * z).sqrt();
-        g.means.push([0.6 * r * a.cos(), 0.6 * r * a.sin(), 0.6 * z]);
-        g.log_scales.push([(-2.0f32).max(-2.5 + 0.02 * i as f32), -2.2, -2.4]);
+        g.means
+            .push([0.6 * r * a.cos(), 0.6 * r * a.sin(), 0.6 * z]);
+        g.log_scales
+            .push([(-2.0f32).max(-2.5 + 0.02 * i as f32), -2.2, -2.4]);
         g.quats.push([1.0, 0.1 * (i % 3) as f32, 0.0, 0.05]);
         g.opacity_logits.push(2.0);
         let c = [(i % 3) as f32, ((i + 1) % 3) as f32, ((i + 2) % 3) as f32];
@@ -89,7 +91,11 @@ fn write_dataset(dir: &Path) {
     std::fs::create_dir_all(dir.join("images")).unwrap();
     for k in 0..VIEWS {
         let a = k as f64 / VIEWS as f64 * std::f64::consts::TAU;
-        let pose = look_at(DVec3::new(3.0 * a.cos(), 3.0 * a.sin(), 0.8 * (2.0 * a).sin()));
+        let pose = look_at(DVec3::new(
+            3.0 * a.cos(),
+            3.0 * a.sin(),
+            0.8 * (2.0 * a).sin(),
+        ));
         let name = format!("view_{k:02}.png");
         let view = omnisplat::splat::View {
             name: name.clone(),
@@ -116,7 +122,11 @@ fn write_dataset(dir: &Path) {
             i as u64 + 1,
             colmap::Point3D {
                 id: i as u64 + 1,
-                xyz: DVec3::new(m[0] as f64 + jitter(0), m[1] as f64 + jitter(1), m[2] as f64 + jitter(2)),
+                xyz: DVec3::new(
+                    m[0] as f64 + jitter(0),
+                    m[1] as f64 + jitter(1),
+                    m[2] as f64 + jitter(2),
+                ),
                 rgb: [128, 128, 128],
                 error: -1.0,
                 track: Vec::new(),
@@ -142,7 +152,15 @@ fn params(iterations: u32) -> TrainParams {
 fn train(compute: &Compute, data: &Dataset, iterations: u32) -> (f64, f64, Model) {
     let (train, _) = data.split(Split::Llff8).unwrap();
     let init = Model::from_points(compute, &data.points, &data.colours, 1).unwrap();
-    let mut t = Trainer::new(compute, &data.views, train, init, params(iterations), data.spatial_scale()).unwrap();
+    let mut t = Trainer::new(
+        compute,
+        &data.views,
+        train,
+        init,
+        params(iterations),
+        data.spatial_scale(),
+    )
+    .unwrap();
     let mut losses = Vec::new();
     for _ in 0..iterations {
         if let Some(row) = t.step().unwrap() {
@@ -187,7 +205,10 @@ fn same_seed_same_model_and_gpu_agrees_with_cpu() {
     if let Some(gpu) = common::gpu_or_skip("trainer GPU vs CPU") {
         let (g0, g1, g) = train(&gpu, &data, 20);
         let (_, _, g2) = train(&gpu, &data, 20);
-        assert_eq!(g.gaussians, g2.gaussians, "two GPU runs with one seed differ");
+        assert_eq!(
+            g.gaussians, g2.gaussians,
+            "two GPU runs with one seed differ"
+        );
         assert!(g1 < g0, "GPU loss did not fall: {g0} -> {g1}");
         // f32 kernels against f64 references, 20 Adam steps: the means stay
         // within a small fraction of the scene (Adam moves each parameter by
@@ -201,7 +222,12 @@ fn same_seed_same_model_and_gpu_agrees_with_cpu() {
             .fold(0.0f32, f32::max);
         assert!(worst < 2e-3, "GPU and CPU means differ by {worst}");
         let psnr = |m: &Model| held_out_psnr(&Compute::Cpu, &data, m);
-        assert!((psnr(&a) - psnr(&g)).abs() < 0.2, "{} vs {}", psnr(&a), psnr(&g));
+        assert!(
+            (psnr(&a) - psnr(&g)).abs() < 0.2,
+            "{} vs {}",
+            psnr(&a),
+            psnr(&g)
+        );
     }
 }
 
@@ -232,7 +258,10 @@ fn keyframe_split_holds_out_whole_centre_groups() {
     let tmp = tempfile::tempdir().unwrap();
     write_dataset(tmp.path());
     let mut data = Dataset::load(tmp.path(), 2).unwrap();
-    assert_eq!((data.views[0].camera.width, data.views[0].camera.height), (W / 2, H / 2));
+    assert_eq!(
+        (data.views[0].camera.width, data.views[0].camera.height),
+        (W / 2, H / 2)
+    );
     assert_eq!(data.views[0].camera.fx, 18.0);
     // Pretend views come in pairs sharing a centre (two faces per keyframe).
     for (i, v) in data.views.iter_mut().enumerate() {
@@ -258,12 +287,27 @@ fn cli_train_eval_render() {
             .args(args)
             .output()
             .unwrap();
-        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         String::from_utf8_lossy(&o.stdout).into_owned()
     };
     let d = data.to_str().unwrap();
     let m = out.to_str().unwrap();
-    run(&["train", d, "--out", m, "--iterations", "60", "--checkpoints", "30", "--split", "llff8"]);
+    run(&[
+        "train",
+        d,
+        "--out",
+        m,
+        "--iterations",
+        "60",
+        "--checkpoints",
+        "30",
+        "--split",
+        "llff8",
+    ]);
     for f in [
         "point_cloud/iteration_30/point_cloud.ply",
         "point_cloud/iteration_60/point_cloud.ply",
@@ -281,7 +325,15 @@ fn cli_train_eval_render() {
         serde_json::from_slice(&std::fs::read(out.join("stage.json")).unwrap()).unwrap();
     let train_psnr = record["counts"]["test_psnr"].as_f64().unwrap();
     let ev = tmp.path().join("eval");
-    run(&["eval", m, d, "--out", ev.to_str().unwrap(), "--split", "llff8"]);
+    run(&[
+        "eval",
+        m,
+        d,
+        "--out",
+        ev.to_str().unwrap(),
+        "--split",
+        "llff8",
+    ]);
     let record: serde_json::Value =
         serde_json::from_slice(&std::fs::read(ev.join("stage.json")).unwrap()).unwrap();
     assert_eq!(record["counts"]["views"], 2);
@@ -346,7 +398,12 @@ fn chain_gradient_matches_finite_differences() {
     let splats = splat_project_fwd::project_reference(&g, &cam, degree);
     assert!(splats.iter().all(|s| s.extent != [0.0, 0.0]), "all in view");
     for s in &splats {
-        for (x, y) in [(0.5, 0.5), (W as f64 - 0.5, 0.5), (0.5, H as f64 - 0.5), (W as f64 - 0.5, H as f64 - 0.5)] {
+        for (x, y) in [
+            (0.5, 0.5),
+            (W as f64 - 0.5, 0.5),
+            (0.5, H as f64 - 0.5),
+            (W as f64 - 0.5, H as f64 - 0.5),
+        ] {
             let a = splat_raster_fwd::alpha_at(s, x, y);
             assert!(a > 3.0 / 255.0 && a < 0.9, "alpha {a} at a corner");
         }
@@ -370,7 +427,10 @@ fn chain_gradient_matches_finite_differences() {
         v
     }
     let mut grad = grad;
-    let analytic: Vec<(&str, f64)> = slots(&mut grad).into_iter().map(|(n, x)| (n, *x as f64)).collect();
+    let analytic: Vec<(&str, f64)> = slots(&mut grad)
+        .into_iter()
+        .map(|(n, x)| (n, *x as f64))
+        .collect();
     let n_params = analytic.len();
     let scale = analytic.iter().map(|a| a.1.abs()).fold(0.0, f64::max);
     let (mut checked, mut worst) = (0, 0.0f64);
@@ -388,7 +448,10 @@ fn chain_gradient_matches_finite_differences() {
             checked += 1;
         }
         worst = worst.max(err);
-        assert!(err < 2e-2, "{name} #{k}: analytic {a}, finite difference {fd}");
+        assert!(
+            err < 2e-2,
+            "{name} #{k}: analytic {a}, finite difference {fd}"
+        );
     }
     eprintln!("{checked} non-trivial of {n_params} parameters, worst relative error {worst:.2e}");
     assert!(checked >= 40, "only {checked} parameters carry a gradient");

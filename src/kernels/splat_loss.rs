@@ -79,16 +79,21 @@ pub struct LossOutput {
     pub l1: f64,
     /// Mean of the SSIM map over pixels and channels.
     pub ssim: f64,
+    /// Mean squared error over pixel channels (for PSNR; not in the loss).
+    pub mse: f64,
     /// dL/d(render), interleaved RGB like the images.
     pub v_render: Vec<f32>,
 }
 
-/// (loss, l1, ssim) as the device leaves them in [`LossBuffers::totals`].
+/// (loss, l1, ssim, mse) as the device leaves them in [`LossBuffers::totals`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossTotals {
     pub loss: f64,
     pub l1: f64,
     pub ssim: f64,
+    /// Mean squared error over pixel channels: not part of the loss, but
+    /// what the training view's PSNR is (the log and the progress bar).
+    pub mse: f64,
 }
 
 /// The normalised 1D Gaussian of the SSIM window at offsets 0..=5 (the
@@ -308,6 +313,12 @@ pub fn loss_reference(
         })
         .collect();
     let l1 = l1_rows.iter().sum::<f64>() / n as f64;
+    let mse = render
+        .par_iter()
+        .zip(target.par_iter())
+        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
+        .sum::<f64>()
+        / n as f64;
     let inv_n = 1.0 / n as f64;
     let v_render = (0..n)
         .into_par_iter()
@@ -328,6 +339,7 @@ pub fn loss_reference(
         loss: (1.0 - lambda) * l1 + lambda * (1.0 - ssim),
         l1,
         ssim,
+        mse,
         v_render,
     }
 }
@@ -390,7 +402,7 @@ impl LossBuffers {
                 plane("rows rt")?,
             ],
             grads: [plane("dS/dmu_r")?, plane("dS/dE_rr")?, plane("dS/dE_rt")?],
-            partials: make("partial sums", groups * 2 * 4)?,
+            partials: make("partial sums", groups * 3 * 4)?,
             totals: make("totals", 16)?,
         })
     }
@@ -403,14 +415,14 @@ impl LossBuffers {
         self.height
     }
 
-    /// Four floats: loss, l1, ssim, 0, as the last [`record`] left them.
+    /// Four floats: loss, l1, ssim, mse, as the last [`record`] left them.
     pub fn totals(&self) -> &TrackedBuffer {
         &self.totals
     }
 
     /// Ask `batch` for the totals; decode with [`LossBuffers::decode_totals`].
     pub fn read_totals(&self, batch: &mut Batch<'_>) -> ReadSlot {
-        batch.read(&self.totals, 0, 12)
+        batch.read(&self.totals, 0, 16)
     }
 
     pub fn decode_totals(back: &Readback, slot: ReadSlot) -> LossTotals {
@@ -419,6 +431,7 @@ impl LossBuffers {
             loss: f[0] as f64,
             l1: f[1] as f64,
             ssim: f[2] as f64,
+            mse: f[3] as f64,
         }
     }
 
@@ -554,6 +567,7 @@ fn run_gpu(
         loss: sums.loss,
         l1: sums.l1,
         ssim: sums.ssim,
+        mse: sums.mse,
         v_render: back.floats(grad),
     })
 }
@@ -693,6 +707,7 @@ pub mod cases {
                 weight * SSIM_TOLERANCE + L1_TOLERANCE * want.loss,
             ),
             ("l1", got.l1, want.l1, L1_TOLERANCE * want.l1),
+            ("mse", got.mse, want.mse, L1_TOLERANCE * want.mse),
             ("ssim", got.ssim, want.ssim, SSIM_TOLERANCE),
         ] {
             // Written so that NaN fails.

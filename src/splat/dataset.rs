@@ -76,18 +76,26 @@ impl Dataset {
     /// downscaled by `downscale` (≥ 1).
     pub fn load(dir: &Path, downscale: u32) -> Result<Dataset> {
         if downscale == 0 {
-            return Err(Error::InvalidArgument("downscale factor must be ≥ 1".into()));
+            return Err(Error::InvalidArgument(
+                "downscale factor must be ≥ 1".into(),
+            ));
         }
         let sparse = dir.join("sparse").join("0");
         if !sparse.is_dir() {
-            return Err(Error::bad_file(dir, "not a COLMAP dataset: no sparse/0 folder"));
+            return Err(Error::bad_file(
+                dir,
+                "not a COLMAP dataset: no sparse/0 folder",
+            ));
         }
         let model = colmap::read(&sparse)?;
         model
             .validate()
             .map_err(|e| Error::bad_file(&sparse, format!("inconsistent model: {e}")))?;
         if model.images.is_empty() {
-            return Err(Error::bad_file(&sparse, "the model has no registered images"));
+            return Err(Error::bad_file(
+                &sparse,
+                "the model has no registered images",
+            ));
         }
         let mut images: Vec<&colmap::Image> = model.images.values().collect();
         images.sort_by(|a, b| a.name.cmp(&b.name));
@@ -158,7 +166,10 @@ impl Dataset {
         }
         let radius = centres
             .iter()
-            .map(|c| ((c[0] - mean[0]).powi(2) + (c[1] - mean[1]).powi(2) + (c[2] - mean[2]).powi(2)).sqrt())
+            .map(|c| {
+                ((c[0] - mean[0]).powi(2) + (c[1] - mean[1]).powi(2) + (c[2] - mean[2]).powi(2))
+                    .sqrt()
+            })
             .fold(0.0f32, f32::max);
         // A single camera (or all at one centre) still needs a scale.
         1.1 * if radius > 0.0 { radius } else { 1.0 }
@@ -175,11 +186,16 @@ fn group_by_centre(centres: &[glam::DVec3]) -> Vec<usize> {
     let mut firsts: Vec<glam::DVec3> = Vec::new();
     centres
         .iter()
-        .map(|c| match firsts.iter().position(|f| (*f - *c).length() <= SAME_CENTRE * extent) {
-            Some(g) => g,
-            None => {
-                firsts.push(*c);
-                firsts.len() - 1
+        .map(|c| {
+            match firsts
+                .iter()
+                .position(|f| (*f - *c).length() <= SAME_CENTRE * extent)
+            {
+                Some(g) => g,
+                None => {
+                    firsts.push(*c);
+                    firsts.len() - 1
+                }
             }
         })
         .collect()
@@ -190,19 +206,30 @@ fn pinhole(cam: &colmap::Camera, im: &colmap::Image, sparse: &Path) -> Result<Ca
         CameraModel::Pinhole => (cam.params[0], cam.params[1], cam.params[2], cam.params[3]),
         CameraModel::SimplePinhole => (cam.params[0], cam.params[0], cam.params[1], cam.params[2]),
     };
-    if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite())
+    if !(fx > 0.0
+        && fy > 0.0
+        && fx.is_finite()
+        && fy.is_finite()
+        && cx.is_finite()
+        && cy.is_finite())
         || cam.width == 0
         || cam.height == 0
     {
         return Err(Error::bad_file(
             sparse,
-            format!("camera {} of image {}: bad intrinsics {:?}", cam.id, im.name, cam.params),
+            format!(
+                "camera {} of image {}: bad intrinsics {:?}",
+                cam.id, im.name, cam.params
+            ),
         ));
     }
     let r = glam::DMat3::from_quat(im.cam_from_world.rotation);
     let t = im.cam_from_world.translation;
     if !(r.is_finite() && t.is_finite()) {
-        return Err(Error::bad_file(sparse, format!("image {}: pose is not finite", im.name)));
+        return Err(Error::bad_file(
+            sparse,
+            format!("image {}: pose is not finite", im.name),
+        ));
     }
     let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
     Ok(Camera {
@@ -233,7 +260,10 @@ fn read_view_image(path: &Path, camera: Camera, r: u32) -> Result<(Camera, Vec<f
     if w == 0 || h == 0 {
         return Err(Error::bad_file(
             path,
-            format!("downscaling {}×{} by {r} leaves no pixels", camera.width, camera.height),
+            format!(
+                "downscaling {}×{} by {r} leaves no pixels",
+                camera.width, camera.height
+            ),
         ));
     }
     let mut out = vec![0.0f32; 3 * (w * h) as usize];

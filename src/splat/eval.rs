@@ -25,8 +25,14 @@ pub struct ViewScore {
 }
 
 /// Render `view` with `model` at its full degree.
-pub fn render(compute: &Compute, model: &Model, view: &View, background: [f32; 3]) -> Result<Vec<f32>> {
-    let splats = splat_project_fwd::project(compute, &model.gaussians, &view.camera, model.sh_degree)?;
+pub fn render(
+    compute: &Compute,
+    model: &Model,
+    view: &View,
+    background: [f32; 3],
+) -> Result<Vec<f32>> {
+    let splats =
+        splat_project_fwd::project(compute, &model.gaussians, &view.camera, model.sh_degree)?;
     Ok(splat_raster_fwd::rasterize(compute, &splats, &view.camera, background)?.image)
 }
 

@@ -12,7 +12,9 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
-use crate::io::gaussian_ply::{read_gaussian_ply, rest_per_channel, write_gaussian_ply, GaussianCloud};
+use crate::io::gaussian_ply::{
+    read_gaussian_ply, rest_per_channel, write_gaussian_ply, GaussianCloud,
+};
 
 use super::types::{Gaussians, MAX_SH_DEGREE, SH_REST};
 

@@ -33,8 +33,8 @@ use crate::synth::rng::Stream;
 use super::dataset::View;
 use super::device::DeviceGaussians;
 use super::model::Model;
-use super::render::Renderer;
 use super::optim::LearningRates;
+use super::render::Renderer;
 use super::types::{Gaussians, MAX_SH_DEGREE};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -74,6 +74,8 @@ pub struct LogRow {
     pub loss: f64,
     pub l1: f64,
     pub ssim: f64,
+    /// PSNR of this iteration's training view (from the loss pass's MSE).
+    pub psnr: f64,
     pub seconds: f64,
 }
 
@@ -133,7 +135,11 @@ impl GpuState {
 
     /// The image buffers for `w × h`, made again only when the size changes.
     fn images(&mut self, w: u32, h: u32) -> Result<&ImageBuffers> {
-        if self.images.as_ref().is_none_or(|b| (b.width, b.height) != (w, h)) {
+        if self
+            .images
+            .as_ref()
+            .is_none_or(|b| (b.width, b.height) != (w, h))
+        {
             let bytes = 12 * w as u64 * h as u64;
             self.images = None;
             self.images = Some(ImageBuffers {
@@ -238,8 +244,8 @@ impl<'a> Trainer<'a> {
         let view = &self.views[self.next_view()];
         self.step += 1;
         let degree = self.degree_at(self.step);
-        let logged = self.step % self.params.log_every.max(1) == 0
-            || self.step == self.params.iterations;
+        let logged =
+            self.step % self.params.log_every.max(1) == 0 || self.step == self.params.iterations;
         let lrs = self.lr.at(self.step);
         let (step, lambda, bg) = (self.step, self.params.lambda_dssim, self.params.background);
         let totals = match &mut self.state {
@@ -248,8 +254,13 @@ impl<'a> Trainer<'a> {
                 let splats = splat_project_fwd::project_reference(gaussians, cam, degree);
                 let bins = splat_intersect::bin_reference(&splats, cam);
                 let out = splat_raster_fwd::rasterize_reference(&splats, &bins, cam, bg);
-                let loss =
-                    splat_loss::loss_reference(&out.image, &view.image, cam.width, cam.height, lambda);
+                let loss = splat_loss::loss_reference(
+                    &out.image,
+                    &view.image,
+                    cam.width,
+                    cam.height,
+                    lambda,
+                );
                 let v_splats = splat_raster_bwd::rasterize_backward_reference(
                     &splats,
                     &bins,
@@ -258,22 +269,36 @@ impl<'a> Trainer<'a> {
                     &out,
                     &loss.v_render,
                 );
-                let grads =
-                    splat_project_bwd::project_backward_reference(gaussians, cam, degree, &v_splats);
-                splat_adam::step_gaussians(&Compute::Cpu, gaussians, &grads, m, v, lrs, step, &self.adam)?;
+                let grads = splat_project_bwd::project_backward_reference(
+                    gaussians, cam, degree, &v_splats,
+                );
+                splat_adam::step_gaussians(
+                    &Compute::Cpu,
+                    gaussians,
+                    &grads,
+                    m,
+                    v,
+                    lrs,
+                    step,
+                    &self.adam,
+                )?;
                 logged.then_some(splat_loss::LossTotals {
                     loss: loss.loss,
                     l1: loss.l1,
                     ssim: loss.ssim,
+                    mse: loss.mse,
                 })
             }
-            State::Gpu(gpu) => gpu_step(gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged)?,
+            State::Gpu(gpu) => {
+                gpu_step(gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged)?
+            }
         };
         Ok(totals.map(|t| LogRow {
             iteration: self.step,
             loss: t.loss,
             l1: t.l1,
             ssim: t.ssim,
+            psnr: -10.0 * t.mse.log10(),
             seconds: self.started.elapsed().as_secs_f64(),
         }))
     }
@@ -340,9 +365,9 @@ fn gpu_step(
     ctx.write_bytes(&images.target, 0, bytemuck::cast_slice(&view.image));
     let mut batch = ctx.batch("train step");
     splat_project_fwd::record(&mut batch, &gpu.params, cam, degree, &gpu.splats)?;
-    let (mut batch, _) = gpu
-        .renderer
-        .forward(batch, &gpu.splats, gpu.params.len, cam, background)?;
+    let (mut batch, _) =
+        gpu.renderer
+            .forward(batch, &gpu.splats, gpu.params.len, cam, background)?;
     splat_loss::record(
         &mut batch,
         &images.loss,
@@ -355,8 +380,24 @@ fn gpu_step(
     )?;
     gpu.renderer
         .backward(&mut batch, &gpu.splats, &images.v_image, &gpu.splat_grads)?;
-    splat_project_bwd::record(&mut batch, &gpu.params, cam, degree, &gpu.splat_grads, &gpu.grads)?;
-    splat_adam::record_gaussians(&mut batch, &gpu.params, &gpu.grads, &gpu.m, &gpu.v, lrs, step, adam)?;
+    splat_project_bwd::record(
+        &mut batch,
+        &gpu.params,
+        cam,
+        degree,
+        &gpu.splat_grads,
+        &gpu.grads,
+    )?;
+    splat_adam::record_gaussians(
+        &mut batch,
+        &gpu.params,
+        &gpu.grads,
+        &gpu.m,
+        &gpu.v,
+        lrs,
+        step,
+        adam,
+    )?;
     if logged {
         let slot = images.loss.read_totals(&mut batch);
         let back = batch.finish()?;
@@ -399,9 +440,10 @@ impl Trainer<'_> {
             state_bytes: gpu.params.bytes() + gpu.grads.bytes() + gpu.m.bytes() + gpu.v.bytes(),
             splat_bytes: gpu.splats.size() + gpu.splat_grads.size(),
             raster_bytes: gpu.renderer.device_bytes(),
-            image_bytes: gpu.images.as_ref().map_or(0, |b| {
-                b.target.size() + b.v_image.size() + b.loss.bytes()
-            }),
+            image_bytes: gpu
+                .images
+                .as_ref()
+                .map_or(0, |b| b.target.size() + b.v_image.size() + b.loss.bytes()),
             intersections: gpu.renderer.intersections() as u64,
         })
     }

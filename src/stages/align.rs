@@ -37,7 +37,7 @@ use crate::align::trajectory::{align_trajectories, TrajectoryAlignParams, Trajec
 use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::geometry::pose::Se3;
-use crate::geometry::similarity::{align_points_rigid, align_points, Sim3};
+use crate::geometry::similarity::{align_points, align_points_rigid, Sim3};
 use crate::io::pointcloud::{read_scan, write_scan, PointCloud, ScanFormat};
 use crate::io::trajectory::{pose_at, read_tum};
 use crate::stages::lidar_map::read_trajectory;

@@ -164,9 +164,9 @@ pub fn train_into(
     for _ in 0..iterations {
         if let Some(row) = trainer.step()? {
             bar.set_message(format!(
-                "loss {:.4} ssim {:.3}, {} Gaussians, peak {} MB",
+                "loss {:.4} psnr {:.2} dB, {} Gaussians, peak {} MB",
                 row.loss,
-                row.ssim,
+                row.psnr,
                 trainer.len(),
                 compute.peak_device_bytes() / 1_000_000
             ));
@@ -188,13 +188,14 @@ pub fn train_into(
     save(writer, &model, iterations)?;
     writer.write_csv(
         &format!("{prefix}train_log.csv"),
-        &["iteration", "loss", "l1", "ssim", "seconds"],
+        &["iteration", "loss", "l1", "ssim", "psnr", "seconds"],
         log.iter().map(|r| {
             vec![
                 r.iteration.to_string(),
                 format!("{:.6}", r.loss),
                 format!("{:.6}", r.l1),
                 format!("{:.6}", r.ssim),
+                format!("{:.4}", r.psnr),
                 format!("{:.3}", r.seconds),
             ]
         }),
@@ -228,7 +229,10 @@ pub fn train_into(
 }
 
 fn png_name(view: &str) -> String {
-    Path::new(view).with_extension("png").to_string_lossy().into_owned()
+    Path::new(view)
+        .with_extension("png")
+        .to_string_lossy()
+        .into_owned()
 }
 
 /// Note the renders [`eval::evaluate`] saved under `dir` (relative to the
@@ -257,13 +261,22 @@ fn write_scores(writer: &mut StageWriter, name: &str, scores: &[ViewScore]) -> R
 }
 
 fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
-    let k = |s: &str| if key.is_empty() { s.to_string() } else { format!("{key}_{s}") };
+    let k = |s: &str| {
+        if key.is_empty() {
+            s.to_string()
+        } else {
+            format!("{key}_{s}")
+        }
+    };
     writer.count(&k("init_gaussians"), r.init_gaussians);
     writer.count(&k("gaussians"), r.gaussians);
     writer.count(&k("train_views"), r.train_views);
     writer.count(&k("test_views"), r.test_views);
     writer.count(&k("iterations"), r.iterations);
-    writer.count(&k("train_seconds"), (r.train_seconds * 1000.0).round() / 1000.0);
+    writer.count(
+        &k("train_seconds"),
+        (r.train_seconds * 1000.0).round() / 1000.0,
+    );
     writer.count(&k("final_loss"), r.final_loss);
     writer.count(&k("test_psnr"), (r.test_psnr * 1e4).round() / 1e4);
     writer.count(&k("test_ssim"), (r.test_ssim * 1e5).round() / 1e5);
@@ -308,7 +321,15 @@ impl Stage for TrainDatasetStage {
     }
 
     fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
-        let r = train_into(ctx.compute, &self.dataset, &self.init, &self.params, "model", "", writer)?;
+        let r = train_into(
+            ctx.compute,
+            &self.dataset,
+            &self.init,
+            &self.params,
+            "model",
+            "",
+            writer,
+        )?;
         count_result(writer, "", &r);
         Ok(())
     }
@@ -323,10 +344,18 @@ fn dataset_files(dir: &Path, init: &Init) -> Result<Vec<PathBuf>> {
         .filter(|p| p.is_file())
         .collect();
     if files.is_empty() {
-        return Err(Error::bad_file(dir, "not a COLMAP dataset: no sparse/0 model files"));
+        return Err(Error::bad_file(
+            dir,
+            "not a COLMAP dataset: no sparse/0 model files",
+        ));
     }
     let model = crate::io::colmap::read(&sparse)?;
-    files.extend(model.images.values().map(|im| dir.join("images").join(&im.name)));
+    files.extend(
+        model
+            .images
+            .values()
+            .map(|im| dir.join("images").join(&im.name)),
+    );
     match init {
         Init::Ply(p) => files.push(p.clone()),
         Init::Dataset => files.extend(Some(dir.join("init.ply")).filter(|p| p.is_file())),
@@ -365,7 +394,15 @@ impl Stage for TrainStage {
                 ));
                 continue;
             }
-            let r = train_into(ctx.compute, &dir, &Init::Dataset, &self.params, v, &format!("{v}/"), writer)?;
+            let r = train_into(
+                ctx.compute,
+                &dir,
+                &Init::Dataset,
+                &self.params,
+                v,
+                &format!("{v}/"),
+                writer,
+            )?;
             count_result(writer, v, &r);
             results.push(r);
         }
@@ -379,7 +416,9 @@ impl Stage for TrainStage {
 
 /// `results.csv` and `results.md`: one row per variant, Δ against vanilla.
 fn write_results(writer: &mut StageWriter, results: &[TrainResult]) -> Result<()> {
-    let vanilla = results.iter().find(|r| r.variant == crate::stages::fuse::VANILLA);
+    let vanilla = results
+        .iter()
+        .find(|r| r.variant == crate::stages::fuse::VANILLA);
     let header = [
         "variant",
         "init_gaussians",
@@ -405,7 +444,11 @@ fn write_results(writer: &mut StageWriter, results: &[TrainResult]) -> Result<()
         ]
     };
     writer.write_csv("results.csv", &header, results.iter().map(row))?;
-    let mut md = format!("| {} |\n|{}\n", header.join(" | "), "---|".repeat(header.len()));
+    let mut md = format!(
+        "| {} |\n|{}\n",
+        header.join(" | "),
+        "---|".repeat(header.len())
+    );
     for r in results {
         md.push_str(&format!("| {} |\n", row(r).join(" | ")));
     }
