@@ -108,3 +108,74 @@ fn erp_index(x: i32, y: i32, w: u32, h: u32) -> u32 {
     let yc = clamp(y, 0, i32(h) - 1);
     return u32(yc) * w + u32(xw);
 }
+
+// ---------- 3D Gaussian Splatting (the splat_* kernels) ----------
+
+// Layout of omnisplat::splat::Splat2d (48 bytes).
+struct Splat2d {
+    mean_x: f32,
+    mean_y: f32,
+    conic_a: f32,
+    conic_b: f32,
+    conic_c: f32,
+    depth: f32,
+    colour_r: f32,
+    colour_g: f32,
+    colour_b: f32,
+    opacity: f32,
+    extent_x: f32,
+    extent_y: f32,
+}
+
+// The rotation of quaternion q = (w, x, y, z), which the caller has
+// normalised (splat_project_fwd and _bwd, as splat::math::quat_to_rotation).
+fn quat_rotation(q: vec4<f32>) -> mat3x3<f32> {
+    let w = q.x;
+    let x = q.y;
+    let y = q.z;
+    let z = q.w;
+    // Columns of the row-major matrix of the reference.
+    return mat3x3<f32>(
+        vec3<f32>(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)),
+        vec3<f32>(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)),
+        vec3<f32>(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)),
+    );
+}
+
+// The SH basis at unit direction d, coefficients 0..16 (those above the
+// degree zero).
+fn sh_basis(degree: u32, d: vec3<f32>) -> array<f32, 16> {
+    var b: array<f32, 16>;
+    let x = d.x;
+    let y = d.y;
+    let z = d.z;
+    b[0] = 0.28209479177387814;
+    if degree >= 1u {
+        b[1] = -0.4886025119029199 * y;
+        b[2] = 0.4886025119029199 * z;
+        b[3] = -0.4886025119029199 * x;
+    }
+    if degree >= 2u {
+        let xx = x * x;
+        let yy = y * y;
+        let zz = z * z;
+        b[4] = 1.0925484305920792 * x * y;
+        b[5] = -1.0925484305920792 * y * z;
+        b[6] = 0.31539156525252005 * (2.0 * zz - xx - yy);
+        b[7] = -1.0925484305920792 * x * z;
+        b[8] = 0.5462742152960396 * (xx - yy);
+    }
+    if degree >= 3u {
+        let xx = x * x;
+        let yy = y * y;
+        let zz = z * z;
+        b[9] = -0.5900435899266435 * y * (3.0 * xx - yy);
+        b[10] = 2.890611442640554 * x * y * z;
+        b[11] = -0.4570457994644658 * y * (4.0 * zz - xx - yy);
+        b[12] = 0.3731763325901154 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy);
+        b[13] = -0.4570457994644658 * x * (4.0 * zz - xx - yy);
+        b[14] = 1.445305721320277 * z * (xx - yy);
+        b[15] = -0.5900435899266435 * x * (xx - 3.0 * yy);
+    }
+    return b;
+}

@@ -42,22 +42,6 @@ struct Params {
     background: vec4<f32>, // rgb, w unused
 }
 
-// Layout of omnisplat::splat::Splat2d (48 bytes).
-struct Splat2d {
-    mean_x: f32,
-    mean_y: f32,
-    conic_a: f32,
-    conic_b: f32,
-    conic_c: f32,
-    depth: f32,
-    colour_r: f32,
-    colour_g: f32,
-    colour_b: f32,
-    opacity: f32,
-    extent_x: f32,
-    extent_y: f32,
-}
-
 @group(0) @binding(0) var<uniform> params: Params;
 // rasterize_backward
 @group(0) @binding(1) var<storage, read> splats: array<Splat2d>;
