@@ -30,6 +30,8 @@ pub mod splat_intersect;
 pub mod splat_raster_bwd;
 pub mod splat_raster_fwd;
 pub mod splat_adam;
+pub mod splat_densify;
+pub mod splat_densify_stats;
 pub mod splat_loss;
 pub mod voxel_grid;
 pub mod wgsl;

@@ -8,6 +8,7 @@
 //! CPU reference.
 
 pub mod dataset;
+pub mod densify;
 pub mod device;
 pub mod eval;
 pub mod math;

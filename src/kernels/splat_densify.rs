@@ -1,0 +1,594 @@
+//! Adaptive density control (the original 3DGS's `densify_and_prune` and
+//! `reset_opacity`): host wrapper of `shaders/splat_densify.wgsl` and the
+//! CPU reference side by side. The schedule, the defaults and the
+//! statistics live in `crate::splat::densify`; this module takes the
+//! decision [`Rules`] of one densification step, already in the stored
+//! parameters' spaces.
+//!
+//! For every Gaussian `i` with mean view-space gradient `g = accum / count`
+//! (0 when it was never visible) and largest log scale `s`:
+//! - *dense* when `g >= grad_threshold` (tested as `accum >= threshold *
+//!   count`, exact on both paths);
+//! - dense and `s <= ln(percent_dense * extent)`: *cloned* (an exact copy:
+//!   the original copies the mean unchanged);
+//! - dense and larger: *split* into `N` children, each with the log scale
+//!   `s - ln(0.8 N)` and a mean `R(q) (exp(log_scale) ⊙ z) + μ`, `z` three
+//!   standard normals hashed from (seed, i, child, axis), and the parent
+//!   is removed;
+//! - then every Gaussian (originals, clones, children) is *pruned* when its
+//!   opacity logit is below `logit(min_opacity)`, or (size prunes on) its
+//!   largest log scale is above `ln(0.1 extent)` or its max screen radius
+//!   above the limit. Clones and children have a zero radius (the
+//!   original's `densification_postfix` resets `max_radii2D`).
+//!
+//! Output order (both paths): the kept originals in their order, then the
+//! kept clones in their parents' order, then the kept children child-major
+//! (child 0 of every kept split parent in order, then child 1, ...), which
+//! is the original's `torch.cat` of clones and `repeat(N, 1)` children
+//! after `prune_points`. Adam moments: kept originals keep theirs, every
+//! new Gaussian starts at zero (`cat_tensors_to_optimizer`).
+//!
+//! The device path is two batches: classify, three predicate scans and the
+//! count, with one wait to read the four counts back (the new length sizes
+//! the new buffers); then route and gather into the new buffers, submitted
+//! without a wait.
+
+use rayon::prelude::*;
+
+use super::prefix_sum::{self, ScanMode};
+use super::wgsl::splat_densify::{Params, SOURCE};
+use crate::error::{Error, Result};
+use crate::gpu::{fold_workgroups, Batch, GpuContext, SegmentedBuffer, TrackedBuffer};
+use crate::splat::device::{DeviceGaussians, GROUP_FLOATS, GROUP_NAMES};
+use crate::splat::math::{normalize_quat, quat_to_rotation};
+use crate::splat::types::{Gaussians, SH_REST};
+
+pub const SHADER: &str = super::wgsl::splat_densify::NAME;
+const WG: u64 = 256;
+
+const MODE_COPY: u32 = 0;
+const MODE_MOMENT: u32 = 1;
+const MODE_SCALES: u32 = 2;
+
+/// One densification step's decisions, in the stored parameters' spaces
+/// (see the module docs). Build with `crate::splat::densify::DensifyParams::rules`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rules {
+    /// Mean view-space gradient (NDC units) from which a Gaussian densifies.
+    pub grad_threshold: f32,
+    /// `ln(percent_dense * extent)`.
+    pub clone_max_log_scale: f32,
+    /// `logit(min_opacity)`.
+    pub prune_logit: f32,
+    /// `ln(0.1 extent)`, or +inf with the size prunes off.
+    pub world_max_log_scale: f32,
+    /// Largest max screen radius kept (px), or +inf.
+    pub screen_max: f32,
+    /// Children per split Gaussian (at least 1).
+    pub split_n: u32,
+    /// `ln(0.8 N)`.
+    pub split_log_shrink: f32,
+    /// Seeds the children's samples.
+    pub seed: u32,
+}
+
+/// How one densification step changed the model. Clones and children the
+/// prune removes are never counted as made: `after = before - pruned -
+/// split + cloned + N * split`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DensifyReport {
+    /// Gaussians before the step.
+    pub before: usize,
+    /// Clones in the result.
+    pub cloned: usize,
+    /// Gaussians replaced by their `N` children (children in the result).
+    pub split: usize,
+    /// Originals removed otherwise (pruned, or split into children that
+    /// were all pruned).
+    pub pruned: usize,
+    pub after: usize,
+}
+
+impl DensifyReport {
+    /// From the device's four counts: kept originals, clones, split
+    /// parents, new length.
+    pub fn from_counts(before: usize, counts: [u32; 4]) -> Self {
+        let [kept, cloned, split, after] = counts.map(|c| c as usize);
+        DensifyReport {
+            before,
+            cloned,
+            split,
+            pruned: before - kept - split,
+            after,
+        }
+    }
+}
+
+/// What happens to one original Gaussian.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Decision {
+    pub clone: bool,
+    pub split: bool,
+    pub keep: bool,
+    pub keep_clone: bool,
+    pub keep_children: bool,
+}
+
+impl Rules {
+    fn check(&self) -> Result<()> {
+        let finite = [
+            self.grad_threshold,
+            self.clone_max_log_scale,
+            self.prune_logit,
+            self.split_log_shrink,
+        ];
+        if finite.iter().any(|x| !x.is_finite())
+            || self.world_max_log_scale.is_nan()
+            || self.screen_max.is_nan()
+            || self.split_n == 0
+        {
+            return Err(Error::InvalidArgument(format!(
+                "densify rules {self:?}: thresholds must be numbers and split_n at least 1"
+            )));
+        }
+        Ok(())
+    }
+
+    fn pruned(&self, logit: f32, max_log_scale: f32, radius: f32) -> bool {
+        logit < self.prune_logit
+            || max_log_scale > self.world_max_log_scale
+            || radius > self.screen_max
+    }
+
+    /// The decision for one Gaussian (the shader's `classify`).
+    pub fn decide(&self, log_scale: [f32; 3], logit: f32, stat: [f32; 3]) -> Decision {
+        let [accum, count, radius] = stat;
+        let s = log_scale[0].max(log_scale[1]).max(log_scale[2]);
+        let dense = count > 0.0 && accum >= self.grad_threshold * count;
+        let big = s > self.clone_max_log_scale;
+        let (split, clone) = (dense && big, dense && !big);
+        Decision {
+            clone,
+            split,
+            keep: !split && !self.pruned(logit, s, radius),
+            keep_clone: clone && !self.pruned(logit, s, 0.0),
+            keep_children: split && !self.pruned(logit, s - self.split_log_shrink, 0.0),
+        }
+    }
+
+    fn params(&self, n: u64, floats: u32, mode: u32, reset_logit: f32) -> Params {
+        Params {
+            n: n as u32,
+            floats,
+            mode,
+            split_n: self.split_n,
+            grad_threshold: self.grad_threshold,
+            clone_max_log_scale: self.clone_max_log_scale,
+            prune_logit: self.prune_logit,
+            world_max_log_scale: self.world_max_log_scale,
+            screen_max: self.screen_max,
+            split_log_shrink: self.split_log_shrink,
+            seed: self.seed,
+            reset_logit,
+        }
+    }
+}
+
+/// 32-bit PCG hash (as the shader's `pcg`).
+pub fn pcg(v: u32) -> u32 {
+    let state = v.wrapping_mul(747_796_405).wrapping_add(2_891_336_453);
+    let word = ((state >> ((state >> 28) + 4)) ^ state).wrapping_mul(277_803_737);
+    (word >> 22) ^ word
+}
+
+fn draw(seed: u32, i: u32, k: u32, axis: u32, j: u32) -> u32 {
+    seed ^ pcg(i ^ pcg(k.wrapping_mul(8).wrapping_add(axis * 2 + j)))
+}
+
+/// The standard normal of child `k` of Gaussian `i` along `axis` (f64 of
+/// the shader's f32 Box-Muller on the same two hashed uniforms).
+pub fn child_normal(seed: u32, i: u32, k: u32, axis: u32) -> f64 {
+    let u1 = ((pcg(draw(seed, i, k, axis, 0)) >> 8) + 1) as f64 / 16_777_216.0;
+    let u2 = (pcg(draw(seed, i, k, axis, 1)) >> 8) as f64 / 16_777_216.0;
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// The mean of child `k` of Gaussian `i` (f64 inside).
+pub fn child_mean(seed: u32, i: u32, k: u32, mean: [f32; 3], log_scale: [f32; 3], quat: [f32; 4]) -> [f32; 3] {
+    let q = normalize_quat(quat.map(|c| c as f64)).map_or([1.0, 0.0, 0.0, 0.0], |(q, _)| q);
+    let r = quat_to_rotation(q);
+    let z: [f64; 3] =
+        std::array::from_fn(|a| (log_scale[a] as f64).exp() * child_normal(seed, i, k, a as u32));
+    std::array::from_fn(|a| {
+        (mean[a] as f64 + r[a][0] * z[0] + r[a][1] * z[1] + r[a][2] * z[2]) as f32
+    })
+}
+
+/// Where every output Gaussian comes from: (source index, kind), kind 0
+/// kept, 1 clone, 2 + k child k, in the output order of the module docs.
+pub fn route_reference(decisions: &[Decision], split_n: u32) -> Vec<(u32, u32)> {
+    let mut route: Vec<(u32, u32)> = Vec::new();
+    let idx = |f: fn(&Decision) -> bool| -> Vec<u32> {
+        (0..decisions.len() as u32).filter(|&i| f(&decisions[i as usize])).collect()
+    };
+    route.extend(idx(|d| d.keep).into_iter().map(|i| (i, 0)));
+    route.extend(idx(|d| d.keep_clone).into_iter().map(|i| (i, 1)));
+    let parents = idx(|d| d.keep_children);
+    for k in 0..split_n {
+        route.extend(parents.iter().map(|&i| (i, 2 + k)));
+    }
+    route
+}
+
+fn check_lengths(g: &Gaussians, what: &str, n: usize) -> Result<()> {
+    let lens = [
+        g.means.len(),
+        g.log_scales.len(),
+        g.quats.len(),
+        g.opacity_logits.len(),
+        g.sh_dc.len(),
+        g.sh_rest.len() / SH_REST,
+    ];
+    if lens.iter().any(|&l| l != n) || g.sh_rest.len() != n * SH_REST {
+        return Err(Error::InvalidArgument(format!(
+            "densify: {what} has group lengths {lens:?}, expected {n} Gaussians"
+        )));
+    }
+    Ok(())
+}
+
+/// CPU reference: one densify-and-prune of `params` with Adam moments `m`
+/// and `v` from `stats` (`[accum, count, max_radius]` per Gaussian),
+/// replacing all three with the new arrays.
+pub fn densify_reference(
+    rules: &Rules,
+    params: &mut Gaussians,
+    m: &mut Gaussians,
+    v: &mut Gaussians,
+    stats: &[[f32; 3]],
+) -> Result<DensifyReport> {
+    rules.check()?;
+    let n = params.len();
+    check_lengths(params, "the parameters", n)?;
+    check_lengths(m, "m", n)?;
+    check_lengths(v, "v", n)?;
+    if stats.len() != n {
+        return Err(Error::InvalidArgument(format!(
+            "densify: {} statistics for {n} Gaussians",
+            stats.len()
+        )));
+    }
+    let decisions: Vec<Decision> = (0..n)
+        .into_par_iter()
+        .map(|i| rules.decide(params.log_scales[i], params.opacity_logits[i], stats[i]))
+        .collect();
+    let route = route_reference(&decisions, rules.split_n);
+    let new_params = gather_reference(params, &route, |g, &(i, kind)| {
+        let i = i as usize;
+        let mut log_scale = g.log_scales[i];
+        let mut mean = g.means[i];
+        if kind >= 2 {
+            mean = child_mean(rules.seed, i as u32, kind - 2, mean, log_scale, g.quats[i]);
+            log_scale = log_scale.map(|s| s - rules.split_log_shrink);
+        }
+        (mean, log_scale)
+    });
+    let moments = |g: &Gaussians| -> Gaussians {
+        let kept = route.iter().take_while(|r| r.1 == 0).count();
+        let mut out = gather_reference(g, &route[..kept], |g, &(i, _)| {
+            (g.means[i as usize], g.log_scales[i as usize])
+        });
+        let fresh = route.len() - kept;
+        let zeros = Gaussians {
+            means: vec![[0.0; 3]; fresh],
+            log_scales: vec![[0.0; 3]; fresh],
+            quats: vec![[0.0; 4]; fresh],
+            opacity_logits: vec![0.0; fresh],
+            sh_dc: vec![[0.0; 3]; fresh],
+            sh_rest: vec![0.0; fresh * SH_REST],
+        };
+        append(&mut out, zeros);
+        out
+    };
+    *m = moments(m);
+    *v = moments(v);
+    *params = new_params;
+    let count = |f: fn(&Decision) -> bool| decisions.iter().filter(|d| f(d)).count() as u32;
+    Ok(DensifyReport::from_counts(
+        n,
+        [
+            count(|d| d.keep),
+            count(|d| d.keep_clone),
+            count(|d| d.keep_children),
+            route.len() as u32,
+        ],
+    ))
+}
+
+fn append(a: &mut Gaussians, b: Gaussians) {
+    a.means.extend(b.means);
+    a.log_scales.extend(b.log_scales);
+    a.quats.extend(b.quats);
+    a.opacity_logits.extend(b.opacity_logits);
+    a.sh_dc.extend(b.sh_dc);
+    a.sh_rest.extend(b.sh_rest);
+}
+
+/// The Gaussians of `route` from `g`, means and log scales from `geometry`.
+fn gather_reference(
+    g: &Gaussians,
+    route: &[(u32, u32)],
+    geometry: impl Fn(&Gaussians, &(u32, u32)) -> ([f32; 3], [f32; 3]) + Sync,
+) -> Gaussians {
+    let geo: Vec<([f32; 3], [f32; 3])> = route.par_iter().map(|r| geometry(g, r)).collect();
+    Gaussians {
+        means: geo.iter().map(|x| x.0).collect(),
+        log_scales: geo.iter().map(|x| x.1).collect(),
+        quats: route.iter().map(|&(i, _)| g.quats[i as usize]).collect(),
+        opacity_logits: route.iter().map(|&(i, _)| g.opacity_logits[i as usize]).collect(),
+        sh_dc: route.iter().map(|&(i, _)| g.sh_dc[i as usize]).collect(),
+        sh_rest: route
+            .iter()
+            .flat_map(|&(i, _)| {
+                let i = i as usize;
+                g.sh_rest[i * SH_REST..(i + 1) * SH_REST].iter().copied()
+            })
+            .collect(),
+    }
+}
+
+/// CPU reference of the opacity reset: `logit = min(logit, reset_logit)`
+/// (`min(sigmoid(x), p)` through the logit, without the original's
+/// sigmoid/logit round trip), and the opacity group's moments zeroed
+/// (`replace_tensor_to_optimizer`).
+pub fn reset_opacity_reference(logits: &mut [f32], m: &mut [f32], v: &mut [f32], reset_logit: f32) {
+    for x in logits.iter_mut() {
+        *x = x.min(reset_logit);
+    }
+    m.fill(0.0);
+    v.fill(0.0);
+}
+
+fn grid(ctx: &GpuContext, groups: u64) -> Result<crate::gpu::WorkgroupGrid> {
+    fold_workgroups(groups, ctx.limits().max_compute_workgroups_per_dimension)
+}
+
+/// The first half of a device densification: the flags, their scans and
+/// `counts` (kept originals, clones kept, split parents kept, new length).
+pub struct Plan {
+    len: u32,
+    split_n: u32,
+    flags: [SegmentedBuffer; 3],
+    offsets: [SegmentedBuffer; 3],
+    totals: [TrackedBuffer; 3],
+    /// Four words: kept, clones, split parents (all kept), new length.
+    pub counts: TrackedBuffer,
+}
+
+fn single(b: &SegmentedBuffer) -> Result<&TrackedBuffer> {
+    if b.segment_count() > 1 {
+        return Err(Error::InvalidArgument(format!(
+            "densify: {} flags need {} bindings; a DeviceGaussians this large cannot exist",
+            b.len(),
+            b.segment_count()
+        )));
+    }
+    Ok(b.segment(0))
+}
+
+/// Record classify, the three scans and the count into `batch`. The plan's
+/// buffers are its own (not batch scratch), so [`record_apply`] may use
+/// them in a later batch. `stats` holds `3 * params.len` floats.
+pub fn record_plan(
+    batch: &mut Batch<'_>,
+    rules: &Rules,
+    params: &DeviceGaussians,
+    stats: &TrackedBuffer,
+) -> Result<Plan> {
+    rules.check()?;
+    let ctx = batch.ctx();
+    let n = params.len as u64;
+    if stats.size() < 12 * n {
+        return Err(Error::InvalidArgument(format!(
+            "densify: statistics buffer of {} bytes for {n} Gaussians",
+            stats.size()
+        )));
+    }
+    let seg = |label: &str| SegmentedBuffer::new(&ctx, label, n.max(1));
+    let flags = [seg("densify keep flags")?, seg("densify clone flags")?, seg("densify split flags")?];
+    let offsets = [seg("densify keep offsets")?, seg("densify clone offsets")?, seg("densify split offsets")?];
+    let word = |label: &str| ctx.storage_buffer(label, 4);
+    let totals = [word("densify kept")?, word("densify clones")?, word("densify parents")?];
+    let counts = ctx.storage_buffer("densify counts", 16)?;
+    let p = rules.params(n, 0, 0, 0.0);
+    if n > 0 {
+        batch.dispatch(
+            &*ctx.kernel(SHADER, SOURCE, "classify")?,
+            &p,
+            &[
+                params.log_scales.as_entire_binding(),
+                params.opacity_logits.as_entire_binding(),
+                stats.as_entire_binding(),
+                single(&flags[0])?.as_entire_binding(),
+                single(&flags[1])?.as_entire_binding(),
+                single(&flags[2])?.as_entire_binding(),
+            ],
+            grid(&ctx, n.div_ceil(WG))?,
+        )?;
+        for k in 0..3 {
+            prefix_sum::record_into(
+                batch,
+                &flags[k],
+                &offsets[k],
+                &totals[k],
+                ScanMode::Predicate,
+                prefix_sum::DEFAULT_ITEMS,
+            )?;
+        }
+    } else {
+        for t in &totals {
+            batch.clear(t, 4);
+        }
+    }
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "count_outputs")?,
+        &p,
+        &[
+            totals[0].as_entire_binding(),
+            totals[1].as_entire_binding(),
+            totals[2].as_entire_binding(),
+            counts.as_entire_binding(),
+        ],
+        grid(&ctx, 1)?,
+    )?;
+    Ok(Plan {
+        len: params.len,
+        split_n: rules.split_n,
+        flags,
+        offsets,
+        totals,
+        counts,
+    })
+}
+
+/// The plan's counts as read back: (kept, clones, split parents, new length).
+pub fn decode_counts(words: &[u32]) -> [u32; 4] {
+    [words[0], words[1], words[2], words[3]]
+}
+
+/// The second half: route every output slot, then gather the new
+/// parameters and moments (`new_len` from the plan's counts) into new
+/// buffers, returned as (params, m, v). Nothing is read back.
+pub fn record_apply(
+    batch: &mut Batch<'_>,
+    rules: &Rules,
+    plan: &Plan,
+    new_len: u32,
+    params: &DeviceGaussians,
+    m: &DeviceGaussians,
+    v: &DeviceGaussians,
+) -> Result<[DeviceGaussians; 3]> {
+    let ctx = batch.ctx();
+    for (what, g) in [("the parameters", params), ("m", m), ("v", v)] {
+        if g.len != plan.len {
+            return Err(Error::InvalidArgument(format!(
+                "densify: {what} hold {} Gaussians, the plan {}",
+                g.len, plan.len
+            )));
+        }
+    }
+    if plan.split_n != rules.split_n {
+        return Err(Error::InvalidArgument("densify: rules differ from the plan's".into()));
+    }
+    let out = [
+        DeviceGaussians::zeros(&ctx, "densified params", new_len)?,
+        DeviceGaussians::zeros(&ctx, "densified adam m", new_len)?,
+        DeviceGaussians::zeros(&ctx, "densified adam v", new_len)?,
+    ];
+    if new_len == 0 {
+        return Ok(out);
+    }
+    let n = plan.len as u64;
+    let route_bytes = 8 * new_len as u64;
+    ctx.check_binding("densify route", route_bytes)?;
+    let route = ctx.storage_buffer("densify route", route_bytes)?;
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "route")?,
+        &rules.params(n, 0, 0, 0.0),
+        &[
+            single(&plan.flags[0])?.as_entire_binding(),
+            single(&plan.flags[1])?.as_entire_binding(),
+            single(&plan.flags[2])?.as_entire_binding(),
+            single(&plan.offsets[0])?.as_entire_binding(),
+            single(&plan.offsets[1])?.as_entire_binding(),
+            single(&plan.offsets[2])?.as_entire_binding(),
+            plan.counts.as_entire_binding(),
+            route.as_entire_binding(),
+        ],
+        grid(&ctx, n.div_ceil(WG))?,
+    )?;
+    let gather = ctx.kernel(SHADER, SOURCE, "gather")?;
+    for (set, src) in [params, m, v].into_iter().enumerate() {
+        let (srcs, dsts) = (src.groups(), out[set].groups());
+        for k in 0..GROUP_NAMES.len() {
+            if set == 0 && k == 0 {
+                continue; // the means: split_means below
+            }
+            let mode = match (set, k) {
+                (0, 1) => MODE_SCALES,
+                (0, _) => MODE_COPY,
+                _ => MODE_MOMENT,
+            };
+            let floats = new_len as u64 * GROUP_FLOATS[k] as u64;
+            batch.dispatch(
+                &gather,
+                &rules.params(floats, GROUP_FLOATS[k] as u32, mode, 0.0),
+                &[
+                    route.as_entire_binding(),
+                    srcs[k].as_entire_binding(),
+                    dsts[k].as_entire_binding(),
+                ],
+                grid(&ctx, floats.div_ceil(WG))?,
+            )?;
+        }
+    }
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "split_means")?,
+        &rules.params(new_len as u64, 3, 0, 0.0),
+        &[
+            route.as_entire_binding(),
+            params.means.as_entire_binding(),
+            params.log_scales.as_entire_binding(),
+            params.quats.as_entire_binding(),
+            out[0].means.as_entire_binding(),
+        ],
+        grid(&ctx, (new_len as u64).div_ceil(WG))?,
+    )?;
+    let _ = &plan.totals;
+    Ok(out)
+}
+
+/// Record the opacity reset of the first `len` Gaussians (logits and the
+/// opacity group's Adam moments, in place): one dispatch.
+pub fn record_reset_opacity(
+    batch: &mut Batch<'_>,
+    logits: &TrackedBuffer,
+    m: &TrackedBuffer,
+    v: &TrackedBuffer,
+    len: u32,
+    reset_logit: f32,
+) -> Result<()> {
+    if !reset_logit.is_finite() {
+        return Err(Error::InvalidArgument(format!(
+            "opacity reset to logit {reset_logit}: must be finite"
+        )));
+    }
+    for (what, b) in [("logits", logits), ("m", m), ("v", v)] {
+        if b.size() < 4 * len as u64 {
+            return Err(Error::InvalidArgument(format!(
+                "opacity reset: {what} buffer of {} bytes for {len} Gaussians",
+                b.size()
+            )));
+        }
+    }
+    if len == 0 {
+        return Ok(());
+    }
+    let ctx = batch.ctx();
+    let rules = Rules {
+        grad_threshold: 0.0,
+        clone_max_log_scale: 0.0,
+        prune_logit: 0.0,
+        world_max_log_scale: 0.0,
+        screen_max: 0.0,
+        split_n: 1,
+        split_log_shrink: 0.0,
+        seed: 0,
+    };
+    batch.dispatch(
+        &*ctx.kernel(SHADER, SOURCE, "reset_opacity")?,
+        &rules.params(len as u64, 1, 0, reset_logit),
+        &[logits.as_entire_binding(), m.as_entire_binding(), v.as_entire_binding()],
+        grid(&ctx, (len as u64).div_ceil(WG))?,
+    )
+}
