@@ -125,8 +125,13 @@ fn classify(
     split_flags[i] = u32(split && !pruned(o, s - params.split_log_shrink, 0.0));
 }
 
-@compute @workgroup_size(1)
-fn count_outputs() {
+// One invocation's work; 256 wide like the others so the contract's
+// workgroup-size checks see a single size.
+@compute @workgroup_size(256)
+fn count_outputs(@builtin(local_invocation_index) lid: u32) {
+    if lid != 0u {
+        return;
+    }
     let kept = keep_total[0];
     let clones = clone_total[0];
     let parents = split_total[0];

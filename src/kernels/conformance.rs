@@ -436,6 +436,12 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     ("splat_adam", |ctx, _, case| {
         splat_adam::cases::conformance_case(ctx, case)
     }),
+    ("splat_densify", |ctx, _, case| {
+        super::splat_densify::cases::conformance_case(ctx, case)
+    }),
+    ("splat_densify_stats", |ctx, _, case| {
+        super::splat_densify_stats::cases::conformance_case(ctx, case)
+    }),
 ];
 
 /// Run one case and check its coverage claims. `Err` is a failure message.

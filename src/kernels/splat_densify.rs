@@ -456,6 +456,26 @@ pub fn decode_counts(words: &[u32]) -> [u32; 4] {
     [words[0], words[1], words[2], words[3]]
 }
 
+/// New buffers for `n` Gaussians, not cleared: the gather writes every
+/// float (and a test context's sentinel shows any it misses).
+fn uninit(ctx: &GpuContext, label: &str, n: u32) -> Result<DeviceGaussians> {
+    let make = |g: usize| -> Result<TrackedBuffer> {
+        let what = format!("{label} {}", GROUP_NAMES[g]);
+        let bytes = (n as u64 * GROUP_FLOATS[g] as u64 * 4).max(4);
+        ctx.check_binding(&what, bytes)?;
+        ctx.storage_buffer(&what, bytes)
+    };
+    Ok(DeviceGaussians {
+        len: n,
+        means: make(0)?,
+        log_scales: make(1)?,
+        quats: make(2)?,
+        opacity_logits: make(3)?,
+        sh_dc: make(4)?,
+        sh_rest: make(5)?,
+    })
+}
+
 /// The second half: route every output slot, then gather the new
 /// parameters and moments (`new_len` from the plan's counts) into new
 /// buffers, returned as (params, m, v). Nothing is read back.
@@ -481,9 +501,9 @@ pub fn record_apply(
         return Err(Error::InvalidArgument("densify: rules differ from the plan's".into()));
     }
     let out = [
-        DeviceGaussians::zeros(&ctx, "densified params", new_len)?,
-        DeviceGaussians::zeros(&ctx, "densified adam m", new_len)?,
-        DeviceGaussians::zeros(&ctx, "densified adam v", new_len)?,
+        uninit(ctx, "densified params", new_len)?,
+        uninit(ctx, "densified adam m", new_len)?,
+        uninit(ctx, "densified adam v", new_len)?,
     ];
     if new_len == 0 {
         return Ok(out);
@@ -591,4 +611,199 @@ pub fn record_reset_opacity(
         &[logits.as_entire_binding(), m.as_entire_binding(), v.as_entire_binding()],
         grid(&ctx, (len as u64).div_ceil(WG))?,
     )
+}
+
+// ---------- conformance ----------
+
+/// This kernel's conformance cases (`kernels-spec/splat_densify.toml`).
+#[cfg(feature = "conformance")]
+pub mod cases {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::kernels::conformance::{random_words, CaseReport, CaseSpec};
+    use crate::splat::densify::{self, DensifyParams, DensifyStats, DeviceDensifyStats};
+
+    /// The scene extent of every case: clones up to scale 0.1, the world
+    /// prune above 1.0 (log scales -2.30 and 0).
+    pub const EXTENT: f32 = 10.0;
+    /// Past the first opacity reset: every prune is on.
+    pub const ITERATION: u32 = 3100;
+
+    fn unit(w: u32) -> f32 {
+        (w >> 8) as f32 / (1u32 << 24) as f32
+    }
+
+    /// Parameters, moments and statistics of `n` Gaussians. `random`: log
+    /// scales in [-4, 0.5], logits in [-7, 5], about half dense, radii up
+    /// to 40 px; `split_heavy`: every Gaussian dense, large and opaque (so
+    /// every one splits and the output doubles); `extremes`: logits and log
+    /// scales at ±30 or ±1e30, zero quaternions, never-visible Gaussians,
+    /// gradient sums of 0 and 1e30, radii of 1e30.
+    pub fn state(data: &str, n: usize, seed: u64) -> Result<(Gaussians, Gaussians, Gaussians, DensifyStats, f64)> {
+        let w = random_words(16 * n as u64, seed);
+        let r = |i: usize, k: usize| unit(w[16 * i + k]);
+        let mut g = Gaussians::default();
+        let mut stats = DensifyStats::zeros(n);
+        let mut extreme = 0usize;
+        for i in 0..n {
+            let (mut ls, mut logit, mut dense) = match data {
+                "split_heavy" => (-2.0 + 1.5 * r(i, 0), 3.0 + r(i, 1), true),
+                "random" | "extremes" => (-4.0 + 4.5 * r(i, 0), -7.0 + 12.0 * r(i, 1), r(i, 2) < 0.5),
+                other => return Err(Error::InvalidArgument(format!("unknown densify data '{other}'"))),
+            };
+            let mut q = [1.0 + r(i, 3), r(i, 4) - 0.5, r(i, 5) - 0.5, r(i, 6) - 0.5];
+            let count = (1 + w[16 * i + 7] % 20) as f32;
+            let mut stat = [
+                count * if dense { 2e-4 + 1e-3 * r(i, 8) } else { 1.9e-4 * r(i, 8) },
+                count,
+                40.0 * r(i, 9),
+            ];
+            if data == "extremes" && w[16 * i + 10] % 2 == 0 {
+                extreme += 1;
+                match w[16 * i + 11] % 7 {
+                    0 => ls = if r(i, 12) < 0.5 { -1e30 } else { -30.0 },
+                    1 => ls = 30.0,
+                    2 => logit = if r(i, 12) < 0.5 { -1e30 } else { 1e30 },
+                    3 => q = [0.0; 4],
+                    4 => stat = [0.0, 0.0, 0.0],
+                    5 => {
+                        stat = [1e30, 1.0, 1e30];
+                        dense = true;
+                    }
+                    _ => logit = if r(i, 12) < 0.5 { -30.0 } else { 30.0 },
+                }
+            }
+            let _ = dense;
+            stats.stats[i] = stat;
+            g.means.push([r(i, 13) * 4.0 - 2.0, r(i, 14) * 4.0 - 2.0, r(i, 15) * 4.0 - 2.0]);
+            g.log_scales.push([ls, ls - 0.5 * r(i, 2), ls - r(i, 3)]);
+            g.quats.push(q);
+            g.opacity_logits.push(logit);
+            g.sh_dc.push([r(i, 4), r(i, 5), r(i, 6)]);
+            g.sh_rest.extend((0..SH_REST).map(|k| (k as f32 + r(i, 7)) * 1e-2));
+        }
+        let moment = |scale: f32| -> Gaussians {
+            let mut m = g.zeros_like();
+            for (k, x) in bytemuck::cast_slice_mut::<[f32; 3], f32>(&mut m.means).iter_mut().enumerate() {
+                *x = scale * (1.0 + k as f32);
+            }
+            m.log_scales = g.log_scales.iter().map(|s| s.map(|x| scale * x.abs().min(1e6))).collect();
+            m.quats = g.quats.iter().map(|q| q.map(|x| scale * (x + 2.0))).collect();
+            m.opacity_logits = (0..n).map(|i| scale * (i as f32 + 0.5)).collect();
+            m.sh_dc = g.sh_dc.iter().map(|c| c.map(|x| scale * (x + 1.0))).collect();
+            m.sh_rest = g.sh_rest.iter().map(|x| scale * (x + 3.0)).collect();
+            m
+        };
+        let (m, v) = (moment(1e-3), moment(1e-6));
+        Ok((g, m, v, stats, extreme as f64 / n.max(1) as f64))
+    }
+
+    fn flat(g: &Gaussians) -> [&[f32]; 6] {
+        [
+            bytemuck::cast_slice(&g.means),
+            bytemuck::cast_slice(&g.log_scales),
+            bytemuck::cast_slice(&g.quats),
+            &g.opacity_logits,
+            bytemuck::cast_slice(&g.sh_dc),
+            &g.sh_rest,
+        ]
+    }
+
+    /// The first difference between two sets (bit for bit; the means of
+    /// children within `1e-5 (|μ| + 6 max scale)`, f32 exp, log and cos
+    /// on the device), or None.
+    pub fn first_difference(what: &str, got: &Gaussians, want: &Gaussians, means_tolerance: Option<&[f32]>) -> Option<String> {
+        if got.len() != want.len() {
+            return Some(format!("{what}: {} Gaussians for {}", got.len(), want.len()));
+        }
+        for (k, (a, b)) in flat(got).iter().zip(flat(want)).enumerate() {
+            for j in 0..b.len() {
+                let same = a[j].to_bits() == b[j].to_bits();
+                let close = match (k, means_tolerance) {
+                    (0, Some(tol)) => (a[j] as f64 - b[j] as f64).abs() <= tol[j / 3] as f64,
+                    _ => false,
+                };
+                if !same && !close {
+                    return Some(format!(
+                        "{what} {} float {j} (Gaussian {}): gpu {} vs reference {}",
+                        GROUP_NAMES[k],
+                        j / GROUP_FLOATS[k],
+                        a[j],
+                        b[j]
+                    ));
+                }
+            }
+        }
+        None
+    }
+
+    /// Tolerance of each output mean: 0 where nothing is sampled.
+    pub fn means_tolerance(out: &Gaussians, kept_and_clones: usize) -> Vec<f32> {
+        (0..out.len())
+            .map(|d| {
+                if d < kept_and_clones {
+                    return 0.0;
+                }
+                let s = out.log_scales[d].iter().fold(f32::MIN, |a, &b| a.max(b)) as f64;
+                let mu = out.means[d].iter().fold(0.0f64, |a, &b| a.max(b.abs() as f64));
+                (1e-5 * (mu + 6.0 * (s + 0.5).exp()) + 1e-30) as f32
+            })
+            .collect()
+    }
+
+    pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
+        case.allow(&[])?;
+        let n = case.n as usize;
+        let (g, m, v, stats, extreme_share) = state(&case.data, n, case.seed)?;
+        let params = DensifyParams {
+            seed: case.seed,
+            ..Default::default()
+        };
+        let (mut dg, mut dm, mut dv) = (
+            DeviceGaussians::upload(ctx, "densify params", &g)?,
+            DeviceGaussians::upload(ctx, "densify m", &m)?,
+            DeviceGaussians::upload(ctx, "densify v", &v)?,
+        );
+        let mut ds = DeviceDensifyStats::upload(ctx, &stats)?;
+        let got_report = densify::densify_device(ctx, &params, &mut dg, &mut dm, &mut dv, &mut ds, ITERATION, EXTENT)?;
+        let mut batch = ctx.batch("densify conformance readback");
+        let (rg, rm, rv) = (dg.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+        let rs = ds.read(&mut batch);
+        let back = batch.finish()?;
+        let (got_g, got_m, got_v) = (rg.decode(&back), rm.decode(&back), rv.decode(&back));
+        let got_stats = ds.decode(&back, rs);
+        let (mut wg, mut wm, mut wv, mut ws) = (g, m, v, stats);
+        let want_report = densify::densify_reference(&params, &mut wg, &mut wm, &mut wv, &mut ws, ITERATION, EXTENT)?;
+        let mut report = CaseReport {
+            elements: n as u64,
+            compared: 3 * wg.len() as u64,
+            extreme_share,
+            ..Default::default()
+        };
+        let kept_and_clones = wg.len() - params.split_n as usize * want_report.split;
+        let tol = means_tolerance(&wg, kept_and_clones);
+        report.mismatch = if got_report != want_report {
+            Some(format!("report: gpu {got_report:?} vs reference {want_report:?}"))
+        } else if got_stats != ws {
+            Some("the statistics were not reset to zeros".into())
+        } else {
+            first_difference("params", &got_g, &wg, Some(&tol))
+                .or_else(|| first_difference("m", &got_m, &wm, None))
+                .or_else(|| first_difference("v", &got_v, &wv, None))
+        };
+        if report.mismatch.is_some() {
+            return Ok(report);
+        }
+        // The opacity reset of the result, in place.
+        let mut batch = ctx.batch("densify conformance reset");
+        densify::record_reset_opacity(&mut batch, &params, &dg, &dm, &dv)?;
+        let (rg, rm, rv) = (dg.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+        let back = batch.finish()?;
+        densify::reset_opacity_reference(&params, &mut wg, &mut wm, &mut wv)?;
+        report.mismatch = first_difference("reset params", &rg.decode(&back), &wg, Some(&tol))
+            .or_else(|| first_difference("reset m", &rm.decode(&back), &wm, None))
+            .or_else(|| first_difference("reset v", &rv.decode(&back), &wv, None));
+        Ok(report)
+    }
 }
