@@ -28,7 +28,8 @@ fn logit(p: f64) -> f32 {
 /// distinctive colour and SH rest, and a rotation.
 fn push(g: &mut Gaussians, i: usize, scale: f32, opacity: f64) {
     g.means.push([i as f32, 0.5 * i as f32, -1.0]);
-    g.log_scales.push([scale.ln(), scale.ln() - 0.3, scale.ln() - 0.6]);
+    g.log_scales
+        .push([scale.ln(), scale.ln() - 0.3, scale.ln() - 0.6]);
     g.quats.push([0.9, 0.1 * i as f32, -0.2, 0.3]);
     g.opacity_logits.push(logit(opacity));
     g.sh_dc.push([i as f32, 1.0, -1.0]);
@@ -83,20 +84,33 @@ fn known() -> (Gaussians, DensifyStats) {
     (g, stats)
 }
 
-fn densified(compute: &Compute, iteration: u32) -> (Gaussians, Gaussians, Gaussians, DensifyStats, DensifyReport) {
+fn densified(
+    compute: &Compute,
+    iteration: u32,
+) -> (Gaussians, Gaussians, Gaussians, DensifyStats, DensifyReport) {
     let (mut g, mut stats) = known();
     let (mut m, mut v) = (moments(&g, 1e-3), moments(&g, 1e-6));
     let params = DensifyParams::default();
     let report = match compute {
-        Compute::Cpu => densify_reference(&params, &mut g, &mut m, &mut v, &mut stats, iteration, EXTENT).unwrap(),
+        Compute::Cpu => densify_reference(
+            &params, &mut g, &mut m, &mut v, &mut stats, iteration, EXTENT,
+        )
+        .unwrap(),
         Compute::Gpu(ctx) => {
             let mut dg = DeviceGaussians::upload(ctx, "g", &g).unwrap();
             let mut dm = DeviceGaussians::upload(ctx, "m", &m).unwrap();
             let mut dv = DeviceGaussians::upload(ctx, "v", &v).unwrap();
             let mut ds = DeviceDensifyStats::upload(ctx, &stats).unwrap();
-            let report = densify_device(ctx, &params, &mut dg, &mut dm, &mut dv, &mut ds, iteration, EXTENT).unwrap();
+            let report = densify_device(
+                ctx, &params, &mut dg, &mut dm, &mut dv, &mut ds, iteration, EXTENT,
+            )
+            .unwrap();
             let mut batch = ctx.batch("read");
-            let (a, b, c) = (dg.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+            let (a, b, c) = (
+                dg.read(&mut batch),
+                dm.read(&mut batch),
+                dv.read(&mut batch),
+            );
             let s = ds.read(&mut batch);
             let back = batch.finish().unwrap();
             (g, m, v) = (a.decode(&back), b.decode(&back), c.decode(&back));
@@ -125,11 +139,23 @@ fn known_pattern_clones_splits_and_prunes_exactly_the_expected_gaussians() {
         let (g0, _) = known();
         let (g, m, v, stats, report) = densified(&compute, LATE);
         // Kept originals in order, the clone, then child 0 of 2 and 9, child 1 of 2 and 9.
-        assert_eq!(sources(&g), vec![0, 1, 3, 7, 0, 2, 9, 2, 9], "{}", dev(&compute));
+        assert_eq!(
+            sources(&g),
+            vec![0, 1, 3, 7, 0, 2, 9, 2, 9],
+            "{}",
+            dev(&compute)
+        );
         assert_eq!(
             report,
-            DensifyReport { before: 10, cloned: 1, split: 2, pruned: 4, after: 9 },
-            "{}", dev(&compute)
+            DensifyReport {
+                before: 10,
+                cloned: 1,
+                split: 2,
+                pruned: 4,
+                after: 9
+            },
+            "{}",
+            dev(&compute)
         );
         // Kept and cloned Gaussians are exact copies (the clone's mean too).
         for (d, &s) in sources(&g).iter().enumerate().take(5) {
@@ -140,21 +166,34 @@ fn known_pattern_clones_splits_and_prunes_exactly_the_expected_gaussians() {
         for (d, &s) in sources(&g).iter().enumerate().skip(5) {
             assert_eq!(g.quats[d], g0.quats[s]);
             assert_eq!(g.opacity_logits[d], g0.opacity_logits[s]);
-            assert_eq!(&g.sh_rest[d * SH_REST..(d + 1) * SH_REST], &g0.sh_rest[s * SH_REST..(s + 1) * SH_REST]);
+            assert_eq!(
+                &g.sh_rest[d * SH_REST..(d + 1) * SH_REST],
+                &g0.sh_rest[s * SH_REST..(s + 1) * SH_REST]
+            );
             for a in 0..3 {
                 let ratio = (g.log_scales[d][a] - g0.log_scales[s][a]).exp();
-                assert!((ratio - 1.0 / 1.6).abs() < 1e-6, "child scale ratio {ratio}");
+                assert!(
+                    (ratio - 1.0 / 1.6).abs() < 1e-6,
+                    "child scale ratio {ratio}"
+                );
             }
             assert_ne!(g.means[d], g0.means[s], "a child's mean is sampled");
         }
-        assert_ne!(g.means[5], g.means[7], "the two children of one parent differ");
+        assert_ne!(
+            g.means[5], g.means[7],
+            "the two children of one parent differ"
+        );
         // Moments: kept keep theirs, new ones start at zero.
         let (m0, v0) = (moments(&g0, 1e-3), moments(&g0, 1e-6));
         for (d, &s) in sources(&g).iter().enumerate() {
             let kept = d < 4;
             let want = |x: f32| if kept { x } else { 0.0 };
             assert_eq!(m.means[d], m0.means[s].map(want), "m of output {d}");
-            assert_eq!(v.sh_rest[d * SH_REST], want(v0.sh_rest[s * SH_REST]), "v of output {d}");
+            assert_eq!(
+                v.sh_rest[d * SH_REST],
+                want(v0.sh_rest[s * SH_REST]),
+                "v of output {d}"
+            );
             assert_eq!(m.opacity_logits[d], want(m0.opacity_logits[s]));
         }
         assert_eq!(stats, DensifyStats::zeros(9), "statistics reset");
@@ -183,7 +222,10 @@ fn the_device_matches_the_reference_on_the_known_pattern() {
     assert_eq!(cg.sh_rest, gg.sh_rest);
     for (a, b) in cg.means.iter().zip(&gg.means) {
         for k in 0..3 {
-            assert!((a[k] - b[k]).abs() <= 1e-5 * (1.0 + a[k].abs()), "means {a:?} vs {b:?}");
+            assert!(
+                (a[k] - b[k]).abs() <= 1e-5 * (1.0 + a[k].abs()),
+                "means {a:?} vs {b:?}"
+            );
         }
     }
 }
@@ -200,10 +242,21 @@ fn children_are_sampled_from_the_parent_gaussian() {
         g.log_scales[i] = [0.5f32.ln(), 0.25f32.ln(), 0.125f32.ln()];
         g.quats[i] = [0.8, 0.0, 0.6, 0.0]; // 73.7° about y
     }
-    let mut stats = DensifyStats { stats: vec![[HIGH, 1.0, 0.0]; n] };
+    let mut stats = DensifyStats {
+        stats: vec![[HIGH, 1.0, 0.0]; n],
+    };
     let (mut m, mut v) = (g.zeros_like(), g.zeros_like());
     let mut out = g.clone();
-    let r = densify_reference(&DensifyParams::default(), &mut out, &mut m, &mut v, &mut stats, 600, EXTENT).unwrap();
+    let r = densify_reference(
+        &DensifyParams::default(),
+        &mut out,
+        &mut m,
+        &mut v,
+        &mut stats,
+        600,
+        EXTENT,
+    )
+    .unwrap();
     assert_eq!((r.split, r.after), (n, 2 * n));
     // Rotation of (0.8, 0, 0.6, 0): x' = (0.28 x + 0.96 z), z' = (-0.96 x + 0.28 z).
     let mut var = [0.0f64; 3];
@@ -215,13 +268,22 @@ fn children_are_sampled_from_the_parent_gaussian() {
         }
     }
     for (a, want) in [0.25f64, 0.0625, 0.015625].into_iter().enumerate() {
-        assert!((var[a] / want - 1.0).abs() < 0.06, "axis {a}: variance {} vs {want}", var[a]);
+        assert!(
+            (var[a] / want - 1.0).abs() < 0.06,
+            "axis {a}: variance {} vs {want}",
+            var[a]
+        );
     }
     // The normals themselves: mean 0, variance 1.
-    let z: Vec<f64> = (0..20_000u32).map(|i| child_normal(7, i, i % 2, i % 3)).collect();
+    let z: Vec<f64> = (0..20_000u32)
+        .map(|i| child_normal(7, i, i % 2, i % 3))
+        .collect();
     let mean = z.iter().sum::<f64>() / z.len() as f64;
     let var = z.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / z.len() as f64;
-    assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.04, "mean {mean} var {var}");
+    assert!(
+        mean.abs() < 0.03 && (var - 1.0).abs() < 0.04,
+        "mean {mean} var {var}"
+    );
 }
 
 #[test]
@@ -229,7 +291,10 @@ fn densification_is_deterministic_and_seeded() {
     let run = |seed: u64, iteration: u32| {
         let (mut g, mut s) = known();
         let (mut m, mut v) = (g.zeros_like(), g.zeros_like());
-        let p = DensifyParams { seed, ..Default::default() };
+        let p = DensifyParams {
+            seed,
+            ..Default::default()
+        };
         densify_reference(&p, &mut g, &mut m, &mut v, &mut s, iteration, EXTENT).unwrap();
         g
     };
@@ -256,13 +321,24 @@ fn opacity_reset_clamps_through_the_logit_and_zeroes_that_groups_moments() {
                 let dv = DeviceGaussians::upload(ctx, "v", &v).unwrap();
                 let mut batch = ctx.batch("reset");
                 record_reset_opacity(&mut batch, &params, &dg, &dm, &dv).unwrap();
-                let (a, b, c) = (dg.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+                let (a, b, c) = (
+                    dg.read(&mut batch),
+                    dm.read(&mut batch),
+                    dv.read(&mut batch),
+                );
                 let back = batch.finish().unwrap();
                 (g, m, v) = (a.decode(&back), b.decode(&back), c.decode(&back));
             }
         }
-        let opacity: Vec<f64> = g.opacity_logits.iter().map(|&x| 1.0 / (1.0 + (-x as f64).exp())).collect();
-        assert!((opacity[0] - 0.001).abs() < 1e-7, "below 0.01 unchanged: {opacity:?}");
+        let opacity: Vec<f64> = g
+            .opacity_logits
+            .iter()
+            .map(|&x| 1.0 / (1.0 + (-x as f64).exp()))
+            .collect();
+        assert!(
+            (opacity[0] - 0.001).abs() < 1e-7,
+            "below 0.01 unchanged: {opacity:?}"
+        );
         for o in &opacity[1..] {
             assert!((o - 0.01).abs() < 1e-7, "clamped to 0.01: {opacity:?}");
         }
@@ -279,9 +355,15 @@ fn the_schedule_is_the_originals() {
     assert!(!p.densifies_at(500) && p.densifies_at(600) && !p.densifies_at(650));
     assert!(p.densifies_at(14_900) && !p.densifies_at(15_000));
     assert!(p.accumulates_at(14_999) && !p.accumulates_at(15_000));
-    assert!(p.resets_opacity_at(3000) && p.resets_opacity_at(12_000) && !p.resets_opacity_at(15_000));
+    assert!(
+        p.resets_opacity_at(3000) && p.resets_opacity_at(12_000) && !p.resets_opacity_at(15_000)
+    );
     assert!(!p.resets_opacity_at(500));
-    assert!(DensifyParams { white_background: true, ..p }.resets_opacity_at(500));
+    assert!(DensifyParams {
+        white_background: true,
+        ..p
+    }
+    .resets_opacity_at(500));
     assert_eq!(p.screen_size_at(3000), None);
     assert_eq!(p.screen_size_at(3100), Some(20.0));
 }
@@ -308,12 +390,17 @@ fn statistics_are_the_ndc_gradient_norm_count_and_three_sigma_radius() {
         extent: [6.0, 9.0],
     };
     let splats = [visible, Splat2d::default()];
-    let g = Splat2dGrad { mean: [1e-4, -2e-4], ..Default::default() };
+    let g = Splat2dGrad {
+        mean: [1e-4, -2e-4],
+        ..Default::default()
+    };
     let grads = [g, g];
     // |(1e-4 × 20, -2e-4 × 16)| = |(0.002, -0.0032)|.
     let want = (0.002f64.powi(2) + 0.0032f64.powi(2)).sqrt();
     for compute in common::all_devices("densify statistics") {
-        let mut stats = DensifyStats { stats: vec![[0.0, 0.0, 2.0], [0.0, 0.0, 12.0]] };
+        let mut stats = DensifyStats {
+            stats: vec![[0.0, 0.0, 2.0], [0.0, 0.0, 12.0]],
+        };
         match &compute {
             Compute::Cpu => {
                 for _ in 0..3 {
@@ -323,7 +410,10 @@ fn statistics_are_the_ndc_gradient_norm_count_and_three_sigma_radius() {
             Compute::Gpu(ctx) => {
                 let ds = DeviceDensifyStats::upload(ctx, &stats).unwrap();
                 let up = |b: &[u8]| ctx.upload_bytes("s", b).unwrap();
-                let (s, gr) = (up(bytemuck::cast_slice(&splats)), up(bytemuck::cast_slice(&grads)));
+                let (s, gr) = (
+                    up(bytemuck::cast_slice(&splats)),
+                    up(bytemuck::cast_slice(&grads)),
+                );
                 let mut batch = ctx.batch("stats");
                 for _ in 0..3 {
                     ds.record_accumulate(&mut batch, &s, &gr, &camera).unwrap();
@@ -333,10 +423,22 @@ fn statistics_are_the_ndc_gradient_norm_count_and_three_sigma_radius() {
             }
         }
         let [accum, count, radius] = stats.stats[0];
-        assert!((accum as f64 / (3.0 * want) - 1.0).abs() < 1e-6, "{}: accum {accum}", dev(&compute));
+        assert!(
+            (accum as f64 / (3.0 * want) - 1.0).abs() < 1e-6,
+            "{}: accum {accum}",
+            dev(&compute)
+        );
         assert_eq!(count, 3.0);
-        assert!((radius - 9.0).abs() < 1e-5, "{}: radius {radius}", dev(&compute));
-        assert_eq!(stats.stats[1], [0.0, 0.0, 12.0], "a culled splat is not counted");
+        assert!(
+            (radius - 9.0).abs() < 1e-5,
+            "{}: radius {radius}",
+            dev(&compute)
+        );
+        assert_eq!(
+            stats.stats[1],
+            [0.0, 0.0, 12.0],
+            "a culled splat is not counted"
+        );
     }
     assert!((splat_radius(&visible) - 9.0).abs() < 1e-5);
 }

@@ -194,7 +194,14 @@ pub fn child_normal(seed: u32, i: u32, k: u32, axis: u32) -> f64 {
 }
 
 /// The mean of child `k` of Gaussian `i` (f64 inside).
-pub fn child_mean(seed: u32, i: u32, k: u32, mean: [f32; 3], log_scale: [f32; 3], quat: [f32; 4]) -> [f32; 3] {
+pub fn child_mean(
+    seed: u32,
+    i: u32,
+    k: u32,
+    mean: [f32; 3],
+    log_scale: [f32; 3],
+    quat: [f32; 4],
+) -> [f32; 3] {
     let q = normalize_quat(quat.map(|c| c as f64)).map_or([1.0, 0.0, 0.0, 0.0], |(q, _)| q);
     let r = quat_to_rotation(q);
     let z: [f64; 3] =
@@ -209,7 +216,9 @@ pub fn child_mean(seed: u32, i: u32, k: u32, mean: [f32; 3], log_scale: [f32; 3]
 pub fn route_reference(decisions: &[Decision], split_n: u32) -> Vec<(u32, u32)> {
     let mut route: Vec<(u32, u32)> = Vec::new();
     let idx = |f: fn(&Decision) -> bool| -> Vec<u32> {
-        (0..decisions.len() as u32).filter(|&i| f(&decisions[i as usize])).collect()
+        (0..decisions.len() as u32)
+            .filter(|&i| f(&decisions[i as usize]))
+            .collect()
     };
     route.extend(idx(|d| d.keep).into_iter().map(|i| (i, 0)));
     route.extend(idx(|d| d.keep_clone).into_iter().map(|i| (i, 1)));
@@ -325,7 +334,10 @@ fn gather_reference(
         means: geo.iter().map(|x| x.0).collect(),
         log_scales: geo.iter().map(|x| x.1).collect(),
         quats: route.iter().map(|&(i, _)| g.quats[i as usize]).collect(),
-        opacity_logits: route.iter().map(|&(i, _)| g.opacity_logits[i as usize]).collect(),
+        opacity_logits: route
+            .iter()
+            .map(|&(i, _)| g.opacity_logits[i as usize])
+            .collect(),
         sh_dc: route.iter().map(|&(i, _)| g.sh_dc[i as usize]).collect(),
         sh_rest: route
             .iter()
@@ -394,11 +406,23 @@ pub fn record_plan(
             stats.size()
         )));
     }
-    let seg = |label: &str| SegmentedBuffer::new(&ctx, label, n.max(1));
-    let flags = [seg("densify keep flags")?, seg("densify clone flags")?, seg("densify split flags")?];
-    let offsets = [seg("densify keep offsets")?, seg("densify clone offsets")?, seg("densify split offsets")?];
+    let seg = |label: &str| SegmentedBuffer::new(ctx, label, n.max(1));
+    let flags = [
+        seg("densify keep flags")?,
+        seg("densify clone flags")?,
+        seg("densify split flags")?,
+    ];
+    let offsets = [
+        seg("densify keep offsets")?,
+        seg("densify clone offsets")?,
+        seg("densify split offsets")?,
+    ];
     let word = |label: &str| ctx.storage_buffer(label, 4);
-    let totals = [word("densify kept")?, word("densify clones")?, word("densify parents")?];
+    let totals = [
+        word("densify kept")?,
+        word("densify clones")?,
+        word("densify parents")?,
+    ];
     let counts = ctx.storage_buffer("densify counts", 16)?;
     let p = rules.params(n, 0, 0, 0.0);
     if n > 0 {
@@ -413,7 +437,7 @@ pub fn record_plan(
                 single(&flags[1])?.as_entire_binding(),
                 single(&flags[2])?.as_entire_binding(),
             ],
-            grid(&ctx, n.div_ceil(WG))?,
+            grid(ctx, n.div_ceil(WG))?,
         )?;
         for k in 0..3 {
             prefix_sum::record_into(
@@ -439,7 +463,7 @@ pub fn record_plan(
             totals[2].as_entire_binding(),
             counts.as_entire_binding(),
         ],
-        grid(&ctx, 1)?,
+        grid(ctx, 1)?,
     )?;
     Ok(Plan {
         len: params.len,
@@ -498,7 +522,9 @@ pub fn record_apply(
         }
     }
     if plan.split_n != rules.split_n {
-        return Err(Error::InvalidArgument("densify: rules differ from the plan's".into()));
+        return Err(Error::InvalidArgument(
+            "densify: rules differ from the plan's".into(),
+        ));
     }
     let out = [
         uninit(ctx, "densified params", new_len)?,
@@ -525,7 +551,7 @@ pub fn record_apply(
             plan.counts.as_entire_binding(),
             route.as_entire_binding(),
         ],
-        grid(&ctx, n.div_ceil(WG))?,
+        grid(ctx, n.div_ceil(WG))?,
     )?;
     let gather = ctx.kernel(SHADER, SOURCE, "gather")?;
     for (set, src) in [params, m, v].into_iter().enumerate() {
@@ -548,7 +574,7 @@ pub fn record_apply(
                     srcs[k].as_entire_binding(),
                     dsts[k].as_entire_binding(),
                 ],
-                grid(&ctx, floats.div_ceil(WG))?,
+                grid(ctx, floats.div_ceil(WG))?,
             )?;
         }
     }
@@ -562,7 +588,7 @@ pub fn record_apply(
             params.quats.as_entire_binding(),
             out[0].means.as_entire_binding(),
         ],
-        grid(&ctx, (new_len as u64).div_ceil(WG))?,
+        grid(ctx, (new_len as u64).div_ceil(WG))?,
     )?;
     let _ = &plan.totals;
     Ok(out)
@@ -608,8 +634,12 @@ pub fn record_reset_opacity(
     batch.dispatch(
         &*ctx.kernel(SHADER, SOURCE, "reset_opacity")?,
         &rules.params(len as u64, 1, 0, reset_logit),
-        &[logits.as_entire_binding(), m.as_entire_binding(), v.as_entire_binding()],
-        grid(&ctx, (len as u64).div_ceil(WG))?,
+        &[
+            logits.as_entire_binding(),
+            m.as_entire_binding(),
+            v.as_entire_binding(),
+        ],
+        grid(ctx, (len as u64).div_ceil(WG))?,
     )
 }
 
@@ -640,7 +670,11 @@ pub mod cases {
     /// every one splits and the output doubles); `extremes`: logits and log
     /// scales at ±30 or ±1e30, zero quaternions, never-visible Gaussians,
     /// gradient sums of 0 and 1e30, radii of 1e30.
-    pub fn state(data: &str, n: usize, seed: u64) -> Result<(Gaussians, Gaussians, Gaussians, DensifyStats, f64)> {
+    pub fn state(
+        data: &str,
+        n: usize,
+        seed: u64,
+    ) -> Result<(Gaussians, Gaussians, Gaussians, DensifyStats, f64)> {
         let w = random_words(16 * n as u64, seed);
         let r = |i: usize, k: usize| unit(w[16 * i + k]);
         let mut g = Gaussians::default();
@@ -649,17 +683,28 @@ pub mod cases {
         for i in 0..n {
             let (mut ls, mut logit, mut dense) = match data {
                 "split_heavy" => (-2.0 + 1.5 * r(i, 0), 3.0 + r(i, 1), true),
-                "random" | "extremes" => (-4.0 + 4.5 * r(i, 0), -7.0 + 12.0 * r(i, 1), r(i, 2) < 0.5),
-                other => return Err(Error::InvalidArgument(format!("unknown densify data '{other}'"))),
+                "random" | "extremes" => {
+                    (-4.0 + 4.5 * r(i, 0), -7.0 + 12.0 * r(i, 1), r(i, 2) < 0.5)
+                }
+                other => {
+                    return Err(Error::InvalidArgument(format!(
+                        "unknown densify data '{other}'"
+                    )))
+                }
             };
             let mut q = [1.0 + r(i, 3), r(i, 4) - 0.5, r(i, 5) - 0.5, r(i, 6) - 0.5];
             let count = (1 + w[16 * i + 7] % 20) as f32;
             let mut stat = [
-                count * if dense { 2e-4 + 1e-3 * r(i, 8) } else { 1.9e-4 * r(i, 8) },
+                count
+                    * if dense {
+                        2e-4 + 1e-3 * r(i, 8)
+                    } else {
+                        1.9e-4 * r(i, 8)
+                    },
                 count,
                 40.0 * r(i, 9),
             ];
-            if data == "extremes" && w[16 * i + 10] % 2 == 0 {
+            if data == "extremes" && w[16 * i + 10].is_multiple_of(2) {
                 extreme += 1;
                 match w[16 * i + 11] % 7 {
                     0 => ls = if r(i, 12) < 0.5 { -1e30 } else { -30.0 },
@@ -676,22 +721,42 @@ pub mod cases {
             }
             let _ = dense;
             stats.stats[i] = stat;
-            g.means.push([r(i, 13) * 4.0 - 2.0, r(i, 14) * 4.0 - 2.0, r(i, 15) * 4.0 - 2.0]);
+            g.means.push([
+                r(i, 13) * 4.0 - 2.0,
+                r(i, 14) * 4.0 - 2.0,
+                r(i, 15) * 4.0 - 2.0,
+            ]);
             g.log_scales.push([ls, ls - 0.5 * r(i, 2), ls - r(i, 3)]);
             g.quats.push(q);
             g.opacity_logits.push(logit);
             g.sh_dc.push([r(i, 4), r(i, 5), r(i, 6)]);
-            g.sh_rest.extend((0..SH_REST).map(|k| (k as f32 + r(i, 7)) * 1e-2));
+            g.sh_rest
+                .extend((0..SH_REST).map(|k| (k as f32 + r(i, 7)) * 1e-2));
         }
         let moment = |scale: f32| -> Gaussians {
             let mut m = g.zeros_like();
-            for (k, x) in bytemuck::cast_slice_mut::<[f32; 3], f32>(&mut m.means).iter_mut().enumerate() {
+            for (k, x) in bytemuck::cast_slice_mut::<[f32; 3], f32>(&mut m.means)
+                .iter_mut()
+                .enumerate()
+            {
                 *x = scale * (1.0 + k as f32);
             }
-            m.log_scales = g.log_scales.iter().map(|s| s.map(|x| scale * x.abs().min(1e6))).collect();
-            m.quats = g.quats.iter().map(|q| q.map(|x| scale * (x + 2.0))).collect();
+            m.log_scales = g
+                .log_scales
+                .iter()
+                .map(|s| s.map(|x| scale * x.abs().min(1e6)))
+                .collect();
+            m.quats = g
+                .quats
+                .iter()
+                .map(|q| q.map(|x| scale * (x + 2.0)))
+                .collect();
             m.opacity_logits = (0..n).map(|i| scale * (i as f32 + 0.5)).collect();
-            m.sh_dc = g.sh_dc.iter().map(|c| c.map(|x| scale * (x + 1.0))).collect();
+            m.sh_dc = g
+                .sh_dc
+                .iter()
+                .map(|c| c.map(|x| scale * (x + 1.0)))
+                .collect();
             m.sh_rest = g.sh_rest.iter().map(|x| scale * (x + 3.0)).collect();
             m
         };
@@ -713,9 +778,18 @@ pub mod cases {
     /// The first difference between two sets (bit for bit; the means of
     /// children within `1e-5 (|μ| + 6 max scale)`, f32 exp, log and cos
     /// on the device), or None.
-    pub fn first_difference(what: &str, got: &Gaussians, want: &Gaussians, means_tolerance: Option<&[f32]>) -> Option<String> {
+    pub fn first_difference(
+        what: &str,
+        got: &Gaussians,
+        want: &Gaussians,
+        means_tolerance: Option<&[f32]>,
+    ) -> Option<String> {
         if got.len() != want.len() {
-            return Some(format!("{what}: {} Gaussians for {}", got.len(), want.len()));
+            return Some(format!(
+                "{what}: {} Gaussians for {}",
+                got.len(),
+                want.len()
+            ));
         }
         for (k, (a, b)) in flat(got).iter().zip(flat(want)).enumerate() {
             for j in 0..b.len() {
@@ -746,7 +820,9 @@ pub mod cases {
                     return 0.0;
                 }
                 let s = out.log_scales[d].iter().fold(f32::MIN, |a, &b| a.max(b)) as f64;
-                let mu = out.means[d].iter().fold(0.0f64, |a, &b| a.max(b.abs() as f64));
+                let mu = out.means[d]
+                    .iter()
+                    .fold(0.0f64, |a, &b| a.max(b.abs() as f64));
                 (1e-5 * (mu + 6.0 * (s + 0.5).exp()) + 1e-30) as f32
             })
             .collect()
@@ -766,25 +842,41 @@ pub mod cases {
             DeviceGaussians::upload(ctx, "densify v", &v)?,
         );
         let mut ds = DeviceDensifyStats::upload(ctx, &stats)?;
-        let got_report = densify::densify_device(ctx, &params, &mut dg, &mut dm, &mut dv, &mut ds, ITERATION, EXTENT)?;
+        let got_report = densify::densify_device(
+            ctx, &params, &mut dg, &mut dm, &mut dv, &mut ds, ITERATION, EXTENT,
+        )?;
         let mut batch = ctx.batch("densify conformance readback");
-        let (rg, rm, rv) = (dg.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+        let (rg, rm, rv) = (
+            dg.read(&mut batch),
+            dm.read(&mut batch),
+            dv.read(&mut batch),
+        );
         let rs = ds.read(&mut batch);
         let back = batch.finish()?;
         let (got_g, got_m, got_v) = (rg.decode(&back), rm.decode(&back), rv.decode(&back));
         let got_stats = ds.decode(&back, rs);
         let (mut wg, mut wm, mut wv, mut ws) = (g, m, v, stats);
-        let want_report = densify::densify_reference(&params, &mut wg, &mut wm, &mut wv, &mut ws, ITERATION, EXTENT)?;
+        let want_report = densify::densify_reference(
+            &params, &mut wg, &mut wm, &mut wv, &mut ws, ITERATION, EXTENT,
+        )?;
         let mut report = CaseReport {
             elements: n as u64,
-            compared: 3 * wg.len() as u64,
+            // Every float of the parameters and both moments.
+            compared: 3 * wg.len() as u64 * (crate::splat::device::BYTES_PER_GAUSSIAN / 4),
             extreme_share,
             ..Default::default()
         };
         let kept_and_clones = wg.len() - params.split_n as usize * want_report.split;
         let tol = means_tolerance(&wg, kept_and_clones);
-        report.mismatch = if got_report != want_report {
-            Some(format!("report: gpu {got_report:?} vs reference {want_report:?}"))
+        let quiet = want_report.cloned == 0 || want_report.split == 0 || want_report.pruned == 0;
+        report.mismatch = if case.data == "random" && n > 1000 && quiet {
+            Some(format!(
+                "the case must clone, split and prune: {want_report:?}"
+            ))
+        } else if got_report != want_report {
+            Some(format!(
+                "report: gpu {got_report:?} vs reference {want_report:?}"
+            ))
         } else if got_stats != ws {
             Some("the statistics were not reset to zeros".into())
         } else {
@@ -798,7 +890,11 @@ pub mod cases {
         // The opacity reset of the result, in place.
         let mut batch = ctx.batch("densify conformance reset");
         densify::record_reset_opacity(&mut batch, &params, &dg, &dm, &dv)?;
-        let (rg, rm, rv) = (dg.read(&mut batch), dm.read(&mut batch), dv.read(&mut batch));
+        let (rg, rm, rv) = (
+            dg.read(&mut batch),
+            dm.read(&mut batch),
+            dv.read(&mut batch),
+        );
         let back = batch.finish()?;
         densify::reset_opacity_reference(&params, &mut wg, &mut wm, &mut wv)?;
         report.mismatch = first_difference("reset params", &rg.decode(&back), &wg, Some(&tol))

@@ -141,6 +141,9 @@ pub mod cases {
     use crate::gpu::GpuContext;
     use crate::kernels::conformance::{random_words, share_of, CaseReport, CaseSpec};
 
+    /// Splats, their gradients and the statistics before the case.
+    pub type State = (Vec<Splat2d>, Vec<Splat2dGrad>, Vec<[f32; 3]>);
+
     fn unit(w: u32) -> f32 {
         (w >> 8) as f32 / (1u32 << 24) as f32
     }
@@ -150,9 +153,11 @@ pub mod cases {
     /// deviation, pixel gradients about 1e-5; `extremes` adds gradients of
     /// 0, ±1e15 and 1e-30, needle-thin and huge splats, and earlier radii
     /// of 1e30.
-    pub fn state(data: &str, n: usize, seed: u64) -> Result<(Vec<Splat2d>, Vec<Splat2dGrad>, Vec<[f32; 3]>)> {
+    pub fn state(data: &str, n: usize, seed: u64) -> Result<State> {
         if !matches!(data, "random" | "extremes") {
-            return Err(Error::InvalidArgument(format!("unknown densify stats data '{data}'")));
+            return Err(Error::InvalidArgument(format!(
+                "unknown densify stats data '{data}'"
+            )));
         }
         let w = random_words(8 * n as u64, seed);
         let mut splats = Vec::with_capacity(n);
@@ -161,11 +166,11 @@ pub mod cases {
         for i in 0..n {
             let r = |k: usize| unit(w[8 * i + k]);
             let signed = |k: usize| 2.0 * r(k) - 1.0;
-            let culled = w[8 * i] % 5 == 0;
+            let culled = w[8 * i].is_multiple_of(5);
             let (mut sx, mut sy, rho) = (1.0 + 29.0 * r(1), 1.0 + 29.0 * r(2), 0.9 * signed(3));
             let mut g = [1e-5 * signed(4), 1e-5 * signed(5)];
             let mut prior = [1e-3 * r(6), (w[8 * i + 7] % 50) as f32, 30.0 * r(6)];
-            if data == "extremes" && w[8 * i + 7] % 2 == 0 {
+            if data == "extremes" && w[8 * i + 7].is_multiple_of(2) {
                 match w[8 * i + 6] % 5 {
                     0 => g = [0.0, 0.0],
                     1 => g = [1e15 * signed(4), -1e15],

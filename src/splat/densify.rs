@@ -124,7 +124,8 @@ impl DensifyParams {
     /// densification of the same iteration).
     pub fn resets_opacity_at(&self, iteration: u32) -> bool {
         iteration < self.densify_until
-            && ((self.opacity_reset_every > 0 && iteration.is_multiple_of(self.opacity_reset_every))
+            && ((self.opacity_reset_every > 0
+                && iteration.is_multiple_of(self.opacity_reset_every))
                 || (self.white_background && iteration == self.densify_from))
     }
 
@@ -177,7 +178,11 @@ impl DensifyParams {
         Ok(Rules {
             grad_threshold: self.grad_threshold,
             clone_max_log_scale: (self.percent_dense as f64 * extent).ln() as f32,
-            prune_logit: if self.min_opacity > 0.0 { min_opacity } else { -f32::MAX },
+            prune_logit: if self.min_opacity > 0.0 {
+                min_opacity
+            } else {
+                -f32::MAX
+            },
             world_max_log_scale: match screen {
                 Some(_) => (self.world_size_factor as f64 * extent).ln() as f32,
                 None => f32::INFINITY,
@@ -219,8 +224,19 @@ impl DensifyStats {
     }
 
     /// Add one iteration's view (the CPU path's per-iteration call).
-    pub fn accumulate(&mut self, splats: &[Splat2d], grads: &[Splat2dGrad], camera: &Camera) -> Result<()> {
-        splat_densify_stats::accumulate_reference(&mut self.stats, splats, grads, camera.width, camera.height)
+    pub fn accumulate(
+        &mut self,
+        splats: &[Splat2d],
+        grads: &[Splat2dGrad],
+        camera: &Camera,
+    ) -> Result<()> {
+        splat_densify_stats::accumulate_reference(
+            &mut self.stats,
+            splats,
+            grads,
+            camera.width,
+            camera.height,
+        )
     }
 }
 
@@ -334,7 +350,12 @@ pub fn densify_device(
 
 /// CPU reference of the opacity reset (see
 /// `crate::kernels::splat_densify::reset_opacity_reference`).
-pub fn reset_opacity_reference(params: &DensifyParams, g: &mut Gaussians, m: &mut Gaussians, v: &mut Gaussians) -> Result<()> {
+pub fn reset_opacity_reference(
+    params: &DensifyParams,
+    g: &mut Gaussians,
+    m: &mut Gaussians,
+    v: &mut Gaussians,
+) -> Result<()> {
     params.check()?;
     let n = g.len();
     if g.opacity_logits.len() != n || m.opacity_logits.len() != n || v.opacity_logits.len() != n {
