@@ -372,6 +372,8 @@ pub struct Plan {
     split_n: u32,
     flags: [SegmentedBuffer; 3],
     offsets: [SegmentedBuffer; 3],
+    /// The scans' totals, which `counts` sums (kept for the plan's life).
+    #[allow(dead_code)]
     totals: [TrackedBuffer; 3],
     /// Four words: kept, clones, split parents (all kept), new length.
     pub counts: TrackedBuffer,
@@ -590,7 +592,6 @@ pub fn record_apply(
         ],
         grid(ctx, (new_len as u64).div_ceil(WG))?,
     )?;
-    let _ = &plan.totals;
     Ok(out)
 }
 

@@ -26,6 +26,22 @@
 //! size prune `max scale > 0.1 * extent`, applied only with the screen-size
 //! prune (both sit under `if max_screen_size:`).
 //!
+//! Wiring into a training iteration (as `train.py` orders it), after the
+//! backward pass and before the Adam step: while [`DensifyParams::accumulates_at`],
+//! accumulate the view's statistics ([`DensifyStats::accumulate`] on the
+//! CPU with the splats and `rasterize_backward_reference`'s splat
+//! gradients; [`DeviceDensifyStats::record_accumulate`] into the step's
+//! batch on a GPU, after the rasterizer backward); then, when
+//! [`DensifyParams::densifies_at`], densify ([`densify_reference`] /
+//! [`densify_device`], which needs the step's batch submitted first), and
+//! when [`DensifyParams::resets_opacity_at`], reset the opacities. In the
+//! original both replace the parameter tensors, which then have no
+//! gradient, so `optimizer.step()` skips them: an iteration that densifies
+//! takes no Adam step at all, and one that only resets takes none for the
+//! opacities. After a densification the trainer resizes everything else
+//! that has one entry per Gaussian (gradients, splats, splat gradients) to
+//! `report.after`.
+//!
 //! One deliberate difference: the original's `densification_postfix`
 //! (called by clone and split before the prune) zeroes `max_radii2D` for
 //! every Gaussian, so its screen-size prune never fires. We prune the
@@ -339,12 +355,20 @@ pub fn densify_device(
     let after = counts[3];
     let mut batch = ctx.batch("densify apply");
     let [ng, nm, nv] = splat_densify::record_apply(&mut batch, &rules, &plan, after, g, m, v)?;
+    // The new statistics are cleared in the same batch: no upload.
+    let bytes = (12 * after as u64).max(4);
+    ctx.check_binding("densify statistics", bytes)?;
+    let new_stats = ctx.storage_buffer("densify statistics", bytes)?;
+    batch.clear(&new_stats, bytes);
     batch.submit()?;
     let before = g.len as usize;
     *g = ng;
     *m = nm;
     *v = nv;
-    *stats = DeviceDensifyStats::zeros(ctx, after)?;
+    *stats = DeviceDensifyStats {
+        len: after,
+        stats: new_stats,
+    };
     Ok(DensifyReport::from_counts(before, counts))
 }
 
