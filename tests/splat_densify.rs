@@ -454,6 +454,11 @@ fn bad_arguments_are_invalid_not_panics() {
     assert!(densify_reference(&bad, &mut g, &mut m, &mut v, &mut s, LATE, EXTENT).is_err());
     let mut short = DensifyStats::zeros(3);
     assert!(densify_reference(&p, &mut g, &mut m, &mut v, &mut short, LATE, EXTENT).is_err());
+    let (mut nan, mut s2) = known();
+    nan.log_scales[3][1] = f32::NAN;
+    assert!(densify_reference(&p, &mut nan, &mut m, &mut v, &mut s2, LATE, EXTENT).is_err());
+    s2.stats[0][0] = f32::NAN;
+    assert!(densify_reference(&p, &mut g, &mut m, &mut v, &mut s2, LATE, EXTENT).is_err());
     m.opacity_logits.pop();
     assert!(densify_reference(&p, &mut g, &mut m, &mut v, &mut s, LATE, EXTENT).is_err());
 }

@@ -267,6 +267,22 @@ pub fn densify_reference(
             stats.len()
         )));
     }
+    // NaN compares false everywhere, so it would silently keep (or clone) a
+    // broken Gaussian: refuse it instead.
+    let floats: [(&str, &[f32]); 5] = [
+        ("means", bytemuck::cast_slice(&params.means)),
+        ("log scales", bytemuck::cast_slice(&params.log_scales)),
+        ("quaternions", bytemuck::cast_slice(&params.quats)),
+        ("opacity logits", &params.opacity_logits),
+        ("statistics", bytemuck::cast_slice(stats)),
+    ];
+    for (what, xs) in floats {
+        if let Some(j) = xs.iter().position(|x| x.is_nan()) {
+            return Err(Error::InvalidArgument(format!(
+                "densify: {what} float {j} is NaN"
+            )));
+        }
+    }
     let decisions: Vec<Decision> = (0..n)
         .into_par_iter()
         .map(|i| rules.decide(params.log_scales[i], params.opacity_logits[i], stats[i]))
