@@ -456,3 +456,82 @@ fn chain_gradient_matches_finite_differences() {
     eprintln!("{checked} non-trivial of {n_params} parameters, worst relative error {worst:.2e}");
     assert!(checked >= 40, "only {checked} parameters carry a gradient");
 }
+
+/// Density control inside the loop: with an early, frequent schedule the
+/// Gaussian count changes, the parameters stay finite, the loss keeps
+/// falling, and a second run with the same seed gives the same model (on
+/// each device).
+#[test]
+fn densification_runs_inside_the_loop() {
+    use omnisplat::splat::densify::DensifyParams;
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path());
+    let data = Dataset::load(tmp.path(), 1).unwrap();
+    let (train_views, _) = data.split(Split::Llff8).unwrap();
+    let run = |compute: &Compute| {
+        let init = Model::from_points(compute, &data.points, &data.colours, 1).unwrap();
+        let mut p = params(80);
+        p.densify = Some(DensifyParams {
+            densify_from: 10,
+            densify_every: 20,
+            densify_until: 70,
+            opacity_reset_every: 50,
+            grad_threshold: 2e-5,
+            ..Default::default()
+        });
+        let mut t = Trainer::new(
+            compute,
+            &data.views,
+            train_views.clone(),
+            init,
+            p,
+            data.spatial_scale(),
+        )
+        .unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..80 {
+            if let Some(r) = t.step().unwrap() {
+                losses.push(r.loss);
+            }
+        }
+        let reports: Vec<_> = t.densifications().to_vec();
+        (t.model().unwrap(), reports, losses)
+    };
+    let mut devices = vec![Compute::Cpu];
+    devices.extend(common::gpu_or_skip("densification in the trainer"));
+    for compute in &devices {
+        let (model, reports, losses) = run(compute);
+        let (again, _, _) = run(compute);
+        assert_eq!(
+            model,
+            again,
+            "{}: same seed, different model",
+            compute.device_name()
+        );
+        // Densifications at 20, 40, 60 (after 10, before 70).
+        assert_eq!(
+            reports.iter().map(|r| r.0).collect::<Vec<_>>(),
+            vec![20, 40, 60]
+        );
+        let grown: usize = reports.iter().map(|r| r.1.cloned + r.1.split).sum();
+        assert!(
+            grown > 0,
+            "{}: nothing cloned or split: {reports:?}",
+            compute.device_name()
+        );
+        assert_eq!(model.gaussians.len(), reports.last().unwrap().1.after);
+        let g = &model.gaussians;
+        assert!(g
+            .means
+            .iter()
+            .flatten()
+            .chain(g.log_scales.iter().flatten())
+            .all(|x| x.is_finite()));
+        assert!(
+            losses.last().unwrap() < &losses[0],
+            "{}: {losses:?}",
+            compute.device_name()
+        );
+        eprintln!("{}: {reports:?}", compute.device_name());
+    }
+}

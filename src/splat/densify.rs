@@ -61,7 +61,7 @@ use super::types::{Camera, Gaussians, Splat2d, Splat2dGrad};
 pub use crate::kernels::splat_densify::DensifyReport;
 
 /// The original's densification settings (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct DensifyParams {
     /// Mean view-space (NDC) gradient norm from which a Gaussian densifies.
     pub grad_threshold: f32,

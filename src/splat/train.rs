@@ -1,9 +1,13 @@
-//! The training loop of the original 3DGS, without densification (issue
-//! 14 adds it): one random training view per iteration from a shuffled
-//! stack (refilled when empty), render, L1 + λ·D-SSIM against the image,
-//! backward through the rasterizer and the projection, Adam with the
-//! original's per-group learning rates and position decay, and one more
-//! SH degree every 1,000 iterations.
+//! The training loop of the original 3DGS: one random training view per
+//! iteration from a shuffled stack (refilled when empty), render, L1 +
+//! λ·D-SSIM against the image, backward through the rasterizer and the
+//! projection, Adam with the original's per-group learning rates and
+//! position decay, one more SH degree every 1,000 iterations, and adaptive
+//! density control ([`super::densify`]): view-space gradient statistics
+//! every iteration up to 15,000, clone / split / prune every 100 from 500,
+//! opacities reset every 3,000. As in the original, where densification
+//! or the reset replaces the parameters, that iteration's Adam step does
+//! not touch them (the original's new tensors carry no gradient).
 //!
 //! On the CPU every step is a kernel's reference (parallel where its items
 //! are independent). On a GPU the parameters, gradients and Adam moments
@@ -31,6 +35,7 @@ use crate::kernels::{splat_raster_bwd, splat_raster_fwd};
 use crate::synth::rng::Stream;
 
 use super::dataset::View;
+use super::densify::{self, DensifyParams, DensifyReport, DensifyStats, DeviceDensifyStats};
 use super::device::DeviceGaussians;
 use super::model::Model;
 use super::optim::LearningRates;
@@ -51,6 +56,8 @@ pub struct TrainParams {
     pub seed: u64,
     /// Read the loss back every this many iterations (and at the last).
     pub log_every: u32,
+    /// Adaptive density control; None keeps the initial Gaussians.
+    pub densify: Option<DensifyParams>,
 }
 
 impl Default for TrainParams {
@@ -63,6 +70,7 @@ impl Default for TrainParams {
             background: [0.0; 3],
             seed: 0,
             log_every: 10,
+            densify: Some(DensifyParams::default()),
         }
     }
 }
@@ -86,6 +94,7 @@ enum State {
         gaussians: Gaussians,
         m: Gaussians,
         v: Gaussians,
+        stats: DensifyStats,
     },
     Gpu(Box<GpuState>),
 }
@@ -99,6 +108,7 @@ struct GpuState {
     /// Projected splats and their gradients (48 and 36 bytes a Gaussian).
     splats: TrackedBuffer,
     splat_grads: TrackedBuffer,
+    stats: DeviceDensifyStats,
     renderer: Renderer,
     /// The view's image, dL/dimage, and the loss's scratch, for one size.
     images: Option<ImageBuffers>,
@@ -115,22 +125,28 @@ struct ImageBuffers {
 impl GpuState {
     fn new(ctx: &Arc<GpuContext>, g: &Gaussians) -> Result<GpuState> {
         let n = g.len() as u32;
-        let records = |label: &str, bytes: u64| -> Result<TrackedBuffer> {
-            let size = (n as u64 * bytes).max(4);
-            ctx.check_binding(label, size)?;
-            ctx.storage_buffer(label, size)
-        };
         Ok(GpuState {
             params: DeviceGaussians::upload(ctx, "params", g)?,
             grads: DeviceGaussians::zeros(ctx, "grads", n)?,
             m: DeviceGaussians::zeros(ctx, "adam m", n)?,
             v: DeviceGaussians::zeros(ctx, "adam v", n)?,
-            splats: records("splats", 48)?,
-            splat_grads: records("splat grads", 36)?,
+            splats: records(ctx, "splats", n, 48)?,
+            splat_grads: records(ctx, "splat grads", n, 36)?,
+            stats: DeviceDensifyStats::zeros(ctx, n)?,
             renderer: Renderer::new(),
             images: None,
             ctx: ctx.clone(),
         })
+    }
+
+    /// After densification: the per-Gaussian buffers the step overwrites,
+    /// at the new length.
+    fn resize(&mut self) -> Result<()> {
+        let n = self.params.len;
+        self.grads = DeviceGaussians::zeros(&self.ctx, "grads", n)?;
+        self.splats = records(&self.ctx, "splats", n, 48)?;
+        self.splat_grads = records(&self.ctx, "splat grads", n, 36)?;
+        Ok(())
     }
 
     /// The image buffers for `w × h`, made again only when the size changes.
@@ -154,12 +170,24 @@ impl GpuState {
     }
 }
 
+/// `n` records of `bytes` each (at least one word).
+fn records(ctx: &GpuContext, label: &str, n: u32, bytes: u64) -> Result<TrackedBuffer> {
+    let size = (n as u64 * bytes).max(4);
+    ctx.check_binding(label, size)?;
+    ctx.storage_buffer(label, size)
+}
+
 /// The loop's state: parameters, Adam moments, the view stack.
 pub struct Trainer<'a> {
     compute: &'a Compute,
     views: &'a [View],
     train: Vec<usize>,
     params: TrainParams,
+    /// The cameras' extent: scales the position learning rate and the
+    /// densification's size rules.
+    extent: f32,
+    /// What each densification did: (iteration, report).
+    densified: Vec<(u32, DensifyReport)>,
     lr: LearningRates,
     adam: AdamConfig,
     state: State,
@@ -203,6 +231,7 @@ impl<'a> Trainer<'a> {
             Compute::Cpu => State::Cpu {
                 m: gaussians.zeros_like(),
                 v: gaussians.zeros_like(),
+                stats: DensifyStats::zeros(len),
                 gaussians,
             },
         };
@@ -211,6 +240,8 @@ impl<'a> Trainer<'a> {
             views,
             train,
             lr,
+            extent: spatial_scale,
+            densified: Vec::new(),
             adam: AdamConfig::default(),
             state,
             len,
@@ -246,10 +277,22 @@ impl<'a> Trainer<'a> {
         let degree = self.degree_at(self.step);
         let logged =
             self.step % self.params.log_every.max(1) == 0 || self.step == self.params.iterations;
-        let lrs = self.lr.at(self.step);
+        let mut lrs = self.lr.at(self.step);
         let (step, lambda, bg) = (self.step, self.params.lambda_dssim, self.params.background);
-        let totals = match &mut self.state {
-            State::Cpu { gaussians, m, v } => {
+        let plan = Plan::at(self.params.densify.as_ref(), step);
+        if plan.reset {
+            // The reset replaces the opacities: no Adam step for them.
+            lrs[3] = 0.0;
+        }
+        let extent = self.extent;
+        let densify = self.params.densify.as_ref();
+        let (totals, report) = match &mut self.state {
+            State::Cpu {
+                gaussians,
+                m,
+                v,
+                stats,
+            } => {
                 let cam = &view.camera;
                 let splats = splat_project_fwd::project_reference(gaussians, cam, degree);
                 let bins = splat_intersect::bin_reference(&splats, cam);
@@ -269,30 +312,72 @@ impl<'a> Trainer<'a> {
                     &out,
                     &loss.v_render,
                 );
-                let grads = splat_project_bwd::project_backward_reference(
-                    gaussians, cam, degree, &v_splats,
-                );
-                splat_adam::step_gaussians(
-                    &Compute::Cpu,
-                    gaussians,
-                    &grads,
-                    m,
-                    v,
-                    lrs,
-                    step,
-                    &self.adam,
-                )?;
-                logged.then_some(splat_loss::LossTotals {
+                let mut report = None;
+                if plan.accumulate {
+                    stats.accumulate(&splats, &v_splats, cam)?;
+                }
+                if let (true, Some(p)) = (plan.densify, densify) {
+                    report = Some(densify::densify_reference(
+                        p, gaussians, m, v, stats, step, extent,
+                    )?);
+                } else {
+                    let grads = splat_project_bwd::project_backward_reference(
+                        gaussians, cam, degree, &v_splats,
+                    );
+                    splat_adam::step_gaussians(
+                        &Compute::Cpu,
+                        gaussians,
+                        &grads,
+                        m,
+                        v,
+                        lrs,
+                        step,
+                        &self.adam,
+                    )?;
+                }
+                if let (true, Some(p)) = (plan.reset, densify) {
+                    densify::reset_opacity_reference(p, gaussians, m, v)?;
+                }
+                let totals = logged.then_some(splat_loss::LossTotals {
                     loss: loss.loss,
                     l1: loss.l1,
                     ssim: loss.ssim,
                     mse: loss.mse,
-                })
+                });
+                (totals, report)
             }
             State::Gpu(gpu) => {
-                gpu_step(gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged)?
+                let totals = gpu_step(
+                    gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged, plan, densify,
+                )?;
+                let mut report = None;
+                if let (true, Some(p)) = (plan.densify, densify) {
+                    let ctx = gpu.ctx.clone();
+                    let g = &mut **gpu;
+                    report = Some(densify::densify_device(
+                        &ctx,
+                        p,
+                        &mut g.params,
+                        &mut g.m,
+                        &mut g.v,
+                        &mut g.stats,
+                        step,
+                        extent,
+                    )?);
+                    g.resize()?;
+                    if plan.reset {
+                        let mut batch = ctx.batch("opacity reset");
+                        densify::record_reset_opacity(&mut batch, p, &g.params, &g.m, &g.v)?;
+                        batch.submit()?;
+                    }
+                }
+                (totals, report)
             }
         };
+        if let Some(r) = report {
+            self.len = r.after;
+            self.densified.push((step, r));
+        }
         Ok(totals.map(|t| LogRow {
             iteration: self.step,
             loss: t.loss,
@@ -354,6 +439,8 @@ fn gpu_step(
     background: [f32; 3],
     adam: &AdamConfig,
     logged: bool,
+    plan: Plan,
+    densify: Option<&DensifyParams>,
 ) -> Result<Option<splat_loss::LossTotals>> {
     let cam = &view.camera;
     let (w, h) = (cam.width, cam.height);
@@ -380,24 +467,35 @@ fn gpu_step(
     )?;
     gpu.renderer
         .backward(&mut batch, &gpu.splats, &images.v_image, &gpu.splat_grads)?;
-    splat_project_bwd::record(
-        &mut batch,
-        &gpu.params,
-        cam,
-        degree,
-        &gpu.splat_grads,
-        &gpu.grads,
-    )?;
-    splat_adam::record_gaussians(
-        &mut batch,
-        &gpu.params,
-        &gpu.grads,
-        &gpu.m,
-        &gpu.v,
-        lrs,
-        step,
-        adam,
-    )?;
+    if plan.accumulate {
+        gpu.stats
+            .record_accumulate(&mut batch, &gpu.splats, &gpu.splat_grads, cam)?;
+    }
+    // A densifying iteration replaces the parameters instead of stepping
+    // them (densify_device runs after this batch, then the reset).
+    if !plan.densify {
+        splat_project_bwd::record(
+            &mut batch,
+            &gpu.params,
+            cam,
+            degree,
+            &gpu.splat_grads,
+            &gpu.grads,
+        )?;
+        splat_adam::record_gaussians(
+            &mut batch,
+            &gpu.params,
+            &gpu.grads,
+            &gpu.m,
+            &gpu.v,
+            lrs,
+            step,
+            adam,
+        )?;
+        if let (true, Some(p)) = (plan.reset, densify) {
+            densify::record_reset_opacity(&mut batch, p, &gpu.params, &gpu.m, &gpu.v)?;
+        }
+    }
     if logged {
         let slot = images.loss.read_totals(&mut batch);
         let back = batch.finish()?;
@@ -446,5 +544,30 @@ impl Trainer<'_> {
                 .map_or(0, |b| b.target.size() + b.v_image.size() + b.loss.bytes()),
             intersections: gpu.renderer.intersections() as u64,
         })
+    }
+}
+
+/// What density control does at one iteration.
+#[derive(Debug, Clone, Copy, Default)]
+struct Plan {
+    accumulate: bool,
+    densify: bool,
+    reset: bool,
+}
+
+impl Plan {
+    fn at(params: Option<&DensifyParams>, step: u32) -> Plan {
+        params.map_or(Plan::default(), |p| Plan {
+            accumulate: p.accumulates_at(step),
+            densify: p.densifies_at(step),
+            reset: p.resets_opacity_at(step),
+        })
+    }
+}
+
+impl Trainer<'_> {
+    /// What each densification did, in order.
+    pub fn densifications(&self) -> &[(u32, DensifyReport)] {
+        &self.densified
     }
 }

@@ -100,6 +100,11 @@ pub struct TrainResult {
     pub state_bytes_per_gaussian: u64,
     /// On a GPU, where the device bytes were at the last iteration.
     pub device_memory: Option<crate::splat::train::DeviceMemory>,
+    /// Densifications, and what they cloned, split and pruned in all.
+    pub densifications: u64,
+    pub cloned: u64,
+    pub split: u64,
+    pub pruned: u64,
 }
 
 fn initial_model(compute: &Compute, dataset: &Dataset, init: &Init, degree: u32) -> Result<Model> {
@@ -183,6 +188,7 @@ pub fn train_into(
     let model = trainer.model()?;
     let state_bytes_per_gaussian = trainer.state_bytes_per_gaussian();
     let device_memory = trainer.device_memory();
+    let densified = trainer.densifications().to_vec();
     let peak_device_bytes = compute.peak_device_bytes();
     drop(trainer);
     save(writer, &model, iterations)?;
@@ -225,6 +231,10 @@ pub fn train_into(
         peak_device_bytes,
         state_bytes_per_gaussian,
         device_memory,
+        densifications: densified.len() as u64,
+        cloned: densified.iter().map(|d| d.1.cloned as u64).sum(),
+        split: densified.iter().map(|d| d.1.split as u64).sum(),
+        pruned: densified.iter().map(|d| d.1.pruned as u64).sum(),
     })
 }
 
@@ -282,6 +292,10 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
     writer.count(&k("test_ssim"), (r.test_ssim * 1e5).round() / 1e5);
     writer.count(&k("peak_device_bytes"), r.peak_device_bytes);
     writer.count(&k("state_bytes_per_gaussian"), r.state_bytes_per_gaussian);
+    writer.count(&k("densifications"), r.densifications);
+    writer.count(&k("cloned"), r.cloned);
+    writer.count(&k("split"), r.split);
+    writer.count(&k("pruned"), r.pruned);
     if let Some(m) = &r.device_memory {
         writer.count(&k("device_state_bytes"), m.state_bytes);
         writer.count(&k("device_splat_bytes"), m.splat_bytes);
