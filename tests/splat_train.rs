@@ -434,8 +434,7 @@ fn chain_gradient_matches_finite_differences() {
     let n_params = analytic.len();
     let scale = analytic.iter().map(|a| a.1.abs()).fold(0.0, f64::max);
     let (mut checked, mut worst) = (0, 0.0f64);
-    for k in 0..n_params {
-        let (name, a) = analytic[k];
+    for (k, &(name, a)) in analytic.iter().enumerate() {
         let h = 1e-3f32;
         let mut plus = g.clone();
         *slots(&mut plus)[k].1 += h;

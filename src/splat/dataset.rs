@@ -136,8 +136,8 @@ impl Dataset {
     /// (train, test) view indices.
     pub fn split(&self, split: Split) -> Result<(Vec<usize>, Vec<usize>)> {
         let held = |i: usize| match split {
-            Split::Llff8 => i % HOLDOUT_EVERY == 0,
-            Split::Keyframe8 => self.views[i].group % HOLDOUT_EVERY == 0,
+            Split::Llff8 => i.is_multiple_of(HOLDOUT_EVERY),
+            Split::Keyframe8 => self.views[i].group.is_multiple_of(HOLDOUT_EVERY),
         };
         let (test, train): (Vec<usize>, Vec<usize>) = (0..self.views.len()).partition(|&i| held(i));
         if train.is_empty() {

@@ -88,7 +88,9 @@ pub struct LogRow {
 }
 
 /// Parameters, gradients (GPU only: the CPU path makes them per step) and
-/// Adam moments, where the backend keeps them.
+/// Adam moments, where the backend keeps them. (One per trainer: the
+/// size of the CPU variant's vector headers is of no account.)
+#[allow(clippy::large_enum_variant)]
 enum State {
     Cpu {
         gaussians: Gaussians,
@@ -275,8 +277,8 @@ impl<'a> Trainer<'a> {
         let view = &self.views[self.next_view()];
         self.step += 1;
         let degree = self.degree_at(self.step);
-        let logged =
-            self.step % self.params.log_every.max(1) == 0 || self.step == self.params.iterations;
+        let logged = self.step.is_multiple_of(self.params.log_every.max(1))
+            || self.step == self.params.iterations;
         let mut lrs = self.lr.at(self.step);
         let (step, lambda, bg) = (self.step, self.params.lambda_dssim, self.params.background);
         let plan = Plan::at(self.params.densify.as_ref(), step);
