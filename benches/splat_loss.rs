@@ -123,10 +123,14 @@ fn main() {
     let dg = DeviceGaussians::upload(&ctx, "bench grads", &grads).unwrap();
     let dm = DeviceGaussians::upload(&ctx, "bench m", &m).unwrap();
     let dv = DeviceGaussians::upload(&ctx, "bench v", &v).unwrap();
+    let counters = ctx
+        .upload_bytes("bench nonfinite", &[0u8; splat_adam::COUNTERS * 4])
+        .unwrap();
     let gpu_adam = common::median_seconds(repeats, || {
         step += 1;
         let mut batch = ctx.batch("bench adam");
-        splat_adam::record_gaussians(&mut batch, &dp, &dg, &dm, &dv, lrs, step, &cfg).unwrap();
+        splat_adam::record_gaussians(&mut batch, &dp, &dg, &dm, &dv, &counters, lrs, step, &cfg)
+            .unwrap();
         batch.finish().unwrap();
     });
     // Each float: param, m, v read and written, grad read: 28 bytes.

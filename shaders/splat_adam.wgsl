@@ -6,6 +6,12 @@
 //   v  = beta2 v + (1 - beta2) g g
 //   p -= (lr / bias1) m / (sqrt(v) / bias2_sqrt + eps)
 //
+// A float whose gradient is NaN or ±inf is not stepped (p, m and v keep
+// their values) and is counted in nonfinite[params.counter]: one broken
+// gradient then costs that float one step instead of spreading NaN into the
+// parameter and, through the next renders, into every Gaussian it overlaps.
+// The host reads the counters back with the loss and reports them.
+//
 // PyTorch's order of operations (the original 3DGS trains with
 // torch.optim.Adam). The bias corrections 1 - beta^step are computed by the
 // host in f64 from the step counter and passed in the uniform with the
@@ -29,6 +35,11 @@ struct Params {
     bias1: f32,
     // sqrt(1 - beta2^step).
     bias2_sqrt: f32,
+    // Which counter of `nonfinite` this group's skipped floats go to.
+    counter: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -36,6 +47,13 @@ struct Params {
 @group(0) @binding(2) var<storage, read> grad: array<f32>;
 @group(0) @binding(3) var<storage, read_write> m: array<f32>;
 @group(0) @binding(4) var<storage, read_write> v: array<f32>;
+@group(0) @binding(5) var<storage, read_write> nonfinite: array<atomic<u32>>;
+
+// NaN and ±inf have every exponent bit set. (A bit test, not `x != x`,
+// which a compiler may fold away under fast-math assumptions.)
+fn is_finite_f32(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
+}
 
 @compute @workgroup_size(256)
 fn step(
@@ -47,7 +65,12 @@ fn step(
     if i >= params.len {
         return;
     }
-    let g = clamp(grad[i], -GRAD_LIMIT, GRAD_LIMIT);
+    let raw = grad[i];
+    if !is_finite_f32(raw) {
+        atomicAdd(&nonfinite[params.counter], 1u);
+        return;
+    }
+    let g = clamp(raw, -GRAD_LIMIT, GRAD_LIMIT);
     let m1 = params.beta1 * m[i] + (1.0 - params.beta1) * g;
     let v1 = params.beta2 * v[i] + (1.0 - params.beta2) * g * g;
     m[i] = m1;

@@ -567,6 +567,50 @@ fn first_step_moves_each_parameter_by_lr_sign() {
 }
 
 #[test]
+fn non_finite_gradients_are_skipped_and_counted_per_group() {
+    // NaN / ±inf in three groups: those floats keep parameter and moments,
+    // every other float takes its step, and the counts name the groups.
+    let n = 29;
+    let params = gaussians(n, 11, 1.0);
+    let mut grads = gaussians(n, 12, 1.0);
+    grads.means[3][1] = f32::NAN;
+    grads.means[20][0] = f32::INFINITY;
+    grads.opacity_logits[7] = f32::NEG_INFINITY;
+    grads.sh_rest[100] = f32::NAN;
+    let lrs = LearningRates::original(1.0).at(1);
+    let cfg = AdamConfig::default();
+    for compute in common::all_devices("adam non-finite gradients") {
+        let mut p = params.clone();
+        let (mut m, mut v) = (params.zeros_like(), params.zeros_like());
+        let skipped =
+            splat_adam::step_gaussians(&compute, &mut p, &grads, &mut m, &mut v, lrs, 1, &cfg)
+                .unwrap();
+        assert_eq!(
+            skipped,
+            [2, 0, 0, 1, 0, 1],
+            "{}: per-group counts",
+            compute.device_name()
+        );
+        let (before, after, g) = (flat(&params), flat(&p), flat(&grads));
+        let moments = flat(&v);
+        for i in 0..before.len() {
+            if g[i].is_finite() {
+                assert!(
+                    after[i] != before[i] || g[i] == 0.0,
+                    "{}: float {i} with gradient {} did not move",
+                    compute.device_name(),
+                    g[i]
+                );
+            } else {
+                assert_eq!(after[i], before[i], "float {i} ({}) moved", g[i]);
+                assert_eq!(moments[i], 0.0, "float {i}'s v changed");
+            }
+            assert!(after[i].is_finite(), "float {i} became {}", after[i]);
+        }
+    }
+}
+
+#[test]
 fn device_adam_matches_the_reference_over_several_steps() {
     let Some(gpu) = common::gpu_or_skip("device adam") else {
         return;
@@ -623,11 +667,11 @@ fn bad_adam_input_is_refused() {
             splat_adam::step_gaussians(&compute, &mut p, grads, &mut m, &mut v, lrs, step, cfg)
         };
         let zeros = p.zeros_like();
-        let refused = |r: omnisplat::Result<()>| matches!(r, Err(Error::InvalidArgument(_)));
+        let refused = |r: omnisplat::Result<[u64; 6]>| matches!(r, Err(Error::InvalidArgument(_)));
         assert!(refused(run(&p, &zeros, lrs, 0, &cfg)), "step 0");
         let mut nan = p.clone();
         nan.sh_rest[17] = f32::NAN;
-        assert!(refused(run(&nan, &zeros, lrs, 1, &cfg)), "NaN gradient");
+        assert!(refused(run(&p, &nan, lrs, 1, &cfg)), "NaN moment");
         let mut short = p.clone();
         short.quats.pop();
         assert!(

@@ -19,6 +19,14 @@
 //! is what Adam's normalisation promises. The reference computes in f32 in
 //! the device's order, so the two agree to rounding everywhere, overflow
 //! and clamping included.
+//!
+//! A float whose gradient is NaN or ±inf is skipped (its parameter and
+//! moments keep their values) and counted, on the device into one u32
+//! counter per parameter group (atomic integer adds, which are portable),
+//! in the reference by its return value. One broken gradient then costs one
+//! step of that float, instead of a NaN parameter that the next renders
+//! spread into every pixel and Gaussian it touches; the trainer reads the
+//! counters back with the loss and records them in `stage.json`.
 
 use std::sync::Arc;
 
@@ -89,7 +97,11 @@ fn check_step(lr: f32, step: u32, cfg: &AdamConfig) -> Result<()> {
     Ok(())
 }
 
-/// One parameter's update, f32 in the device's order.
+/// Counters of skipped floats, one per parameter group (24 bytes).
+pub const COUNTERS: usize = 6;
+
+/// One parameter's update, f32 in the device's order; false (and nothing
+/// changed) when the gradient is not finite.
 #[inline]
 fn update(
     p: &mut f32,
@@ -99,17 +111,22 @@ fn update(
     step_size: f32,
     bias2_sqrt: f32,
     cfg: &AdamConfig,
-) {
+) -> bool {
+    if !g.is_finite() {
+        return false;
+    }
     let g = g.clamp(-GRAD_LIMIT, GRAD_LIMIT);
     *m = cfg.beta1 * *m + (1.0 - cfg.beta1) * g;
     *v = cfg.beta2 * *v + (1.0 - cfg.beta2) * g * g;
     let denom = v.sqrt() / bias2_sqrt + cfg.eps;
     *p -= step_size * *m / denom;
+    true
 }
 
 /// CPU reference: one Adam step of `param` in place (with its moments `m`
-/// and `v`), step counting from 1. All four slices have the same length;
-/// arguments as [`record`] / [`step_gaussians`] validate them.
+/// and `v`), step counting from 1; returns how many floats were skipped for
+/// a non-finite gradient. All four slices have the same length; arguments
+/// as [`record`] / [`step_gaussians`] validate them.
 pub fn adam_reference(
     param: &mut [f32],
     grad: &[f32],
@@ -118,20 +135,21 @@ pub fn adam_reference(
     lr: f32,
     step: u32,
     cfg: &AdamConfig,
-) {
+) -> u64 {
     let (bias1, bias2_sqrt) = cfg.bias_corrections(step);
     let step_size = lr / bias1;
     param
         .par_iter_mut()
         .zip(grad.par_iter())
         .zip(m.par_iter_mut().zip(v.par_iter_mut()))
-        .for_each(|((p, &g), (m, v))| update(p, g, m, v, step_size, bias2_sqrt, cfg));
+        .map(|((p, &g), (m, v))| !update(p, g, m, v, step_size, bias2_sqrt, cfg) as u64)
+        .sum()
 }
 
 /// Record one Adam step over the first `len` floats of `param`, `grad`,
 /// `m` and `v` (device buffers, updated in place) into `batch`: one
-/// dispatch, nothing read back. Gradients are not checked here (they never
-/// leave the device): a NaN gradient makes a NaN parameter.
+/// dispatch, nothing read back. Floats with a non-finite gradient are
+/// skipped and counted into u32 `counter` of `nonfinite`.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     batch: &mut Batch<'_>,
@@ -139,12 +157,20 @@ pub fn record(
     grad: &TrackedBuffer,
     m: &TrackedBuffer,
     v: &TrackedBuffer,
+    nonfinite: &TrackedBuffer,
+    counter: u32,
     len: u64,
     lr: f32,
     step: u32,
     cfg: &AdamConfig,
 ) -> Result<()> {
     check_step(lr, step, cfg)?;
+    if nonfinite.size() < (counter as u64 + 1) * 4 {
+        return Err(Error::InvalidArgument(format!(
+            "Adam counter {counter}: the counter buffer holds {} bytes",
+            nonfinite.size()
+        )));
+    }
     if len > u32::MAX as u64 {
         return Err(Error::InvalidArgument(format!(
             "Adam over {len} floats: more than a u32 index reaches"
@@ -179,12 +205,17 @@ pub fn record(
             eps: cfg.eps,
             bias1,
             bias2_sqrt,
+            counter,
+            pad0: 0,
+            pad1: 0,
+            pad2: 0,
         },
         &[
             param.as_entire_binding(),
             grad.as_entire_binding(),
             m.as_entire_binding(),
             v.as_entire_binding(),
+            nonfinite.as_entire_binding(),
         ],
         grid,
     )
@@ -202,7 +233,8 @@ fn same_shape(what: &str, a: &DeviceGaussians, b: &DeviceGaussians) -> Result<()
 
 /// One Adam step of every parameter group, each with its learning rate
 /// (`lrs` in [`GROUP_NAMES`] order, as `crate::splat::optim::LearningRates::at`
-/// gives them): six dispatches into `batch`.
+/// gives them): six dispatches into `batch`. Group k's skipped floats are
+/// counted into u32 k of `nonfinite` ([`COUNTERS`] of them).
 #[allow(clippy::too_many_arguments)]
 pub fn record_gaussians(
     batch: &mut Batch<'_>,
@@ -210,6 +242,7 @@ pub fn record_gaussians(
     grads: &DeviceGaussians,
     m: &DeviceGaussians,
     v: &DeviceGaussians,
+    nonfinite: &TrackedBuffer,
     lrs: [f32; 6],
     step: u32,
     cfg: &AdamConfig,
@@ -220,7 +253,9 @@ pub fn record_gaussians(
     let (p, g, m, v) = (params.groups(), grads.groups(), m.groups(), v.groups());
     for k in 0..6 {
         let len = params.len as u64 * GROUP_FLOATS[k] as u64;
-        record(batch, p[k], g[k], m[k], v[k], len, lrs[k], step, cfg)?;
+        record(
+            batch, p[k], g[k], m[k], v[k], nonfinite, k as u32, len, lrs[k], step, cfg,
+        )?;
     }
     Ok(())
 }
@@ -248,9 +283,12 @@ fn flat_mut(g: &mut Gaussians) -> [&mut [f32]; 6] {
     ]
 }
 
+/// Shapes of all four; finiteness of the parameters and moments (a
+/// gradient may be anything: non-finite ones are skipped and counted).
 fn check_gaussians(params: &Gaussians, others: [(&str, &Gaussians); 3]) -> Result<()> {
     let n = params.len();
     for (what, g) in std::iter::once(("the parameters", params)).chain(others) {
+        let finite_needed = what != "the gradients";
         for (k, group) in flat(g).iter().enumerate() {
             if group.len() != n * GROUP_FLOATS[k] {
                 return Err(Error::InvalidArgument(format!(
@@ -259,6 +297,9 @@ fn check_gaussians(params: &Gaussians, others: [(&str, &Gaussians); 3]) -> Resul
                     group.len(),
                     n * GROUP_FLOATS[k]
                 )));
+            }
+            if !finite_needed {
+                continue;
             }
             if let Some((i, x)) = group.iter().enumerate().find(|(_, x)| !x.is_finite()) {
                 return Err(Error::InvalidArgument(format!(
@@ -273,7 +314,8 @@ fn check_gaussians(params: &Gaussians, others: [(&str, &Gaussians); 3]) -> Resul
 
 /// One Adam step of every group of `params` in place (host-slice
 /// convenience for tests and small calls; the CPU path is the reference).
-/// All four sets hold the same number of Gaussians, every float finite.
+/// All four sets hold the same number of Gaussians, parameters and moments
+/// finite. Returns the floats skipped for a non-finite gradient, per group.
 #[allow(clippy::too_many_arguments)]
 pub fn step_gaussians(
     compute: &Compute,
@@ -284,7 +326,7 @@ pub fn step_gaussians(
     lrs: [f32; 6],
     step: u32,
     cfg: &AdamConfig,
-) -> Result<()> {
+) -> Result<[u64; COUNTERS]> {
     for lr in lrs {
         check_step(lr, step, cfg)?;
     }
@@ -292,12 +334,13 @@ pub fn step_gaussians(
     match compute {
         Compute::Cpu => {
             let (p, g, mm, vv) = (flat_mut(params), flat(grads), flat_mut(m), flat_mut(v));
+            let mut skipped = [0u64; COUNTERS];
             for (k, ((p, g), (mm, vv))) in
                 p.into_iter().zip(g).zip(mm.into_iter().zip(vv)).enumerate()
             {
-                adam_reference(p, g, mm, vv, lrs[k], step, cfg);
+                skipped[k] = adam_reference(p, g, mm, vv, lrs[k], step, cfg);
             }
-            Ok(())
+            Ok(skipped)
         }
         Compute::Gpu(ctx) => step_gaussians_gpu(ctx, params, grads, m, v, lrs, step, cfg),
     }
@@ -313,23 +356,30 @@ fn step_gaussians_gpu(
     lrs: [f32; 6],
     step: u32,
     cfg: &AdamConfig,
-) -> Result<()> {
+) -> Result<[u64; COUNTERS]> {
     let dp = DeviceGaussians::upload(ctx, "adam params", params)?;
     let dg = DeviceGaussians::upload(ctx, "adam grads", grads)?;
     let dm = DeviceGaussians::upload(ctx, "adam m", m)?;
     let dv = DeviceGaussians::upload(ctx, "adam v", v)?;
+    let counters = ctx.upload_bytes("adam nonfinite", &[0u8; COUNTERS * 4])?;
     let mut batch = ctx.batch("splat_adam");
-    record_gaussians(&mut batch, &dp, &dg, &dm, &dv, lrs, step, cfg)?;
+    record_gaussians(&mut batch, &dp, &dg, &dm, &dv, &counters, lrs, step, cfg)?;
     let (rp, rm, rv) = (
         dp.read(&mut batch),
         dm.read(&mut batch),
         dv.read(&mut batch),
     );
+    let rc = batch.read(&counters, 0, COUNTERS as u64 * 4);
     let back = batch.finish()?;
     *params = rp.decode(&back);
     *m = rm.decode(&back);
     *v = rv.decode(&back);
-    Ok(())
+    Ok(decode_counters(&back.words(rc)))
+}
+
+/// The counters as [`record_gaussians`] leaves them, widened.
+pub fn decode_counters(words: &[u32]) -> [u64; COUNTERS] {
+    std::array::from_fn(|k| words.get(k).copied().unwrap_or(0) as u64)
 }
 
 // ---------- conformance ----------
@@ -363,6 +413,17 @@ pub mod cases {
             .collect();
         match data {
             "random" => {}
+            "nonfinite" => {
+                // Every third gradient NaN, +inf or -inf: skipped, counted.
+                for i in 0..n {
+                    match w[n + i] % 9 {
+                        0 => grad[i] = f32::NAN,
+                        1 => grad[i] = f32::INFINITY,
+                        2 => grad[i] = f32::NEG_INFINITY,
+                        _ => {}
+                    }
+                }
+            }
             "extremes" => {
                 for i in 0..n {
                     let sign = if w[i] & 1 == 0 { 1.0 } else { -1.0 };
@@ -408,7 +469,7 @@ pub mod cases {
             compared: 3 * n,
             // Zero, clamped, near-limit and negligible gradients.
             extreme_share: share_of(&grad, |&g| {
-                g == 0.0 || g.abs() >= 0.5 * GRAD_LIMIT || g.abs() < 1e-20
+                !g.is_finite() || g == 0.0 || g.abs() >= 0.5 * GRAD_LIMIT || g.abs() < 1e-20
             }),
             ..Default::default()
         };
@@ -422,11 +483,16 @@ pub mod cases {
             up("m", &m)?,
             up("v", &v)?,
         );
+        // Sentinel-filled, to show the kernel adds to the counter it names
+        // and nothing else: counter 1 of three.
+        let sentinel = 0x5eed_0000u32;
+        let counters = ctx.upload_bytes("nonfinite", bytemuck::cast_slice(&[sentinel; 3]))?;
         let mut batch = ctx.batch("adam conformance");
         for s in 1..=steps {
-            record(&mut batch, &dp, &dg, &dm, &dv, n, lr, s, &cfg)?;
+            record(&mut batch, &dp, &dg, &dm, &dv, &counters, 1, n, lr, s, &cfg)?;
         }
         let slots = [&dp, &dm, &dv].map(|b| batch.read(b, 0, n * 4));
+        let counted = batch.read(&counters, 0, 12);
         let back = batch.finish()?;
         let got = slots.map(|s| {
             let mut f = back.floats(s);
@@ -434,8 +500,17 @@ pub mod cases {
             f
         });
         let (mut wp, mut wm, mut wv) = (param, m, v);
+        let mut skipped = 0u64;
         for s in 1..=steps {
-            adam_reference(&mut wp, &grad, &mut wm, &mut wv, lr, s, &cfg);
+            skipped += adam_reference(&mut wp, &grad, &mut wm, &mut wv, lr, s, &cfg);
+        }
+        let c = back.words(counted);
+        let want = [sentinel, sentinel.wrapping_add(skipped as u32), sentinel];
+        if c != want {
+            report.mismatch = Some(format!(
+                "non-finite counters {c:x?}, the reference's {want:x?} ({skipped} skipped)"
+            ));
+            return Ok(report);
         }
         for (what, g, w) in [
             ("param", &got[0], &wp),

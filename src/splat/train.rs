@@ -17,9 +17,12 @@
 //! count that sizes the tile sort, see [`super::render`]) emission, tile
 //! sort, forward rasterization, loss, rasterization backward, projection
 //! backward and six Adam updates, submitted without a wait. The host
-//! uploads the view's image (12 bytes a pixel) and reads back the three
-//! loss scalars every `log_every` iterations, nothing else; the model comes
-//! back once, at the end.
+//! uploads the view's image (12 bytes a pixel) and reads back the loss
+//! scalars and Adam's six non-finite-gradient counters every `log_every`
+//! iterations, nothing else; the model comes back once, at the end.
+//!
+//! A NaN or ±inf gradient is not stepped: Adam skips that float and counts
+//! it (per group), on both paths, and the count goes to `stage.json`.
 
 use std::time::Instant;
 
@@ -114,6 +117,9 @@ struct GpuState {
     renderer: Renderer,
     /// The view's image, dL/dimage, and the loss's scratch, for one size.
     images: Option<ImageBuffers>,
+    /// Adam's skipped-float counters, one u32 per group, cumulative over
+    /// the run; read back with the loss.
+    nonfinite: TrackedBuffer,
 }
 
 struct ImageBuffers {
@@ -137,6 +143,7 @@ impl GpuState {
             stats: DeviceDensifyStats::zeros(ctx, n)?,
             renderer: Renderer::new(),
             images: None,
+            nonfinite: ctx.upload_bytes("adam nonfinite", &[0u8; splat_adam::COUNTERS * 4])?,
             ctx: ctx.clone(),
         })
     }
@@ -190,6 +197,9 @@ pub struct Trainer<'a> {
     extent: f32,
     /// What each densification did: (iteration, report).
     densified: Vec<(u32, DensifyReport)>,
+    /// Floats Adam skipped for a NaN / ±inf gradient, per group, as of the
+    /// last logged iteration (the last one always is).
+    nonfinite: [u64; splat_adam::COUNTERS],
     lr: LearningRates,
     adam: AdamConfig,
     state: State,
@@ -244,6 +254,7 @@ impl<'a> Trainer<'a> {
             lr,
             extent: spatial_scale,
             densified: Vec::new(),
+            nonfinite: [0; splat_adam::COUNTERS],
             adam: AdamConfig::default(),
             state,
             len,
@@ -326,7 +337,7 @@ impl<'a> Trainer<'a> {
                     let grads = splat_project_bwd::project_backward_reference(
                         gaussians, cam, degree, &v_splats,
                     );
-                    splat_adam::step_gaussians(
+                    let skipped = splat_adam::step_gaussians(
                         &Compute::Cpu,
                         gaussians,
                         &grads,
@@ -336,6 +347,9 @@ impl<'a> Trainer<'a> {
                         step,
                         &self.adam,
                     )?;
+                    for (total, k) in self.nonfinite.iter_mut().zip(skipped) {
+                        *total += k;
+                    }
                 }
                 if let (true, Some(p)) = (plan.reset, densify) {
                     densify::reset_opacity_reference(p, gaussians, m, v)?;
@@ -349,9 +363,13 @@ impl<'a> Trainer<'a> {
                 (totals, report)
             }
             State::Gpu(gpu) => {
-                let totals = gpu_step(
+                let read = gpu_step(
                     gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged, plan, densify,
                 )?;
+                let totals = read.map(|(totals, counters)| {
+                    self.nonfinite = counters;
+                    totals
+                });
                 let mut report = None;
                 if let (true, Some(p)) = (plan.densify, densify) {
                     let ctx = gpu.ctx.clone();
@@ -443,7 +461,7 @@ fn gpu_step(
     logged: bool,
     plan: Plan,
     densify: Option<&DensifyParams>,
-) -> Result<Option<splat_loss::LossTotals>> {
+) -> Result<Option<(splat_loss::LossTotals, [u64; splat_adam::COUNTERS])>> {
     let cam = &view.camera;
     let (w, h) = (cam.width, cam.height);
     gpu.images(w, h)?;
@@ -490,6 +508,7 @@ fn gpu_step(
             &gpu.grads,
             &gpu.m,
             &gpu.v,
+            &gpu.nonfinite,
             lrs,
             step,
             adam,
@@ -500,8 +519,12 @@ fn gpu_step(
     }
     if logged {
         let slot = images.loss.read_totals(&mut batch);
+        let counters = batch.read(&gpu.nonfinite, 0, splat_adam::COUNTERS as u64 * 4);
         let back = batch.finish()?;
-        Ok(Some(splat_loss::LossBuffers::decode_totals(&back, slot)))
+        Ok(Some((
+            splat_loss::LossBuffers::decode_totals(&back, slot),
+            splat_adam::decode_counters(&back.words(counters)),
+        )))
     } else {
         batch.submit()?;
         Ok(None)
@@ -568,6 +591,13 @@ impl Plan {
 }
 
 impl Trainer<'_> {
+    /// Floats Adam skipped for a NaN / ±inf gradient, per parameter group
+    /// ([`super::device::GROUP_NAMES`] order), as of the last logged
+    /// iteration.
+    pub fn nonfinite_gradients(&self) -> [u64; splat_adam::COUNTERS] {
+        self.nonfinite
+    }
+
     /// What each densification did, in order.
     pub fn densifications(&self) -> &[(u32, DensifyReport)] {
         &self.densified
