@@ -250,6 +250,31 @@ enum Command {
         #[arg(long)]
         white_background: bool,
     },
+    /// Vanilla, no-prism and ours(n) trained and evaluated alike over seeds; tables in RUN/sweep.
+    Sweep {
+        /// A run folder whose fuse stage wrote the datasets (RUN/fuse/<variant>).
+        #[arg(long)]
+        run: PathBuf,
+        /// PRISM's n of the ours(n) variants, e.g. 1,5,10,20 (each one fuse wrote).
+        #[arg(long, default_value = "10", value_parser = parse_n_list)]
+        n: std::vec::Vec<u32>,
+        /// Seeds of each variant's trainings (the spread over them goes in the table).
+        #[arg(long, default_value = "0,1,2", value_parser = parse_seed_list)]
+        seeds: std::vec::Vec<u64>,
+        /// Also train no-prism (the whole coloured map; slow at scale).
+        #[arg(long)]
+        no_prism: bool,
+        #[arg(long, default_value_t = 30_000)]
+        iterations: u32,
+        #[arg(long, default_value_t = 3)]
+        sh_degree: u32,
+        #[arg(long, default_value_t = 1)]
+        downscale: u32,
+        #[arg(long, default_value = "keyframe8")]
+        split: omnisplat::splat::Split,
+        #[arg(long)]
+        white_background: bool,
+    },
     /// PSNR / SSIM of a trained model on a dataset's held-out views, renders beside the images.
     Eval {
         /// A model PLY, or a train output folder (its last iteration).
@@ -838,6 +863,38 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out.display()
             );
         }
+        Command::Sweep {
+            run,
+            n,
+            seeds,
+            no_prism,
+            iterations,
+            sh_degree,
+            downscale,
+            split,
+            white_background,
+        } => {
+            let params = stages::sweep::SweepParams {
+                ns: n,
+                no_prism,
+                seeds,
+                train: stages::train::TrainStageParams {
+                    train: omnisplat::splat::train::TrainParams {
+                        iterations,
+                        sh_degree,
+                        background: background(white_background),
+                        ..Default::default()
+                    },
+                    downscale,
+                    split,
+                    checkpoints: Vec::new(),
+                },
+            };
+            let run = std::fs::canonicalize(&run).map_err(|e| omnisplat::Error::io(&run, e))?;
+            let tables = stages::sweep::run(&compute, &run, &params)?;
+            print!("{}", tables.markdown());
+            println!("sweep tables -> {}", run.join("sweep").display());
+        }
         Command::Eval {
             model,
             dataset,
@@ -960,4 +1017,17 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// `--n 1,5,10`: PRISM's n, each at least 1, none twice.
+fn parse_n_list(s: &str) -> Result<Vec<u32>, String> {
+    stages::sweep::parse_list(s, true)?
+        .into_iter()
+        .map(|n| u32::try_from(n).map_err(|_| format!("{n} is too large for a PRISM n")))
+        .collect()
+}
+
+/// `--seeds 0,1,2`: none twice.
+fn parse_seed_list(s: &str) -> Result<Vec<u64>, String> {
+    stages::sweep::parse_list(s, false)
 }

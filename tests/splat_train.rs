@@ -534,3 +534,68 @@ fn densification_runs_inside_the_loop() {
         eprintln!("{}: {reports:?}", compute.device_name());
     }
 }
+
+#[test]
+fn sweep_trains_each_variant_and_seed_and_tabulates_their_records() {
+    // A run folder with two fused variants of the tiny scene: vanilla, and
+    // an "ours_n1" whose points3D are the same (the sweep does not care
+    // what a variant holds, only that it trains them alike).
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path();
+    write_dataset(&run.join("fuse/vanilla"));
+    write_dataset(&run.join("fuse/ours_n1"));
+    let params = omnisplat::stages::sweep::SweepParams {
+        ns: vec![1],
+        no_prism: false,
+        seeds: vec![0, 3],
+        train: omnisplat::stages::train::TrainStageParams {
+            train: TrainParams {
+                densify: None,
+                ..params(30)
+            },
+            downscale: 1,
+            split: Split::Llff8,
+            checkpoints: Vec::new(),
+        },
+    };
+    let t = omnisplat::stages::sweep::run(&Compute::Cpu, run, &params).unwrap();
+    assert_eq!(t.runs.len(), 4);
+    for r in &t.runs {
+        let dir = run.join(format!("sweep/{}/seed_{}", r.variant, r.seed));
+        let rec: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("stage.json")).unwrap()).unwrap();
+        assert_eq!(rec["parameters"]["params"]["train"]["seed"], r.seed);
+        assert_eq!(rec["counts"]["test_psnr"].as_f64().unwrap(), r.psnr);
+        assert_eq!(rec["counts"]["iterations"], 30);
+        assert!(dir
+            .join("point_cloud/iteration_30/point_cloud.ply")
+            .is_file());
+        assert!(r.model_mb > 0.0);
+    }
+    // Same dataset, same seed: same result; another seed: another order.
+    let psnr = |v: &str, s: u64| {
+        t.runs
+            .iter()
+            .find(|r| r.variant == v && r.seed == s)
+            .unwrap()
+            .psnr
+    };
+    assert_eq!(psnr("vanilla", 0), psnr("ours_n1", 0));
+    assert_ne!(psnr("vanilla", 0), psnr("vanilla", 3));
+    let ours = &t.variants[1];
+    assert_eq!(ours.delta_psnr, Some(0.0));
+    assert_eq!(ours.delta_exceeds_spread, Some(false));
+    let csv = std::fs::read_to_string(run.join("sweep/sweep.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3);
+    // A second sweep reuses every training (their records are untouched).
+    let stamp = |v: &str| {
+        std::fs::metadata(run.join(format!("sweep/{v}/seed_0/stage.json")))
+            .unwrap()
+            .modified()
+            .unwrap()
+    };
+    let before = stamp("ours_n1");
+    let again = omnisplat::stages::sweep::run(&Compute::Cpu, run, &params).unwrap();
+    assert_eq!(again, t);
+    assert_eq!(stamp("ours_n1"), before);
+}

@@ -1,6 +1,7 @@
-//! `omnisplat demo`: synthesize the default campus log, then run every stage
-//! that exists on it (lidar-map's dense map with `dense_map`) and print the
-//! summary table.
+//! `omnisplat demo`: synthesize the default campus log, run every stage
+//! that exists on it (lidar-map's dense map with `dense_map`), then the
+//! vanilla-versus-ours(n) sweep with a small budget ([`demo_sweep`]), and
+//! print the summary table and the sweep's comparison.
 
 use std::path::Path;
 use std::time::Instant;
@@ -40,7 +41,9 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
             sfm: Some(Default::default()),
             align: Default::default(),
             ground_truth_frames: Some(log_dir.join("gt").join("rig_frames.tum")),
-            train: Some(crate::stages::train::TrainStageParams::quick()),
+            // The sweep below trains and scores vanilla and ours(n), so
+            // the run's own train stage (the same trainings) is left out.
+            train: None,
             prism: crate::stages::prism::PrismParams {
                 sweep: vec![1, 5, 10, 20, 30, 50, 100],
                 ..Default::default()
@@ -63,5 +66,25 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
         None => s.push_str(&format!("synth      up to date in {}\n", log_dir.display())),
     }
     s.push_str(&pipeline::table(&run));
+    let t = Instant::now();
+    let sweep = crate::stages::sweep::run(compute, &run.options.out, &demo_sweep())?;
+    s.push_str(&format!(
+        "\nsweep ({:.1} s; RUN/sweep/sweep.md, per training RUN/sweep/<variant>/seed_<s>/):\n{}",
+        t.elapsed().as_secs_f64(),
+        sweep.markdown()
+    ));
     Ok(s)
+}
+
+/// The demo's sweep: vanilla and ours(n) for a few n, three seeds each (the
+/// spread the issue asks ΔPSNR to beat), at the quick training budget that
+/// keeps it within minutes on two CPU cores. no-prism (1.2 M points) is
+/// left to `omnisplat sweep --no-prism`.
+pub fn demo_sweep() -> crate::stages::sweep::SweepParams {
+    crate::stages::sweep::SweepParams {
+        ns: vec![5, 10],
+        no_prism: false,
+        seeds: vec![0, 1, 2],
+        train: crate::stages::train::TrainStageParams::quick(),
+    }
 }

@@ -15,6 +15,7 @@ pub mod keyframes;
 pub mod lidar_map;
 pub mod prism;
 pub mod sfm;
+pub mod sweep;
 pub mod train;
 
 use std::path::{Path, PathBuf};

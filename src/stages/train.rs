@@ -105,9 +105,17 @@ pub struct TrainResult {
     pub cloned: u64,
     pub split: u64,
     pub pruned: u64,
+    /// Floats Adam skipped for a NaN / ±inf gradient, per parameter group.
+    pub nonfinite_gradients: [u64; 6],
 }
 
-fn initial_model(compute: &Compute, dataset: &Dataset, init: &Init, degree: u32) -> Result<Model> {
+/// The Gaussians training starts from: `init`, at SH degree `degree`.
+pub fn initial_model(
+    compute: &Compute,
+    dataset: &Dataset,
+    init: &Init,
+    degree: u32,
+) -> Result<Model> {
     let ply = match init {
         Init::Ply(p) => Some(p.clone()),
         Init::Dataset => Some(dataset.root.join("init.ply")).filter(|p| p.is_file()),
@@ -189,6 +197,19 @@ pub fn train_into(
     let state_bytes_per_gaussian = trainer.state_bytes_per_gaussian();
     let device_memory = trainer.device_memory();
     let densified = trainer.densifications().to_vec();
+    let nonfinite_gradients = trainer.nonfinite_gradients();
+    if nonfinite_gradients.iter().any(|&k| k > 0) {
+        let groups: Vec<String> = crate::splat::device::GROUP_NAMES
+            .iter()
+            .zip(nonfinite_gradients)
+            .filter(|(_, k)| *k > 0)
+            .map(|(g, k)| format!("{g} {k}"))
+            .collect();
+        writer.warn(format!(
+            "{variant}: Adam skipped floats with a NaN/inf gradient ({}): those steps were not taken",
+            groups.join(", ")
+        ));
+    }
     let peak_device_bytes = compute.peak_device_bytes();
     drop(trainer);
     save(writer, &model, iterations)?;
@@ -235,6 +256,7 @@ pub fn train_into(
         cloned: densified.iter().map(|d| d.1.cloned as u64).sum(),
         split: densified.iter().map(|d| d.1.split as u64).sum(),
         pruned: densified.iter().map(|d| d.1.pruned as u64).sum(),
+        nonfinite_gradients,
     })
 }
 
@@ -296,6 +318,10 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
     writer.count(&k("cloned"), r.cloned);
     writer.count(&k("split"), r.split);
     writer.count(&k("pruned"), r.pruned);
+    writer.count(
+        &k("nonfinite_gradients"),
+        r.nonfinite_gradients.iter().sum::<u64>(),
+    );
     if let Some(m) = &r.device_memory {
         writer.count(&k("device_state_bytes"), m.state_bytes);
         writer.count(&k("device_splat_bytes"), m.splat_bytes);
