@@ -109,6 +109,7 @@ fn emit_module(
         path.display().to_string()
     );
     let gctx = module.to_ctx();
+    let bound = bound_types(module);
     for (handle, ty) in module.types.iter() {
         let naga::TypeInner::Struct { members, span } = &ty.inner else {
             continue;
@@ -116,6 +117,12 @@ fn emit_module(
         let Some(struct_name) = &ty.name else {
             continue;
         };
+        // A struct no binding holds (a helper type of common.wgsl's
+        // functions, such as the camera model's) is the shader's own
+        // business: skipped when it has members the host cannot mirror.
+        if !bound.contains(&handle) && members.iter().any(|m| rust_type(module, m.ty).is_err()) {
+            continue;
+        }
         let text = module
             .types
             .get_span(handle)
@@ -183,6 +190,26 @@ fn emit_module(
 }
 
 /// The Rust type of one member, for the types the kernels use so far.
+/// The types the module's global variables (its bindings) hold, and the
+/// types inside those.
+fn bound_types(module: &naga::Module) -> std::collections::HashSet<naga::Handle<naga::Type>> {
+    let mut seen = std::collections::HashSet::new();
+    let mut stack: Vec<_> = module.global_variables.iter().map(|(_, g)| g.ty).collect();
+    while let Some(ty) = stack.pop() {
+        if !seen.insert(ty) {
+            continue;
+        }
+        match &module.types[ty].inner {
+            naga::TypeInner::Struct { members, .. } => stack.extend(members.iter().map(|m| m.ty)),
+            naga::TypeInner::Array { base, .. } | naga::TypeInner::BindingArray { base, .. } => {
+                stack.push(*base)
+            }
+            _ => {}
+        }
+    }
+    seen
+}
+
 fn rust_type(module: &naga::Module, ty: naga::Handle<naga::Type>) -> Result<String, String> {
     use naga::{ScalarKind as K, TypeInner as T};
     Ok(match &module.types[ty].inner {

@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use omnisplat::gpu::{Compute, CostModel};
+use omnisplat::gpu::CostModel;
 use omnisplat::splat::dataset::{Dataset, Split};
 use omnisplat::splat::eval;
 use omnisplat::splat::train::{TrainParams, Trainer};

@@ -127,6 +127,84 @@ struct Splat2d {
     extent_y: f32,
 }
 
+// The camera model. The projection kernels (splat_project_fwd / _bwd) reach
+// the camera only through these functions: a camera-frame point's pixel, the
+// rows of the Jacobian d pixel / d t that EWA splatting linearises with, the
+// backward of both, and a pixel's ray (as CameraF64's methods in
+// src/kernels/splat_project_fwd.rs). Tile binning and the rasterizer work in
+// pixels and never see the camera, so another model (the equirectangular
+// camera) is another set of these functions, not another rasterizer.
+struct PinholeCamera {
+    focal: vec2<f32>,
+    principal: vec2<f32>,
+    // x/z and y/z are clamped to ±lim where the Jacobian is formed: 1.3 ×
+    // the tangent of the half field of view, the original 3DGS's guard
+    // against splats far outside the view.
+    lim: vec2<f32>,
+}
+
+// Rows of a 2×3 Jacobian.
+struct Jacobian2x3 {
+    r0: vec3<f32>,
+    r1: vec3<f32>,
+}
+
+// Pixel of camera-frame point t (continuous: pixel (x, y) is sampled at
+// (x + 0.5, y + 0.5)).
+fn pinhole_pixel(cam: PinholeCamera, t: vec3<f32>) -> vec2<f32> {
+    let iz = 1.0 / t.z;
+    return vec2<f32>(cam.focal.x * t.x * iz + cam.principal.x, cam.focal.y * t.y * iz + cam.principal.y);
+}
+
+fn pinhole_jacobian(cam: PinholeCamera, t: vec3<f32>) -> Jacobian2x3 {
+    let tx = clamp(t.x / t.z, -cam.lim.x, cam.lim.x) * t.z;
+    let ty = clamp(t.y / t.z, -cam.lim.y, cam.lim.y) * t.z;
+    let iz = 1.0 / t.z;
+    return Jacobian2x3(
+        vec3<f32>(cam.focal.x * iz, 0.0, -cam.focal.x * tx * iz * iz),
+        vec3<f32>(0.0, cam.focal.y * iz, -cam.focal.y * ty * iz * iz),
+    );
+}
+
+// dL/dt from dL/dpixel and dL/dJ (rows), through both functions above: in a
+// clamped axis x gets nothing from J and z the term of the clamped position.
+fn pinhole_backward(cam: PinholeCamera, t: vec3<f32>, d_pixel: vec2<f32>, d_j: Jacobian2x3) -> vec3<f32> {
+    let ux = t.x / t.z;
+    let uy = t.y / t.z;
+    let clamped_x = ux < -cam.lim.x || ux > cam.lim.x;
+    let clamped_y = uy < -cam.lim.y || uy > cam.lim.y;
+    let tx = clamp(ux, -cam.lim.x, cam.lim.x) * t.z;
+    let ty = clamp(uy, -cam.lim.y, cam.lim.y) * t.z;
+    let fx = cam.focal.x;
+    let fy = cam.focal.y;
+    let iz = 1.0 / t.z;
+    let iz2 = iz * iz;
+    let iz3 = iz2 * iz;
+    var d_t = vec3<f32>(0.0, 0.0, -fx * iz2 * d_j.r0.x - fy * iz2 * d_j.r1.y);
+    if clamped_x {
+        d_t.z = d_t.z + fx * tx * iz3 * d_j.r0.z;
+    } else {
+        d_t.x = d_t.x - fx * iz2 * d_j.r0.z;
+        d_t.z = d_t.z + 2.0 * fx * tx * iz3 * d_j.r0.z;
+    }
+    if clamped_y {
+        d_t.z = d_t.z + fy * ty * iz3 * d_j.r1.z;
+    } else {
+        d_t.y = d_t.y - fy * iz2 * d_j.r1.z;
+        d_t.z = d_t.z + 2.0 * fy * ty * iz3 * d_j.r1.z;
+    }
+    d_t.x = d_t.x + fx * iz * d_pixel.x;
+    d_t.y = d_t.y + fy * iz * d_pixel.y;
+    d_t.z = d_t.z - fx * t.x * iz2 * d_pixel.x - fy * t.y * iz2 * d_pixel.y;
+    return d_t;
+}
+
+// The direction (camera frame, z = 1) of the ray through continuous pixel
+// coordinates: pinhole_pixel's inverse.
+fn pinhole_ray(cam: PinholeCamera, pixel: vec2<f32>) -> vec3<f32> {
+    return vec3<f32>((pixel - cam.principal) / cam.focal, 1.0);
+}
+
 // The rotation of quaternion q = (w, x, y, z), which the caller has
 // normalised (splat_project_fwd and _bwd, as splat::math::quat_to_rotation).
 fn quat_rotation(q: vec4<f32>) -> mat3x3<f32> {

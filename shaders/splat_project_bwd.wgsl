@@ -147,15 +147,14 @@ fn project_backward(
     let rot = quat_rotation(qn);
     let s = exp(vec3<f32>(log_scales[3u * i], log_scales[3u * i + 1u], log_scales[3u * i + 2u]));
     let m = mat3x3<f32>(rot[0] * s.x, rot[1] * s.y, rot[2] * s.z);
-    let ux = t.x / t.z;
-    let uy = t.y / t.z;
-    let clamped_x = ux < -params.lim_x || ux > params.lim_x;
-    let clamped_y = uy < -params.lim_y || uy > params.lim_y;
-    let tx = clamp(ux, -params.lim_x, params.lim_x) * t.z;
-    let ty = clamp(uy, -params.lim_y, params.lim_y) * t.z;
-    let iz = 1.0 / t.z;
-    let j0 = vec3<f32>(params.fx * iz, 0.0, -params.fx * tx * iz * iz);
-    let j1 = vec3<f32>(0.0, params.fy * iz, -params.fy * ty * iz * iz);
+    let cam = PinholeCamera(
+        vec2<f32>(params.fx, params.fy),
+        vec2<f32>(params.cx, params.cy),
+        vec2<f32>(params.lim_x, params.lim_y),
+    );
+    let jac = pinhole_jacobian(cam, t);
+    let j0 = jac.r0;
+    let j1 = jac.r1;
     let w_t = transpose(rot_cw);
     let t0 = w_t * j0;
     let t1 = w_t * j1;
@@ -180,7 +179,7 @@ fn project_backward(
     }
     let q_max = 2.0 * log(opacity / MIN_ALPHA);
     let extent = vec2<f32>(sqrt(q_max * a), sqrt(q_max * c));
-    let mean = vec2<f32>(params.fx * t.x * iz + params.cx, params.fy * t.y * iz + params.cy);
+    let mean = pinhole_pixel(cam, t);
     let overlaps = mean.x + extent.x > 0.0 && mean.x - extent.x < params.width
         && mean.y + extent.y > 0.0 && mean.y - extent.y < params.height;
     if !overlaps {
@@ -291,24 +290,7 @@ fn project_backward(
     d_quats[4u * i + 3u] = d_q.w;
 
     // The camera-frame mean, through J and the projected mean.
-    let iz2 = iz * iz;
-    let iz3 = iz2 * iz;
-    var d_t = vec3<f32>(0.0, 0.0, -params.fx * iz2 * dj0.x - params.fy * iz2 * dj1.y);
-    if clamped_x {
-        d_t.z = d_t.z + params.fx * tx * iz3 * dj0.z;
-    } else {
-        d_t.x = d_t.x - params.fx * iz2 * dj0.z;
-        d_t.z = d_t.z + 2.0 * params.fx * tx * iz3 * dj0.z;
-    }
-    if clamped_y {
-        d_t.z = d_t.z + params.fy * ty * iz3 * dj1.z;
-    } else {
-        d_t.y = d_t.y - params.fy * iz2 * dj1.z;
-        d_t.z = d_t.z + 2.0 * params.fy * ty * iz3 * dj1.z;
-    }
-    d_t.x = d_t.x + params.fx * iz * d_mean2d.x;
-    d_t.y = d_t.y + params.fy * iz * d_mean2d.y;
-    d_t.z = d_t.z - params.fx * t.x * iz2 * d_mean2d.x - params.fy * t.y * iz2 * d_mean2d.y;
+    let d_t = pinhole_backward(cam, t, d_mean2d, Jacobian2x3(dj0, dj1));
     d_p = d_p + w_t * d_t;
     d_means[3u * i] = d_p.x;
     d_means[3u * i + 1u] = d_p.y;

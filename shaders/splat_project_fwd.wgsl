@@ -4,9 +4,9 @@
 //
 //   t      = R_cw p + t_cw, culled outside [NEAR, FAR] in z
 //   Σ      = M Mᵀ with M = R(q / |q|) diag(exp(log_scales))
-//   Σ2d    = K Kᵀ + BLUR I with K = J W M, J the pinhole Jacobian at t
-//            with x/z, y/z clamped to ±lim (1.3 tan of the half field of
-//            view), W = R_cw
+//   Σ2d    = K Kᵀ + BLUR I with K = J W M, J the camera's Jacobian at t
+//            (pinhole_jacobian in common.wgsl: x/z, y/z clamped to ±lim,
+//            1.3 tan of the half field of view), W = R_cw
 //   conic  = Σ2d⁻¹; det from Cauchy-Binet (sum of the squared 2x2 minors
 //            of K, plus the blur terms): a sum of non-negative terms, so
 //            f32 never loses a thin splat's determinant to cancellation
@@ -88,12 +88,15 @@ fn project(
     // M = R diag(s): scale the columns.
     let m = mat3x3<f32>(rot[0] * s.x, rot[1] * s.y, rot[2] * s.z);
 
-    let tx = clamp(t.x / t.z, -params.lim_x, params.lim_x) * t.z;
-    let ty = clamp(t.y / t.z, -params.lim_y, params.lim_y) * t.z;
-    let iz = 1.0 / t.z;
+    let cam = PinholeCamera(
+        vec2<f32>(params.fx, params.fy),
+        vec2<f32>(params.cx, params.cy),
+        vec2<f32>(params.lim_x, params.lim_y),
+    );
     // Rows of J.
-    let j0 = vec3<f32>(params.fx * iz, 0.0, -params.fx * tx * iz * iz);
-    let j1 = vec3<f32>(0.0, params.fy * iz, -params.fy * ty * iz * iz);
+    let jac = pinhole_jacobian(cam, t);
+    let j0 = jac.r0;
+    let j1 = jac.r1;
     // Rows of T = J W (W = rot_cw): row r of T is Wᵀ jr.
     let w_t = transpose(rot_cw);
     let t0 = w_t * j0;
@@ -120,7 +123,7 @@ fn project(
     }
     let q_max = 2.0 * log(opacity / MIN_ALPHA);
     let extent = vec2<f32>(sqrt(q_max * a), sqrt(q_max * c));
-    let mean = vec2<f32>(params.fx * t.x * iz + params.cx, params.fy * t.y * iz + params.cy);
+    let mean = pinhole_pixel(cam, t);
     let overlaps = mean.x + extent.x > 0.0 && mean.x - extent.x < params.width
         && mean.y + extent.y > 0.0 && mean.y - extent.y < params.height;
     if !overlaps {

@@ -561,3 +561,68 @@ fn over_65535_workgroups_fold() {
         }
     }
 }
+
+#[test]
+fn camera_interface_is_consistent_pixel_ray_jacobian_and_backward() {
+    // The one interface the projection reaches the camera through: the ray
+    // of a point's pixel points back at it, the Jacobian is the derivative
+    // of the pixel where nothing is clamped, and the backward is the
+    // gradient of a scalar of (pixel, J) by central differences, clamped
+    // or not.
+    let cam = CameraF64::new(&identity_camera(80.0));
+    let points = [
+        [0.3, -0.2, 2.0],
+        [-0.05, 0.4, 0.7],
+        [3.0, 0.1, 1.5],  // x/z = 2: clamped in x (lim = 1.3 · 64 / 160)
+        [0.2, -5.0, 2.5], // clamped in y
+    ];
+    let (d_pixel, d_j) = ([0.7, -1.3], [[0.2, -0.4, 1.1], [0.9, 0.3, -0.6]]);
+    let scalar = |t: [f64; 3]| {
+        let p = cam.pixel(t);
+        let (j, _) = cam.jacobian(t);
+        let mut s = d_pixel[0] * p[0] + d_pixel[1] * p[1];
+        for r in 0..2 {
+            for c in 0..3 {
+                s += d_j[r][c] * j[r][c];
+            }
+        }
+        s
+    };
+    let mut clamped_seen = [false; 2];
+    for t in points {
+        let p = cam.pixel(t);
+        let ray = cam.ray(p);
+        for a in 0..3 {
+            assert!(
+                (ray[a] * t[2] - t[a]).abs() < 1e-12,
+                "ray of {t:?}: {ray:?}"
+            );
+        }
+        let (j, clamped) = cam.jacobian(t);
+        clamped_seen[0] |= clamped[0];
+        clamped_seen[1] |= clamped[1];
+        let h = 1e-6;
+        let grad = cam.backward(t, d_pixel, d_j);
+        for a in 0..3 {
+            let (mut up, mut down) = (t, t);
+            up[a] += h;
+            down[a] -= h;
+            let fd = (scalar(up) - scalar(down)) / (2.0 * h);
+            assert!(
+                (grad[a] - fd).abs() <= 1e-6 * fd.abs().max(1.0),
+                "d/dt{a} at {t:?}: backward {} vs differences {fd}",
+                grad[a]
+            );
+            for r in 0..2 {
+                let dp = (cam.pixel(up)[r] - cam.pixel(down)[r]) / (2.0 * h);
+                if !clamped[r] {
+                    assert!(
+                        (j[r][a] - dp).abs() < 1e-6 * dp.abs().max(1.0),
+                        "J[{r}][{a}]"
+                    );
+                }
+            }
+        }
+    }
+    assert_eq!(clamped_seen, [true, true], "both clamps exercised");
+}

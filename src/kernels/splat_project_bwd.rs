@@ -144,24 +144,8 @@ pub fn backward_one(
     let d_qn = quat_to_rotation_backward(f.qn, &d_rot);
     let quat = normalize_quat_backward(f.qn, f.qnorm, d_qn);
 
-    // The camera-frame mean: J and the projected mean.
-    let [x, y, z] = f.t;
-    let (fx, fy) = (cam.fx, cam.fy);
-    let mut d_tc = [0.0; 3];
-    d_tc[2] += -fx / (z * z) * d_j[0][0] - fy / (z * z) * d_j[1][1];
-    for (a, fa) in [(0, fx), (1, fy)] {
-        let g02 = d_j[a][2];
-        if f.clamped[a] {
-            // J_a2 = -f (x/z)_clamped / z.
-            d_tc[2] += fa * f.t_clamped[a] / (z * z * z) * g02;
-        } else {
-            d_tc[a] += -fa / (z * z) * g02;
-            d_tc[2] += 2.0 * fa * f.t_clamped[a] / (z * z * z) * g02;
-        }
-    }
-    d_tc[0] += fx / z * d_mean2d[0];
-    d_tc[1] += fy / z * d_mean2d[1];
-    d_tc[2] += -fx * x / (z * z) * d_mean2d[0] - fy * y / (z * z) * d_mean2d[1];
+    // The camera-frame mean: J and the projected mean, through the camera.
+    let d_tc = cam.backward(f.t, d_mean2d, d_j);
     let through_t = mat_vec(&transpose(&cam.rotation), d_tc);
     for a in 0..3 {
         d_p[a] += through_t[a];

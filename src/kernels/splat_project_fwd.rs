@@ -90,6 +90,80 @@ impl CameraF64 {
     }
 }
 
+/// The camera model, behind the functions the projection reaches it by
+/// (as `shaders/common.wgsl`'s `pinhole_*`): a camera-frame point's pixel,
+/// the Jacobian EWA splatting linearises with, the backward of both, and a
+/// pixel's ray. The tile binning and the rasterizer work in pixels and never
+/// see the camera, so another model (the equirectangular camera) is another
+/// implementation of these, not another rasterizer.
+impl CameraF64 {
+    /// The pixel of camera-frame point `t` (continuous coordinates: pixel
+    /// `(x, y)` is sampled at `(x + 0.5, y + 0.5)`).
+    pub fn pixel(&self, t: [f64; 3]) -> [f64; 2] {
+        [
+            self.fx * t[0] / t[2] + self.cx,
+            self.fy * t[1] / t[2] + self.cy,
+        ]
+    }
+
+    /// Rows of `J = d pixel / d t` as EWA uses it: formed at `x/z`, `y/z`
+    /// clamped to `±lim` (the original 3DGS's guard against splats far
+    /// outside the view), and whether each axis was clamped.
+    pub fn jacobian(&self, t: [f64; 3]) -> ([[f64; 3]; 2], [bool; 2]) {
+        let z = t[2];
+        let mut clamped = [false; 2];
+        let mut at = [0.0; 2];
+        for a in 0..2 {
+            let u = t[a] / z;
+            let uc = u.clamp(-self.lim[a], self.lim[a]);
+            clamped[a] = uc != u;
+            at[a] = uc * z;
+        }
+        let j = [
+            [self.fx / z, 0.0, -self.fx * at[0] / (z * z)],
+            [0.0, self.fy / z, -self.fy * at[1] / (z * z)],
+        ];
+        (j, clamped)
+    }
+
+    /// `dL/dt` from `dL/dpixel` and `dL/dJ` (rows) through [`Self::pixel`]
+    /// and [`Self::jacobian`]: in a clamped axis `x` gets nothing from `J`
+    /// and `z` the term of the clamped position (the exact derivative).
+    pub fn backward(&self, t: [f64; 3], d_pixel: [f64; 2], d_j: [[f64; 3]; 2]) -> [f64; 3] {
+        let [x, y, z] = t;
+        let (fx, fy) = (self.fx, self.fy);
+        let mut d_t = [0.0; 3];
+        d_t[2] += -fx / (z * z) * d_j[0][0] - fy / (z * z) * d_j[1][1];
+        for (a, fa) in [(0, fx), (1, fy)] {
+            let u = t[a] / z;
+            let uc = u.clamp(-self.lim[a], self.lim[a]);
+            let at = uc * z;
+            let g02 = d_j[a][2];
+            if uc != u {
+                // J_a2 = -f (x/z)_clamped / z.
+                d_t[2] += fa * at / (z * z * z) * g02;
+            } else {
+                d_t[a] += -fa / (z * z) * g02;
+                d_t[2] += 2.0 * fa * at / (z * z * z) * g02;
+            }
+        }
+        d_t[0] += fx / z * d_pixel[0];
+        d_t[1] += fy / z * d_pixel[1];
+        d_t[2] += -fx * x / (z * z) * d_pixel[0] - fy * y / (z * z) * d_pixel[1];
+        d_t
+    }
+
+    /// The direction (in the camera frame, `z = 1`) of the ray through
+    /// continuous pixel coordinates `pixel`: [`Self::pixel`]'s inverse.
+    pub fn ray(&self, pixel: [f64; 2]) -> [f64; 3] {
+        [
+            (pixel[0] - self.cx) / self.fx,
+            (pixel[1] - self.cy) / self.fy,
+            1.0,
+        ]
+    }
+}
+
 /// Everything the forward pass of one visible Gaussian computes that the
 /// backward pass needs (f64).
 #[derive(Debug, Clone, Copy)]
@@ -103,10 +177,9 @@ pub struct Projected {
     pub scale: [f64; 3],
     /// `R diag(scale)`.
     pub m: Mat3,
-    /// Whether `x/z` (`[0]`) and `y/z` (`[1]`) were clamped, and the
-    /// clamped `x`, `y` (`z · clamp(x/z)`) the Jacobian was formed at.
+    /// Whether `x/z` (`[0]`) and `y/z` (`[1]`) were clamped where the
+    /// Jacobian was formed ([`CameraF64::jacobian`]).
     pub clamped: [bool; 2],
-    pub t_clamped: [f64; 2],
     /// Rows of `T = J W` and of `K = T M`.
     pub tmat: [[f64; 3]; 2],
     pub k: [[f64; 3]; 2],
@@ -174,19 +247,7 @@ pub fn project_one(g: &Gaussians, i: usize, cam: &CameraF64, sh_degree: u32) -> 
             *x *= scale[j];
         }
     }
-    let z = t[2];
-    let mut clamped = [false; 2];
-    let mut t_clamped = [0.0; 2];
-    for a in 0..2 {
-        let u = t[a] / z;
-        let uc = u.clamp(-cam.lim[a], cam.lim[a]);
-        clamped[a] = uc != u;
-        t_clamped[a] = uc * z;
-    }
-    let j = [
-        [cam.fx / z, 0.0, -cam.fx * t_clamped[0] / (z * z)],
-        [0.0, cam.fy / z, -cam.fy * t_clamped[1] / (z * z)],
-    ];
+    let (j, clamped) = cam.jacobian(t);
     // Rows of T = J W and K = T M.
     let wt = transpose(w);
     let tmat = [mat_vec(&wt, j[0]), mat_vec(&wt, j[1])];
@@ -212,7 +273,7 @@ pub fn project_one(g: &Gaussians, i: usize, cam: &CameraF64, sh_degree: u32) -> 
     }
     let q_max = 2.0 * (opacity / MIN_ALPHA as f64).ln();
     let extent = [(q_max * cov2d[0]).sqrt(), (q_max * cov2d[2]).sqrt()];
-    let mean = [cam.fx * t[0] / z + cam.cx, cam.fy * t[1] / z + cam.cy];
+    let mean = cam.pixel(t);
     let overlaps = mean[0] + extent[0] > 0.0
         && mean[0] - extent[0] < cam.width
         && mean[1] + extent[1] > 0.0
@@ -243,7 +304,6 @@ pub fn project_one(g: &Gaussians, i: usize, cam: &CameraF64, sh_degree: u32) -> 
         scale,
         m,
         clamped,
-        t_clamped,
         tmat,
         k,
         cov2d,
