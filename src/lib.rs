@@ -19,5 +19,6 @@ pub mod sfm;
 pub mod splat;
 pub mod stages;
 pub mod synth;
+pub mod viewer;
 
 pub use error::{Error, Result};

@@ -56,6 +56,20 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Filter::Bilinear)]
         filter: Filter,
     },
+    /// Serve the trained splat in a browser page (orbit/fly; init clouds, camera frusta, LiDAR trajectory).
+    View {
+        /// A run folder (its trained model, init clouds, cameras, LiDAR trajectory) or a 3DGS PLY.
+        path: PathBuf,
+        /// Port to listen on (0: any free one); by default 8080, or the next free one.
+        #[arg(long)]
+        port: Option<u16>,
+        /// Address to listen on instead of 127.0.0.1 (prints a warning: others can then read what is served).
+        #[arg(long)]
+        host: Option<std::net::IpAddr>,
+        /// The run's trained variant to show (default: ours_n<N>, else vanilla).
+        #[arg(long)]
+        variant: Option<String>,
+    },
     /// Synthesize the default campus log, run every stage that exists on it, print a summary.
     Demo {
         #[arg(long, default_value = "runs/demo")]
@@ -417,6 +431,16 @@ fn print_cost_model(paths: &[PathBuf], json: bool) -> anyhow::Result<()> {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    // The viewer needs no compute device: served before one is opened.
+    if let Command::View {
+        path,
+        port,
+        host,
+        variant,
+    } = &cli.command
+    {
+        return view_command(path, *port, *host, variant.as_deref());
+    }
     let compute = Compute::open(cli.device)?;
     match cli.command {
         Command::Info {
@@ -871,11 +895,53 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             white_background,
             true,
         )?,
+        // Served above, before a compute device is opened.
+        Command::View {
+            path,
+            port,
+            host,
+            variant,
+        } => view_command(&path, port, host, variant.as_deref())?,
         Command::Demo { out, dense_voxel } => {
             let summary = stages::demo::run(&compute, &out, dense_map_params(dense_voxel))?;
             print!("{summary}");
         }
     }
+    Ok(())
+}
+
+/// `omnisplat view`: serve until the process is stopped.
+fn view_command(
+    path: &std::path::Path,
+    port: Option<u16>,
+    host: Option<std::net::IpAddr>,
+    variant: Option<&str>,
+) -> anyhow::Result<()> {
+    use omnisplat::viewer::{host_warning, Port, ServeOptions, Server, Site};
+    let mut opts = ServeOptions::default();
+    if let Some(host) = host {
+        opts.host = host;
+    }
+    if let Some(p) = port {
+        opts.port = Port::Exact(p);
+    }
+    let site = Site::open(path, variant)?;
+    if let Some(w) = host_warning(opts.host) {
+        eprintln!("{w}");
+        tracing::warn!("{w}");
+    }
+    let server = Server::start(site, &opts)?;
+    println!(
+        "omnisplat view: {} at {} (Ctrl-C stops)",
+        server.site().scene().title,
+        server.url()
+    );
+    for note in &server.site().scene().notes {
+        println!("  note: {note}");
+    }
+    use std::io::Write as _;
+    std::io::stdout().flush()?;
+    server.join();
     Ok(())
 }
 
