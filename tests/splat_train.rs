@@ -173,7 +173,8 @@ fn train(compute: &Compute, data: &Dataset, iterations: u32) -> (f64, f64, Model
 fn held_out_psnr(compute: &Compute, data: &Dataset, model: &Model) -> f64 {
     let (_, test) = data.split(Split::Llff8).unwrap();
     let views: Vec<_> = test.iter().map(|&i| &data.views[i]).collect();
-    let scores = omnisplat::splat::eval::evaluate(compute, model, &views, [0.0; 3], None).unwrap();
+    let scores =
+        omnisplat::splat::eval::evaluate(compute, model, &views, [0.0; 3], None, None).unwrap();
     omnisplat::splat::eval::means(&scores).0
 }
 

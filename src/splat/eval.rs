@@ -1,6 +1,7 @@
 //! Held-out evaluation: render each test view with the trained model and
-//! score it against its image (PSNR, and SSIM as the loss defines it: the
-//! original 3DGS's `metrics.py` uses the same function), per image and as
+//! score it against its image (PSNR, SSIM as the loss defines it: the
+//! original 3DGS's `metrics.py` uses the same function, and LPIPS-AlexNet
+//! when its weights are installed, [`super::lpips`]), per image and as
 //! means, with the renders saved beside the ground truth.
 
 use std::path::Path;
@@ -13,6 +14,7 @@ use crate::io::image::{save_png, PackedImage};
 use crate::kernels::{splat_project_fwd, splat_raster_fwd};
 
 use super::dataset::View;
+use super::lpips::Lpips;
 use super::metrics;
 use super::model::Model;
 
@@ -22,6 +24,8 @@ pub struct ViewScore {
     pub name: String,
     pub psnr: f64,
     pub ssim: f64,
+    /// LPIPS (AlexNet) against the image; None without the weights.
+    pub lpips: Option<f64>,
 }
 
 /// Render `view` with `model` at its full degree.
@@ -46,15 +50,18 @@ pub fn to_packed(rgb: &[f32], width: u32, height: u32) -> PackedImage {
 }
 
 /// Score every view of `views`; with `save`, `save/NAME` (render) and
-/// `save/gt/NAME` (its image) as PNG, names with their extension replaced.
+/// `save/gt/NAME` (its image) as PNG, names with their extension replaced;
+/// with `lpips`, each view's LPIPS too.
 pub fn evaluate(
     compute: &Compute,
     model: &Model,
     views: &[&View],
     background: [f32; 3],
     save: Option<&Path>,
+    lpips: Option<&Lpips>,
 ) -> Result<Vec<ViewScore>> {
     let mut scores = Vec::with_capacity(views.len());
+    let bar = crate::progress::bar(views.len() as u64, "eval");
     for view in views {
         let img = render(compute, model, view, background)?;
         let (w, h) = (view.camera.width, view.camera.height);
@@ -72,8 +79,16 @@ pub fn evaluate(
             name: view.name.clone(),
             psnr: metrics::psnr(&img, &view.image),
             ssim: metrics::ssim(&img, &view.image, w, h),
+            // LPIPS-AlexNet has no pixel left in its last layers below
+            // MIN_SIDE: such a view goes unscored, the stage says so.
+            lpips: lpips
+                .filter(|_| w.min(h) >= super::lpips::MIN_SIDE)
+                .map(|l| l.distance(&img, &view.image, w, h))
+                .transpose()?,
         });
+        bar.inc(1);
     }
+    bar.finish_and_clear();
     Ok(scores)
 }
 
@@ -86,4 +101,35 @@ pub fn means(scores: &[ViewScore]) -> (f64, f64) {
         scores.iter().map(|s| s.psnr.min(100.0)).sum::<f64>() / n,
         scores.iter().map(|s| s.ssim).sum::<f64>() / n,
     )
+}
+
+/// Mean LPIPS per image, when every view has one.
+pub fn mean_lpips(scores: &[ViewScore]) -> Option<f64> {
+    let all: Option<Vec<f64>> = scores.iter().map(|s| s.lpips).collect();
+    all.filter(|v| !v.is_empty())
+        .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn score(lpips: Option<f64>) -> ViewScore {
+        ViewScore {
+            name: "v".into(),
+            psnr: 20.0,
+            ssim: 0.5,
+            lpips,
+        }
+    }
+
+    #[test]
+    fn mean_lpips_needs_every_view() {
+        assert_eq!(
+            mean_lpips(&[score(Some(0.25)), score(Some(0.5))]),
+            Some(0.375)
+        );
+        assert_eq!(mean_lpips(&[score(Some(0.25)), score(None)]), None);
+        assert_eq!(mean_lpips(&[]), None);
+    }
 }
