@@ -145,20 +145,12 @@ impl Conv {
                         }
                     }
                 }
-                for t in 0..tiles {
-                    let (a, _) = packed[t * rows * MR..][..rows * MR].as_chunks::<MR>();
-                    let pixels = MR.min(ow - t * MR);
-                    for (p, panel) in self.panels.chunks_exact(rows * NR).enumerate() {
-                        let (b, _) = panel.as_chunks::<NR>();
-                        let mut acc = [[0f32; NR]; MR];
-                        for (av, bv) in a.iter().zip(b) {
-                            for (accr, &ar) in acc.iter_mut().zip(av) {
-                                for (c, &bj) in accr.iter_mut().zip(bv) {
-                                    *c += ar * bj;
-                                }
-                            }
-                        }
-                        for (r, accr) in acc.iter().enumerate().take(pixels) {
+                // Panels outside, pixel tiles inside: each panel (up to
+                // 110 KB) stays in cache while the row's tiles pass it.
+                for (p, panel) in self.panels.chunks_exact(rows * NR).enumerate() {
+                    for t in 0..tiles {
+                        let acc = tile_product(&packed[t * rows * MR..][..rows * MR], panel);
+                        for (r, accr) in acc.iter().enumerate().take(MR.min(ow - t * MR)) {
                             let o = (t * MR + r) * self.cout + p * NR;
                             for (j, &v) in accr.iter().enumerate() {
                                 row[o + j] = (v + self.bias[p * NR + j]).max(0.0);
@@ -174,6 +166,24 @@ impl Conv {
             data: out,
         }
     }
+}
+
+/// One MR × NR tile of the product: `a` is MR pixels' patches interleaved
+/// (row k holds their k-th values), `panel` NR channels' weights, row k
+/// the k-th. Kept out of line: inlined into the convolution's closure, the
+/// auto-vectoriser left the accumulators scalar and in memory (several
+/// times slower); alone it keeps them in eight SIMD registers.
+#[inline(never)]
+fn tile_product(a: &[f32], panel: &[f32]) -> [[f32; NR]; MR] {
+    let mut acc = [[0f32; NR]; MR];
+    for (av, bv) in a.chunks_exact(MR).zip(panel.chunks_exact(NR)) {
+        for (accr, &ar) in acc.iter_mut().zip(av) {
+            for (c, &bj) in accr.iter_mut().zip(bv) {
+                *c += ar * bj;
+            }
+        }
+    }
+    acc
 }
 
 /// 3 × 3 max pooling with stride 2 and no padding.
