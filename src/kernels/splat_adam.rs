@@ -248,6 +248,16 @@ fn flat_mut(g: &mut Gaussians) -> [&mut [f32]; 6] {
     ]
 }
 
+/// Whether every float is finite: chunks in parallel, each a branch-free
+/// fold that vectorises. The CPU trainer checks 4 x 59 floats a Gaussian
+/// every step; one thread's early-exit scan took twice as long as the
+/// update itself (and rayon's `position_first` over ten times longer still).
+fn all_finite(values: &[f32]) -> bool {
+    values
+        .par_chunks(1 << 14)
+        .all(|c| c.iter().fold(true, |ok, x| ok & x.is_finite()))
+}
+
 fn check_gaussians(params: &Gaussians, others: [(&str, &Gaussians); 3]) -> Result<()> {
     let n = params.len();
     for (what, g) in std::iter::once(("the parameters", params)).chain(others) {
@@ -260,10 +270,14 @@ fn check_gaussians(params: &Gaussians, others: [(&str, &Gaussians); 3]) -> Resul
                     n * GROUP_FLOATS[k]
                 )));
             }
-            if let Some((i, x)) = group.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            if !all_finite(group) {
+                let i = group
+                    .iter()
+                    .position(|x| !x.is_finite())
+                    .expect("a float that is not finite");
                 return Err(Error::InvalidArgument(format!(
-                    "Adam: {what}' {} float {i} is {x}: everything must be finite",
-                    GROUP_NAMES[k]
+                    "Adam: {what}' {} float {i} is {}: everything must be finite",
+                    GROUP_NAMES[k], group[i]
                 )));
             }
         }

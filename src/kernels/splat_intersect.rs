@@ -230,7 +230,8 @@ pub fn bin_reference(splats: &[Splat2d], cam: &Camera) -> TileBins {
 pub fn bin(compute: &Compute, splats: &[Splat2d], cam: &Camera) -> Result<TileBins> {
     validate(splats, cam)?;
     match compute {
-        Compute::Cpu => Ok(bin_reference(splats, cam)),
+        // The fast path: the reference's bins exactly.
+        Compute::Cpu => Ok(super::splat_intersect_cpu::bin_cpu(splats, cam)),
         Compute::Gpu(ctx) => bin_gpu(ctx, splats, cam),
     }
 }

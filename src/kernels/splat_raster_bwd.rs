@@ -203,10 +203,12 @@ pub fn rasterize_backward(
     validate_background(background)?;
     validate_v_image(v_image, cam)?;
     match compute {
+        // The fast paths: the references' numbers, bit for bit.
         Compute::Cpu => {
-            let bins = splat_intersect::bin_reference(splats, cam);
-            let out = super::splat_raster_fwd::rasterize_reference(splats, &bins, cam, background);
-            Ok(rasterize_backward_reference(
+            use super::splat_raster_cpu::{rasterize_backward_cpu, rasterize_cpu};
+            let bins = super::splat_intersect_cpu::bin_cpu(splats, cam);
+            let out = rasterize_cpu(splats, &bins, cam, background);
+            Ok(rasterize_backward_cpu(
                 splats, &bins, cam, background, &out, v_image,
             ))
         }

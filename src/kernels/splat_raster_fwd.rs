@@ -155,9 +155,12 @@ pub fn rasterize(
     splat_intersect::validate(splats, cam)?;
     validate_background(background)?;
     match compute {
+        // The fast paths: the references' numbers, bit for bit.
         Compute::Cpu => {
-            let bins = splat_intersect::bin_reference(splats, cam);
-            Ok(rasterize_reference(splats, &bins, cam, background))
+            let bins = super::splat_intersect_cpu::bin_cpu(splats, cam);
+            Ok(super::splat_raster_cpu::rasterize_cpu(
+                splats, &bins, cam, background,
+            ))
         }
         Compute::Gpu(ctx) => {
             let buf = splat_intersect::upload_splats(ctx, splats)?;

@@ -30,8 +30,8 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{Compute, GpuContext, TrackedBuffer};
 use crate::kernels::splat_adam::{self, AdamConfig};
-use crate::kernels::{splat_intersect, splat_loss, splat_project_bwd, splat_project_fwd};
-use crate::kernels::{splat_raster_bwd, splat_raster_fwd};
+use crate::kernels::{splat_intersect_cpu, splat_loss_cpu, splat_project_cpu, splat_raster_cpu};
+use crate::kernels::{splat_loss, splat_project_bwd, splat_project_fwd};
 use crate::synth::rng::Stream;
 
 use super::dataset::View;
@@ -297,16 +297,16 @@ impl<'a> Trainer<'a> {
             } => {
                 let cam = &view.camera;
                 let splats = splat_project_fwd::project_reference(gaussians, cam, degree);
-                let bins = splat_intersect::bin_reference(&splats, cam);
-                let out = splat_raster_fwd::rasterize_reference(&splats, &bins, cam, bg);
-                let loss = splat_loss::loss_reference(
+                let bins = splat_intersect_cpu::bin_cpu(&splats, cam);
+                let out = splat_raster_cpu::rasterize_cpu(&splats, &bins, cam, bg);
+                let loss = splat_loss_cpu::loss_cpu(
                     &out.image,
                     &view.image,
                     cam.width,
                     cam.height,
                     lambda,
                 );
-                let v_splats = splat_raster_bwd::rasterize_backward_reference(
+                let v_splats = splat_raster_cpu::rasterize_backward_cpu(
                     &splats,
                     &bins,
                     cam,
@@ -323,8 +323,8 @@ impl<'a> Trainer<'a> {
                         p, gaussians, m, v, stats, step, extent,
                     )?);
                 } else {
-                    let grads = splat_project_bwd::project_backward_reference(
-                        gaussians, cam, degree, &v_splats,
+                    let grads = splat_project_cpu::project_backward_cpu(
+                        gaussians, cam, degree, &splats, &v_splats,
                     );
                     splat_adam::step_gaussians(
                         &Compute::Cpu,
