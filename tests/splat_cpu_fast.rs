@@ -225,8 +225,8 @@ fn empty_scenes_and_one_gaussian() {
     // At its mean the one splat composites alpha = 0.7 over the background.
     let out = rasterize_cpu(&[one], &bin_cpu(&[one], &cam), &cam, BG);
     let p = 8 * 33 + 10;
-    for c in 0..3 {
-        let want = 0.7 * one.colour[c] + 0.3 * BG[c];
+    for (c, &bg) in BG.iter().enumerate() {
+        let want = 0.7 * one.colour[c] + 0.3 * bg;
         assert!((out.image[3 * p + c] - want).abs() < 1e-6);
     }
     assert_eq!(out.last_contributor[p], 1);

@@ -120,7 +120,7 @@ impl Rec {
         // q(dx) = a dx² + 2 b dy dx + c dy² <= cut2 between the roots
         // -b dy / a ± sqrt(a cut2 - det dy²) / a.
         let disc = self.a * self.cut2 - self.det * (dy * dy);
-        if !(disc >= 0.0) {
+        if disc.is_nan() || disc < 0.0 {
             return (x0, x0);
         }
         let half = disc.sqrt() * self.inv_a;
@@ -129,8 +129,9 @@ impl Rec {
         let slack = BAND_PIXEL_ABS + BAND_PIXEL_REL * (centre.abs() + half);
         let lo = (centre - half - slack).ceil().max(x0 as f64);
         let hi = (centre + half + slack).floor() + 1.0;
+        // (Neither end is NaN: max / min with a number return the number.)
         let hi = hi.min(x1 as f64);
-        if !(lo < hi) {
+        if lo >= hi {
             return (x0, x0);
         }
         (lo as u32, hi as u32)
@@ -323,8 +324,8 @@ fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRec
                     remaining -= 1;
                     continue;
                 }
-                for ch in 0..3 {
-                    rgb[i][ch] += s.colour[ch] * alpha * t[i];
+                for (acc, &colour) in rgb[i].iter_mut().zip(&s.colour) {
+                    *acc += colour * alpha * t[i];
                 }
                 t[i] = t_next;
                 last[i] = k as u32 + 1;
