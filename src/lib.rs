@@ -15,6 +15,7 @@ pub mod linalg;
 pub mod log;
 pub mod pipeline;
 pub mod progress;
+pub mod report;
 pub mod sfm;
 pub mod splat;
 pub mod stages;

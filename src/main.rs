@@ -56,6 +56,14 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Filter::Bilinear)]
         filter: Filter,
     },
+    /// Write the run report: one HTML page with the stage table and figures, from the run's artifacts.
+    Report {
+        /// The run folder (from `run` or `demo`).
+        run: PathBuf,
+        /// The page to write (figures beside it); default RUN/report/index.html.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Synthesize the default campus log, run every stage that exists on it, print a summary.
     Demo {
         #[arg(long, default_value = "runs/demo")]
@@ -596,8 +604,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ground_truth_frames,
                 train,
             };
-            let run = omnisplat::pipeline::run(&compute, &options)?;
-            print!("{}", omnisplat::pipeline::table(&run));
+            let run = omnisplat::pipeline::run(&compute, &options);
+            // Written for a failed run too: it says which stage failed.
+            let report = omnisplat::report::after_run(&compute, &options.out);
+            print!("{}", omnisplat::pipeline::table(&run?));
+            if let Some(index) = report {
+                println!("report {}", index.display());
+            }
         }
         Command::Prism {
             input,
@@ -871,6 +884,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             white_background,
             true,
         )?,
+        Command::Report { run, out } => {
+            let r = omnisplat::report::write(&compute, &run, out.as_deref())?;
+            for p in &r.problems {
+                println!("  {p}");
+            }
+            for n in &r.not_drawn {
+                println!("  {n}");
+            }
+            println!(
+                "report: {} figures, {} stage problem(s), {} not drawn -> {}",
+                r.figures.len(),
+                r.problems.len(),
+                r.not_drawn.len(),
+                r.index.display()
+            );
+        }
         Command::Demo { out, dense_voxel } => {
             let summary = stages::demo::run(&compute, &out, dense_map_params(dense_voxel))?;
             print!("{summary}");

@@ -133,10 +133,7 @@ pub fn run(
         .collect();
     let poses: Vec<Se3> = frames
         .iter()
-        .map(|f| {
-            let world_from_lidar = pose_at(&trajectory, f.timestamp_ns).unwrap_or(Se3::IDENTITY);
-            (world_from_lidar * lidar_from_cam).inverse()
-        })
+        .map(|f| cam_from_world(&trajectory, &lidar_from_cam, f.timestamp_ns))
         .collect();
     let bar = crate::progress::bar(frames.len() as u64, "colorize");
     let views = frames.iter().zip(&poses).map(|(f, &cam_from_world)| {
@@ -262,6 +259,15 @@ pub fn run(
         }
     }
     Ok(())
+}
+
+/// `T_cam_world` of a frame taken at `t`: `(T_world_lidar(t) T_lidar_cam)⁻¹`,
+/// the LiDAR pose interpolated along the odometry trajectory. The one
+/// chain every consumer of a frame's pose uses (colorize, the report's
+/// overlay check), so they cannot disagree on it.
+pub fn cam_from_world(trajectory: &[(i64, Se3)], lidar_from_cam: &Se3, t: i64) -> Se3 {
+    let world_from_lidar = pose_at(trajectory, t).unwrap_or(Se3::IDENTITY);
+    (world_from_lidar * *lidar_from_cam).inverse()
 }
 
 /// Which points lie within `radius` of at least one of `centres`.

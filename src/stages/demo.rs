@@ -23,11 +23,12 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
         Some(synth::run(&params, &log_dir)?)
     };
     let synth_seconds = t.elapsed().as_secs_f64();
+    let run_dir = out.join("run");
     let run = pipeline::run(
         compute,
         &RunOptions {
             log: log_dir.clone(),
-            out: out.join("run"),
+            out: run_dir.clone(),
             ingest: IngestParams::default(),
             face_size: None,
             filter: Filter::Bilinear,
@@ -46,7 +47,10 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
                 ..Default::default()
             },
         },
-    )?;
+    );
+    // Written for a failed run too: it says which stage failed.
+    let page = crate::report::after_run(compute, &run_dir);
+    let run = run?;
     let mut s = String::new();
     match report {
         Some(r) => s.push_str(&format!(
@@ -63,5 +67,8 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
         None => s.push_str(&format!("synth      up to date in {}\n", log_dir.display())),
     }
     s.push_str(&pipeline::table(&run));
+    if let Some(index) = page {
+        s.push_str(&format!("report     {}\n", index.display()));
+    }
     Ok(s)
 }
