@@ -243,40 +243,62 @@ fn add_later_stages(run: &Path) -> Vec<DVec3> {
         ),
     );
 
-    // The sweep: more n, two seeds, LPIPS, columns in its own order.
-    let mut sweep = String::from(
-        "n,variant,seed,test_psnr,test_ssim,lpips,train_seconds,peak_device_mb,model_mb\n",
-    );
-    for seed in 0..2 {
-        let s = seed as f64 * 0.1;
-        sweep.push_str(&format!(",vanilla,{seed},{},0.6,0.40,12,40,1\n", 18.5 + s));
-        sweep.push_str(&format!(
-            ",no-prism,{seed},{},0.62,0.38,20,80,9\n",
-            18.9 + s
-        ));
-        for n in [1u32, 5, 10, 30] {
-            sweep.push_str(&format!(
-                "{n},ours_n{n},{seed},{},{},{},{},{},{}\n",
-                18.6 + 0.05 * n as f64 + s,
-                0.6 + 0.001 * n as f64,
-                0.39 - 0.001 * n as f64,
-                12 + n,
-                40 + n,
-                1 + n / 5
-            ));
-        }
-    }
-    write(&run.join("sweep/sweep.csv"), &sweep);
-    write_stage(
-        run,
-        &record(
-            "sweep",
-            serde_json::json!({"models": 12}),
-            &[],
-            serde_json::json!({}),
-        ),
-    );
+    write_sweep(run, &[1, 5, 10, 30], false);
     centres
+}
+
+/// A sweep as `omnisplat sweep` lays it out: one train stage folder per
+/// (variant, seed) under `sweep/<variant>/seed_<s>/` (with held-out renders
+/// when `renders`), `sweep_runs.csv` (one row per training) and
+/// `sweep.csv` (means per variant), columns in their own order.
+fn write_sweep(run: &Path, ns: &[u32], renders: bool) {
+    let sweep = run.join("sweep");
+    let mut runs = String::from(
+        "variant,n,seed,init_points,iterations,psnr,ssim,lpips,train_seconds,gaussians,model_mb,peak_device_mb\n",
+    );
+    let mut summary = String::from(
+        "variant,n,seeds,psnr,ssim,lpips,train_seconds,model_mb,peak_device_mb,delta_psnr\n",
+    );
+    let mut variants: Vec<(String, Option<u32>)> =
+        vec![("vanilla".into(), None), ("no-prism".into(), None)];
+    variants.extend(ns.iter().map(|&n| (format!("ours_n{n}"), Some(n))));
+    for (k, (variant, n)) in variants.iter().enumerate() {
+        let n_field = n.map_or(String::new(), |n| n.to_string());
+        let base = 18.5 + 0.1 * k as f64;
+        for seed in 0..2u32 {
+            let psnr = base + 0.05 * seed as f64;
+            runs.push_str(&format!(
+                "{variant},{n_field},{seed},1000,50,{psnr},0.6,0.4,12.5,1200,{},{}\n",
+                1 + k,
+                40 + 5 * k
+            ));
+            let dir = sweep.join(variant).join(format!("seed_{seed}"));
+            write_stage(
+                &sweep.join(variant),
+                &record(
+                    &format!("seed_{seed}"),
+                    serde_json::json!({"test_psnr": psnr}),
+                    &[],
+                    serde_json::json!({}),
+                ),
+            );
+            if renders {
+                for v in VIEWS {
+                    png(&dir.join("test").join(v), [10 * k as u8, 100, 100]);
+                    png(&dir.join("test/gt").join(v), [30, 30, 200]);
+                }
+            }
+        }
+        summary.push_str(&format!(
+            "{variant},{n_field},2,{},0.6,0.4,12.5,{},{},{:+.3}\n",
+            base + 0.025,
+            1 + k,
+            40 + 5 * k,
+            0.1 * k as f64
+        ));
+    }
+    write(&sweep.join("sweep_runs.csv"), &runs);
+    write(&sweep.join("sweep.csv"), &summary);
 }
 
 fn links(html: &str) -> Vec<String> {
@@ -379,8 +401,8 @@ fn a_small_run_gets_every_figure_and_no_broken_link() {
     // the pixels they came from, far better than on a frame turned 90°.
     let o = r.overlay.as_ref().unwrap();
     let overlay = image::open(dir.join("overlay.png")).unwrap();
-    assert_eq!((overlay.width(), overlay.height()), (128, 128));
-    assert_eq!((o.width, o.height), (128, 128));
+    assert_eq!((overlay.width(), overlay.height()), (128, 3 * 64));
+    assert_eq!((o.width, o.height), (128, 3 * 64));
     assert!(o.visible_points > 100 && o.drawn_points > 0, "{o:?}");
     assert!(
         o.colour_difference < 0.5 * o.colour_difference_turned,
@@ -404,7 +426,8 @@ fn a_small_run_gets_every_figure_and_no_broken_link() {
         "colorize",
         "prism",
         "train",
-        "sweep",
+        "sweep/ours_n30/seed_1",
+        "sweep/vanilla/seed_0",
     ] {
         assert!(
             html.contains(&format!("<td>{stage}</td>")),
@@ -582,6 +605,44 @@ fn text_from_the_run_is_escaped() {
         );
     }
     assert!(r.figures.is_empty(), "{:?}", r.figures);
+    assert_no_broken_link(&r.index);
+}
+
+#[test]
+fn a_sweep_without_a_train_stage_gives_the_charts_and_the_render_grid() {
+    // What `demo` leaves: no train stage, the trainings under sweep/.
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    write_sweep(&run, &[5, 10], true);
+    let r = report::write(&Compute::Cpu, &run, None).unwrap();
+    for f in [
+        "psnr.svg",
+        "ssim.svg",
+        "lpips.svg",
+        "train_seconds.svg",
+        "peak_memory.svg",
+        "model_size.svg",
+    ] {
+        assert!(
+            r.figures.iter().any(|g| g == f),
+            "{f} not drawn: {:?}",
+            r.not_drawn
+        );
+    }
+    // The grid: vanilla, ours(n) by n, then no-prism, from each variant's seed 0.
+    let html = std::fs::read_to_string(&r.index).unwrap();
+    let header = "<th>view</th><th>vanilla</th><th>ours_n5</th><th>ours_n10</th><th>no-prism</th><th>ground truth</th>";
+    assert!(html.contains(header), "no render grid in column order");
+    let renders: Vec<&String> = r
+        .figures
+        .iter()
+        .filter(|f| f.starts_with("renders/"))
+        .collect();
+    assert_eq!(renders.len(), 2 * 5, "{renders:?}");
+    assert!(html.contains("<td>sweep/ours_n10/seed_1</td>"));
+    // The PSNR chart's vanilla line is the mean of vanilla's two seeds.
+    let psnr = std::fs::read_to_string(run.join("report/psnr.svg")).unwrap();
+    assert!(psnr.contains("vanilla (SfM points only): 18.525"), "{psnr}");
     assert_no_broken_link(&r.index);
 }
 

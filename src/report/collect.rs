@@ -233,26 +233,38 @@ fn partial_dir(dir: &Path) -> PathBuf {
     dir.with_file_name(format!("{name}.partial"))
 }
 
-/// Folders of `dir` that hold a stage (a `stage.json`, or a `.partial`
-/// folder with `error.txt`), by stage name.
+/// Folders that hold a stage (a `stage.json`, or a `.partial` folder with
+/// `error.txt`), by stage name relative to the run: the run's own, and
+/// those one or two levels down in a folder that is no stage itself (the
+/// sweep's `sweep/<variant>/seed_<s>`). A stage folder is not looked into.
 fn stage_folders(dir: &Path) -> Result<Vec<String>> {
     let mut names = Vec::new();
+    scan(dir, "", 0, &mut names)?;
+    Ok(names)
+}
+
+fn scan(dir: &Path, prefix: &str, depth: usize, names: &mut Vec<String>) -> Result<()> {
+    let mut entries: Vec<(String, PathBuf)> = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
         let entry = entry.map_err(|e| Error::io(dir, e))?;
         let path = entry.path();
-        if !path.is_dir() {
-            continue;
-        }
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if let Some(stage) = name.strip_suffix(".partial") {
-            if path.join("error.txt").is_file() {
-                names.push(stage.to_string());
-            }
-        } else if path.join("stage.json").is_file() {
-            names.push(name);
+        if path.is_dir() {
+            entries.push((entry.file_name().to_string_lossy().into_owned(), path));
         }
     }
-    Ok(names)
+    entries.sort();
+    for (name, path) in entries {
+        if let Some(stage) = name.strip_suffix(".partial") {
+            if path.join("error.txt").is_file() {
+                names.push(format!("{prefix}{stage}"));
+            }
+        } else if path.join("stage.json").is_file() {
+            names.push(format!("{prefix}{name}"));
+        } else if depth < 2 && !(depth == 0 && name == "report") {
+            scan(&path, &format!("{prefix}{name}/"), depth + 1, names)?;
+        }
+    }
+    Ok(())
 }
 
 /// Read the run folder `dir`: a clear error when it does not exist or holds

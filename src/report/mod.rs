@@ -45,6 +45,7 @@ pub const FIGURES: &[&str] = &[
     "lpips.svg",
     "train_seconds.svg",
     "peak_memory.svg",
+    "model_size.svg",
     "overlay.png",
 ];
 
@@ -449,35 +450,46 @@ impl Builder<'_> {
         })]
     }
 
-    /// A results table of a stage, when the stage is done and has it.
-    fn results(
-        &self,
-        stage: &str,
-        file: &str,
-    ) -> Option<std::result::Result<(Table, Vec<ResultRow>), String>> {
-        let path = self.stage_dir(stage).join(file);
-        if self.info.stage(stage).is_none() && !path.exists() {
-            return None;
-        }
-        if let Err(why) = self.info.need(&[stage]) {
-            return Some(Err(why));
-        }
-        Some(
-            Table::read(&path)
-                .and_then(|t| Ok((result_rows(&t)?, t)))
-                .map(|(rows, t)| (t, rows))
-                .map_err(|e| e.to_string()),
-        )
-    }
-
     fn training(&mut self) -> Vec<Block> {
         let mut blocks = Vec::new();
-        let mut sources: Vec<(String, Table, Vec<ResultRow>)> = Vec::new();
-        for (stage, file) in [("train", "results.csv"), ("sweep", "sweep.csv")] {
-            match self.results(stage, file) {
-                None => {}
-                Some(Ok((t, rows))) => sources.push((format!("{stage}/{file}"), t, rows)),
-                Some(Err(why)) => blocks.push(self.missing(&format!("{stage}/{file}"), why)),
+        let read = |path: &Path| -> std::result::Result<(Table, Vec<ResultRow>), String> {
+            let t = Table::read(path).map_err(|e| e.to_string())?;
+            let rows = result_rows(&t).map_err(|e| e.to_string())?;
+            Ok((t, rows))
+        };
+        // (name, table, rows, shown as a table)
+        let mut sources: Vec<(String, Table, Vec<ResultRow>, bool)> = Vec::new();
+        if self.info.stage("train").is_some() {
+            match self
+                .info
+                .need(&["train"])
+                .and_then(|()| read(&self.stage_dir("train").join("results.csv")))
+            {
+                Ok((t, rows)) => sources.push(("train/results.csv".into(), t, rows, true)),
+                Err(why) => blocks.push(self.missing("train/results.csv", why)),
+            }
+        }
+        // The sweep (`omnisplat sweep`): a summary per variant, and one row
+        // per training (seeds), which the charts use when it is there.
+        let sweep = self.stage_dir("sweep");
+        if sweep.is_dir() {
+            let mut any = false;
+            for (file, shown) in [("sweep.csv", true), ("sweep_runs.csv", false)] {
+                let path = sweep.join(file);
+                if !path.exists() {
+                    continue;
+                }
+                any = true;
+                match read(&path) {
+                    Ok((t, rows)) => sources.push((format!("sweep/{file}"), t, rows, shown)),
+                    Err(why) => blocks.push(self.missing(&format!("sweep/{file}"), why)),
+                }
+            }
+            if !any {
+                blocks.push(self.missing(
+                    "The sweep's charts",
+                    "sweep/ has no sweep.csv (the sweep did not finish)",
+                ));
             }
         }
         if sources.is_empty() {
@@ -487,11 +499,11 @@ impl Builder<'_> {
             ));
             return blocks;
         }
-        // The sweep has every n (and seeds) when there is one; the run's
-        // own training otherwise. References come from the same table,
-        // else from the other one.
+        // Sources are in the order train, sweep.csv, sweep_runs.csv: the
+        // last is the most detailed (every n, every seed), and the charts
+        // use it. References come from the same table, else from another.
         let main = sources.len() - 1;
-        let metrics: [(&[&str], &str, &str, &str); 5] = [
+        let metrics: [(&[&str], &str, &str, &str); 6] = [
             (
                 &["test_psnr", "psnr"],
                 "psnr.svg",
@@ -522,6 +534,7 @@ impl Builder<'_> {
                 "Peak device memory vs n",
                 "MB",
             ),
+            (&["model_mb"], "model_size.svg", "Model size vs n", "MB"),
         ];
         for (names, file, title, y_desc) in metrics {
             let rows = &sources[main].2;
@@ -574,7 +587,7 @@ impl Builder<'_> {
                 ))
             }));
         }
-        for (name, t, _) in &sources {
+        for (name, t, _, _) in sources.iter().filter(|s| s.3) {
             blocks.push(Block::Table {
                 caption: name.clone(),
                 header: t.header.clone(),
@@ -585,10 +598,24 @@ impl Builder<'_> {
     }
 
     fn renders(&mut self) -> Vec<Block> {
-        if let Err(why) = self.info.need(&["train"]) {
+        // The run's own training when it has one, else the sweep's (seed 0).
+        let mut columns = Vec::new();
+        let mut source = "train";
+        if self.info.done("train").is_some() {
+            columns = renders::train_columns(&self.stage_dir("train"));
+        }
+        if columns.is_empty() {
+            columns = renders::sweep_columns(&self.stage_dir("sweep"));
+            source = "sweep";
+        }
+        if columns.is_empty() {
+            let why = match self.info.need(&["train"]) {
+                Err(why) if self.info.stage("train").is_some() => why,
+                _ => "the run has no train stage and no sweep with held-out renders".into(),
+            };
             return vec![self.missing("The render grid", why)];
         }
-        match renders::copy_renders(&self.stage_dir("train"), self.dir, RENDER_VIEWS) {
+        match renders::copy_renders(columns, self.dir, RENDER_VIEWS) {
             Ok(grid) => {
                 for row in &grid.rows {
                     self.figures.extend(row.cells.iter().flatten().cloned());
@@ -596,7 +623,7 @@ impl Builder<'_> {
                 vec![
                     Block::Note {
                         text: format!(
-                            "{} held-out views, rendered by each trained variant, beside the ground truth.",
+                            "{} held-out views, rendered by each trained variant ({source}), beside the ground truth.",
                             grid.rows.len()
                         ),
                         problem: false,
@@ -621,7 +648,8 @@ impl Builder<'_> {
             let c = overlay::overlay(compute, info, out)?;
             let caption = format!(
                 "Keyframe {} ({}): {} of the {} coloured map points are visible in it (colorize's occlusion test), {} drawn. \
-                 Top: in their map colour over the frame; bottom: by range (red near, blue far) over the frame in grey. \
+                 Top: the frame; middle: the points in their map colour over the frame in grey; \
+                 bottom: the points by range (red near, blue far). \
                  Mean colour difference between a point and the pixel under it: {:.1} levels, against {:.1} with the frame turned 90° \
                  (what a misregistered frame gives).",
                 c.frame,

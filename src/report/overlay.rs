@@ -10,8 +10,8 @@
 //! the frame sees is decided by colorize's own occlusion test, run on this
 //! one frame; so the figure shows what colorize did, not a second opinion.
 //!
-//! The figure stacks two panels: the frame with the points in their map
-//! colour, and the frame in grey with the points coloured by range. The
+//! The figure stacks three panels: the frame; the points in their map
+//! colour over the frame in grey; the points coloured by range over it. The
 //! check also gives a number: the mean colour difference between a point
 //! and the pixel under it, beside the same with the frame turned a quarter
 //! turn, what a frame registered that badly would give.
@@ -54,7 +54,7 @@ pub struct OverlayCheck {
     pub colour_difference: f64,
     /// The same with the frame turned 90° in longitude.
     pub colour_difference_turned: f64,
-    /// Size of the figure (both panels).
+    /// Size of the figure (all three panels).
     pub width: u32,
     pub height: u32,
 }
@@ -229,7 +229,7 @@ pub fn overlay(compute: &Compute, info: &RunInfo, out: &Path) -> Result<OverlayC
     })
 }
 
-/// The two panels, stacked; returns the figure and the points drawn.
+/// The three panels, stacked; returns the figure and the points drawn.
 fn draw(image: &PackedImage, visible: &[Projected]) -> (RgbImage, usize) {
     let w = image.width;
     let scale = (MAX_WIDTH as f64 / w as f64).min(1.0);
@@ -241,13 +241,15 @@ fn draw(image: &PackedImage, visible: &[Projected]) -> (RgbImage, usize) {
         fh,
         image::imageops::FilterType::Triangle,
     );
-    let mut figure = RgbImage::new(fw, 2 * fh);
+    let mut figure = RgbImage::new(fw, 3 * fh);
     for (x, y, p) in frame.enumerate_pixels() {
         figure.put_pixel(x, y, Rgb([p[0], p[1], p[2]]));
-        // Grey and dimmed under the range colours, so they stand out.
+        // Grey and dimmed under the points, so that their colours show:
+        // where the map's colours rebuild the frame above, they match it.
         let luma = (0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64) * 0.6 + 30.0;
         let g = luma.round().min(255.0) as u8;
         figure.put_pixel(x, y + fh, Rgb([g, g, g]));
+        figure.put_pixel(x, y + 2 * fh, Rgb([g, g, g]));
     }
     // A regular subsample, drawn far to near so near points stay on top.
     let stride = visible.len().div_ceil(MAX_DRAWN).max(1);
@@ -280,8 +282,8 @@ fn draw(image: &PackedImage, visible: &[Projected]) -> (RgbImage, usize) {
                 if yy < 0 || yy >= fh as i64 {
                     continue;
                 }
-                figure.put_pixel(xx, yy as u32, Rgb(p.rgb));
-                figure.put_pixel(xx, yy as u32 + fh, Rgb(by_range));
+                figure.put_pixel(xx, yy as u32 + fh, Rgb(p.rgb));
+                figure.put_pixel(xx, yy as u32 + 2 * fh, Rgb(by_range));
             }
         }
     }

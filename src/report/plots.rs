@@ -187,7 +187,7 @@ impl FaceCell {
 }
 
 /// The per-keyframe registered faces: a keyframe × face grid (faces in the
-/// file order F R B L U D).
+/// file order F R B L U D), the legend in the band above the grid.
 pub fn faces(path: &Path, cells: &[[FaceCell; 6]]) -> Result<()> {
     const LETTERS: [&str; 6] = ["F", "R", "B", "L", "U", "D"];
     let n = cells.len().max(1);
@@ -197,15 +197,15 @@ pub fn faces(path: &Path, cells: &[[FaceCell; 6]]) -> Result<()> {
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(40)
-            .build_cartesian_2d(-0.5..(n as f64 - 0.5), -0.5..5.5)?;
+            .build_cartesian_2d(-0.5..(n as f64 - 0.5), -0.5..7.5)?;
         chart
             .configure_mesh()
             .disable_mesh()
             .x_desc("keyframe")
             .y_desc("face")
             .x_labels(n.min(20))
-            .x_label_formatter(&|x| format!("{:.0}", x))
-            .y_labels(6)
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_labels(8)
             .y_label_formatter(&|y: &f64| {
                 let k = y.round();
                 if (y - k).abs() < 1e-6 && (0.0..6.0).contains(&k) {
@@ -238,7 +238,7 @@ pub fn faces(path: &Path, cells: &[[FaceCell; 6]]) -> Result<()> {
         }
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
+            .position(SeriesLabelPosition::UpperRight)
             .background_style(&WHITE.mix(0.9))
             .border_style(&BLACK)
             .label_font((FONT, 13))
@@ -284,7 +284,7 @@ pub fn prism(path: &Path, raw_points: u64, points: &[PrismPoint]) -> Result<()> 
             .light_line_style(&GRID)
             .x_desc("n (points per colour bin)")
             .y_desc("points")
-            .y_label_formatter(&|v| format!("{:.0}", v))
+            .y_label_formatter(&|v| format!("{v:.0}"))
             .draw()?;
         chart
             .draw_series(LineSeries::new(
@@ -533,7 +533,7 @@ fn short(v: f64) -> String {
     } else if v.abs() >= 1000.0 {
         format!("{v:.0}")
     } else {
-        format!("{:.4}", v)
+        format!("{v:.4}")
             .trim_end_matches('0')
             .trim_end_matches('.')
             .to_string()

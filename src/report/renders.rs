@@ -3,7 +3,7 @@
 //! `test/gt/*.png`, copied into the report folder so the page embeds only
 //! its own files (and stays whole when copied elsewhere).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 use crate::io::atomic::write_atomic;
@@ -79,35 +79,73 @@ fn png_names(dir: &Path) -> Vec<String> {
     names
 }
 
-/// Copy up to `max_views` views (evenly spread over the held-out ones) of
-/// every trained variant in `train_dir`, and their ground truth, into
-/// `report_dir/renders/`.
-pub fn copy_renders(train_dir: &Path, report_dir: &Path, max_views: usize) -> Result<RenderGrid> {
-    let mut variants: Vec<String> = std::fs::read_dir(train_dir)
-        .map_err(|e| Error::io(train_dir, e))?
+fn subfolders(dir: &Path) -> Vec<(String, PathBuf)> {
+    let mut v: Vec<(String, PathBuf)> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
         .filter_map(|e| {
             let e = e.ok()?;
-            e.path()
-                .join("test")
-                .is_dir()
-                .then(|| e.file_name().to_string_lossy().into_owned())
+            let path = e.path();
+            path.is_dir()
+                .then(|| (e.file_name().to_string_lossy().into_owned(), path))
         })
         .collect();
-    variants.sort_by_key(|v| variant_rank(v));
-    let Some(first) = variants.first() else {
-        return Err(Error::bad_file(
-            train_dir,
-            "no <variant>/test/ folder of held-out renders",
+    v.sort();
+    v
+}
+
+/// The held-out render folders of the run's train stage: `<variant>/test`.
+pub fn train_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
+    subfolders(train_dir)
+        .into_iter()
+        .map(|(v, p)| (v, p.join("test")))
+        .filter(|(_, t)| t.is_dir())
+        .collect()
+}
+
+/// The held-out render folders of a sweep: `<variant>/seed_<s>/test` of
+/// each variant's lowest seed that has renders.
+pub fn sweep_columns(sweep_dir: &Path) -> Vec<(String, PathBuf)> {
+    subfolders(sweep_dir)
+        .into_iter()
+        .filter_map(|(v, p)| {
+            let mut seeds: Vec<(u64, PathBuf)> = subfolders(&p)
+                .into_iter()
+                .filter_map(|(name, q)| {
+                    let s = name.strip_prefix("seed_")?.parse().ok()?;
+                    let test = q.join("test");
+                    test.is_dir().then_some((s, test))
+                })
+                .collect();
+            seeds.sort();
+            Some((v, seeds.into_iter().next()?.1))
+        })
+        .collect()
+}
+
+/// Copy up to `max_views` views (evenly spread over the held-out ones) of
+/// every variant's render folder in `columns` (variant, `.../test`), and
+/// their ground truth (`test/gt` of the first), into `report_dir/renders/`.
+pub fn copy_renders(
+    mut columns: Vec<(String, PathBuf)>,
+    report_dir: &Path,
+    max_views: usize,
+) -> Result<RenderGrid> {
+    columns.sort_by_key(|(v, _)| variant_rank(v));
+    let Some((_, first)) = columns.first() else {
+        return Err(Error::InvalidArgument(
+            "no <variant>/test/ folder of held-out renders".into(),
         ));
     };
-    let gt_dir = train_dir.join(first).join("test").join("gt");
-    let all: Vec<String> = png_names(&train_dir.join(first).join("test"))
+    let first = first.clone();
+    let gt_dir = first.join("gt");
+    let all: Vec<String> = png_names(&first)
         .into_iter()
         .filter(|n| is_png(&gt_dir.join(n)))
         .collect();
     if all.is_empty() {
         return Err(Error::bad_file(
-            train_dir.join(first).join("test"),
+            &first,
             "no held-out render with its ground truth in gt/",
         ));
     }
@@ -134,8 +172,8 @@ pub fn copy_renders(train_dir: &Path, report_dir: &Path, max_views: usize) -> Re
     let mut rows = Vec::new();
     for view in views {
         let mut cells = Vec::new();
-        for v in &variants {
-            cells.push(copy(&train_dir.join(v).join("test").join(view), v, view)?);
+        for (v, test) in &columns {
+            cells.push(copy(&test.join(view), v, view)?);
         }
         cells.push(copy(&gt_dir.join(view), "ground-truth", view)?);
         rows.push(RenderRow {
@@ -143,9 +181,12 @@ pub fn copy_renders(train_dir: &Path, report_dir: &Path, max_views: usize) -> Re
             cells,
         });
     }
-    let mut columns = variants;
-    columns.push("ground truth".to_string());
-    Ok(RenderGrid { columns, rows })
+    let mut titles: Vec<String> = columns.into_iter().map(|(v, _)| v).collect();
+    titles.push("ground truth".to_string());
+    Ok(RenderGrid {
+        columns: titles,
+        rows,
+    })
 }
 
 #[cfg(test)]

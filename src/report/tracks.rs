@@ -31,21 +31,28 @@ pub fn sfm_centres_in_world(run: &Path) -> Result<Vec<DVec3>> {
         .collect())
 }
 
-/// The ground-truth trajectory lidar-map was given (its one input, by the
-/// absolute path its record holds), in the run's world: the truth's pose at
+/// The ground-truth trajectory lidar-map was given (its `ground_truth`
+/// parameter, or its one input by the absolute path its record holds), in the run's world: the truth's pose at
 /// the first sweep is mapped onto the odometry's. None when the run had
 /// no ground truth.
 pub fn truth_in_world(
     lidar_map: &StageRecord,
     lidar: &[(i64, Se3)],
 ) -> Result<Option<(PathBuf, Vec<DVec3>)>> {
-    let Some(input) = lidar_map.inputs.first() else {
+    // A `ground_truth` parameter where a version records one, else the
+    // stage's one input (what it digested).
+    let named = lidar_map
+        .parameters
+        .get("ground_truth")
+        .and_then(|v| v.as_str())
+        .map(PathBuf::from);
+    let Some(path) = named.or_else(|| lidar_map.inputs.first().map(|d| PathBuf::from(&d.path)))
+    else {
         return Ok(None);
     };
     let Some(&(t0, first)) = lidar.first() else {
         return Ok(None);
     };
-    let path = PathBuf::from(&input.path);
     let truth = read_tum(&path)?;
     let at = pose_at(&truth, t0).ok_or_else(|| Error::bad_file(&path, "an empty trajectory"))?;
     let run_from_truth = first * at.inverse();

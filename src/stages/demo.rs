@@ -14,6 +14,17 @@ use crate::stages::ingest::IngestParams;
 use crate::synth::{self, SynthParams};
 
 pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<String> {
+    let summary = run_all(compute, out, dense_map);
+    // The report at the very end, of a failed run too (it says which stage failed).
+    let page = crate::report::after_run(compute, &out.join("run"));
+    let mut s = summary?;
+    if let Some(index) = page {
+        s.push_str(&format!("report     {}\n", index.display()));
+    }
+    Ok(s)
+}
+
+fn run_all(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<String> {
     let t = Instant::now();
     let log_dir = out.join("log");
     let params = SynthParams::default();
@@ -23,12 +34,11 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
         Some(synth::run(&params, &log_dir)?)
     };
     let synth_seconds = t.elapsed().as_secs_f64();
-    let run_dir = out.join("run");
     let run = pipeline::run(
         compute,
         &RunOptions {
             log: log_dir.clone(),
-            out: run_dir.clone(),
+            out: out.join("run"),
             ingest: IngestParams::default(),
             face_size: None,
             filter: Filter::Bilinear,
@@ -47,10 +57,7 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
                 ..Default::default()
             },
         },
-    );
-    // Written for a failed run too: it says which stage failed.
-    let page = crate::report::after_run(compute, &run_dir);
-    let run = run?;
+    )?;
     let mut s = String::new();
     match report {
         Some(r) => s.push_str(&format!(
@@ -67,8 +74,5 @@ pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
         None => s.push_str(&format!("synth      up to date in {}\n", log_dir.display())),
     }
     s.push_str(&pipeline::table(&run));
-    if let Some(index) = page {
-        s.push_str(&format!("report     {}\n", index.display()));
-    }
     Ok(s)
 }
