@@ -493,10 +493,12 @@ impl Builder<'_> {
             }
         }
         if sources.is_empty() {
-            blocks.push(self.missing(
-                "The training charts",
-                "the run has no train stage (run with --train-iterations > 0) and no sweep",
-            ));
+            if !sweep.is_dir() {
+                blocks.push(self.missing(
+                    "The training charts",
+                    "the run has no train stage (run with --train-iterations > 0) and no sweep",
+                ));
+            }
             return blocks;
         }
         // Sources are in the order train, sweep.csv, sweep_runs.csv: the

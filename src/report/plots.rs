@@ -114,7 +114,7 @@ pub fn trajectories(
             .build_cartesian_2d(x0..x1, y0..y1)?;
         chart
             .configure_mesh()
-            .light_line_style(&GRID)
+            .light_line_style(GRID)
             .x_desc("x (m)")
             .y_desc("y (m)")
             .draw()?;
@@ -125,7 +125,7 @@ pub fn trajectories(
                     TRUTH.stroke_width(1),
                 ))?
                 .label(t.label)
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], &TRUTH));
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], TRUTH));
         }
         chart
             .draw_series(LineSeries::new(
@@ -150,8 +150,8 @@ pub fn trajectories(
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::UpperRight)
-            .background_style(&WHITE.mix(0.85))
-            .border_style(&BLACK)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
             .label_font((FONT, 13))
             .draw()?;
         Ok(())
@@ -239,8 +239,8 @@ pub fn faces(path: &Path, cells: &[[FaceCell; 6]]) -> Result<()> {
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::UpperRight)
-            .background_style(&WHITE.mix(0.9))
-            .border_style(&BLACK)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
             .label_font((FONT, 13))
             .draw()?;
         Ok(())
@@ -281,7 +281,7 @@ pub fn prism(path: &Path, raw_points: u64, points: &[PrismPoint]) -> Result<()> 
             .build_cartesian_2d(n0..n1, 0.0..kept_max.max(1.0))?;
         chart
             .configure_mesh()
-            .light_line_style(&GRID)
+            .light_line_style(GRID)
             .x_desc("n (points per colour bin)")
             .y_desc("points")
             .y_label_formatter(&|v| format!("{v:.0}"))
@@ -292,7 +292,7 @@ pub fn prism(path: &Path, raw_points: u64, points: &[PrismPoint]) -> Result<()> 
                 TRUTH.stroke_width(1),
             ))?
             .label(format!("coloured map ({raw_points} points)"))
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], &TRUTH));
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], TRUTH));
         let kept: Vec<(f64, f64)> = points.iter().map(|p| (p.n as f64, p.kept as f64)).collect();
         chart
             .draw_series(LineSeries::new(kept.iter().copied(), OURS.stroke_width(2)))?
@@ -302,8 +302,8 @@ pub fn prism(path: &Path, raw_points: u64, points: &[PrismPoint]) -> Result<()> 
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::LowerRight)
-            .background_style(&WHITE.mix(0.85))
-            .border_style(&BLACK)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
             .label_font((FONT, 13))
             .draw()?;
 
@@ -315,7 +315,7 @@ pub fn prism(path: &Path, raw_points: u64, points: &[PrismPoint]) -> Result<()> 
             .build_cartesian_2d(n0..n1, 0.0..1.0)?;
         chart
             .configure_mesh()
-            .light_line_style(&GRID)
+            .light_line_style(GRID)
             .x_desc("n (points per colour bin)")
             .y_desc("1 - kept / raw")
             .draw()?;
@@ -368,7 +368,7 @@ pub fn alignment(path: &Path, steps: &[AlignStep], gate: Option<(f64, f64)>) -> 
             .build_cartesian_2d(-0.5..(k - 0.5), 0.0..y_max)?;
         chart
             .configure_mesh()
-            .light_line_style(&GRID)
+            .light_line_style(GRID)
             .disable_x_mesh()
             .x_labels(steps.len().max(1))
             .x_label_formatter(&|x: &f64| {
@@ -413,8 +413,8 @@ pub fn alignment(path: &Path, steps: &[AlignStep], gate: Option<(f64, f64)>) -> 
             chart
                 .configure_series_labels()
                 .position(SeriesLabelPosition::UpperRight)
-                .background_style(&WHITE.mix(0.85))
-                .border_style(&BLACK)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
                 .label_font((FONT, 13))
                 .draw()?;
         }
@@ -483,7 +483,7 @@ pub fn metric_vs_n(path: &Path, p: &MetricPlot) -> Result<()> {
             .build_cartesian_2d(n0..n1, v0..v1)?;
         chart
             .configure_mesh()
-            .light_line_style(&GRID)
+            .light_line_style(GRID)
             .x_desc("PRISM n (points per colour bin)")
             .y_desc(p.y_desc)
             .draw()?;
@@ -518,8 +518,8 @@ pub fn metric_vs_n(path: &Path, p: &MetricPlot) -> Result<()> {
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::LowerRight)
-            .background_style(&WHITE.mix(0.85))
-            .border_style(&BLACK)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
             .label_font((FONT, 13))
             .draw()?;
         Ok(())
