@@ -24,6 +24,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use omnisplat::gpu::CostModel;
 use omnisplat::splat::dataset::{Dataset, Split};
 use omnisplat::splat::eval;
+use omnisplat::splat::lpips::Lpips;
 use omnisplat::splat::train::{TrainParams, Trainer};
 use omnisplat::stages::train::{initial_model, Init};
 
@@ -99,7 +100,7 @@ fn bench(c: &mut Criterion) {
         let (psnr, ssim) = eval::means(&scores);
         println!(
             "train {name}: {:.2} it/s ({:.1} ms/it) over {iterations} iterations, {init} -> {} \
-             Gaussians, held-out PSNR {psnr:.3} dB SSIM {ssim:.4}, peak device {:.1} MB",
+             Gaussians, held-out PSNR {psnr:.3} dB SSIM {ssim:.4} LPIPS {lpips}, peak device {:.1} MB",
             iterations as f64 / seconds,
             seconds / iterations.max(1) as f64 * 1e3,
             trained.gaussians.len(),

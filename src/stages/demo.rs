@@ -15,6 +15,17 @@ use crate::stages::ingest::IngestParams;
 use crate::synth::{self, SynthParams};
 
 pub fn run(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<String> {
+    let summary = run_all(compute, out, dense_map);
+    // The report at the very end, of a failed run too (it says which stage failed).
+    let page = crate::report::after_run(compute, &out.join("run"));
+    let mut s = summary?;
+    if let Some(index) = page {
+        s.push_str(&format!("report     {}\n", index.display()));
+    }
+    Ok(s)
+}
+
+fn run_all(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<String> {
     let t = Instant::now();
     let log_dir = out.join("log");
     let params = SynthParams::default();
