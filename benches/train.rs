@@ -96,8 +96,19 @@ fn bench(c: &mut Criterion) {
         let traffic = dev.traffic().since(&traffic0);
         let trained = trainer.model().expect("model");
         let views: Vec<_> = test.iter().map(|&i| &dataset.views[i]).collect();
-        let scores = eval::evaluate(&dev, &trained, &views, params.background, None).expect("eval");
+        let lpips = Lpips::load_default().ok().flatten();
+        let scores = eval::evaluate(
+            &dev,
+            &trained,
+            &views,
+            params.background,
+            None,
+            lpips.as_ref(),
+        )
+        .expect("eval");
         let (psnr, ssim) = eval::means(&scores);
+        let lpips =
+            eval::mean_lpips(&scores).map_or("n/a (no weights)".into(), |l| format!("{l:.4}"));
         println!(
             "train {name}: {:.2} it/s ({:.1} ms/it) over {iterations} iterations, {init} -> {} \
              Gaussians, held-out PSNR {psnr:.3} dB SSIM {ssim:.4} LPIPS {lpips}, peak device {:.1} MB",
