@@ -52,9 +52,10 @@ fn run_all(compute: &Compute, out: &Path, dense_map: DenseMapParams) -> Result<S
             sfm: Some(Default::default()),
             align: Default::default(),
             ground_truth_frames: Some(log_dir.join("gt").join("rig_frames.tum")),
-            // The sweep below trains and scores vanilla and ours(n), so
-            // the run's own train stage (the same trainings) is left out.
-            train: None,
+            // The run's own train stage (vanilla and ours_n10, seed 0: what
+            // `view` and the report's render grid open); the sweep below
+            // adds the seeds and the other n.
+            train: Some(crate::stages::train::TrainStageParams::quick()),
             prism: crate::stages::prism::PrismParams {
                 sweep: vec![1, 5, 10, 20, 30, 50, 100],
                 ..Default::default()
