@@ -271,6 +271,13 @@ enum Command {
         /// Composite onto white instead of black.
         #[arg(long)]
         white_background: bool,
+        /// Device-memory budget (e.g. 12GiB, 800MiB): densification is capped so the
+        /// predicted peak holds it; an init that does not fit is refused before training.
+        #[arg(long, value_parser = parse_size)]
+        vram_budget: Option<u64>,
+        /// At most this many Gaussians after a densification.
+        #[arg(long)]
+        max_gaussians: Option<u32>,
     },
     /// Vanilla, no-prism and ours(n) trained and evaluated alike over seeds; tables in RUN/sweep.
     Sweep {
@@ -296,6 +303,9 @@ enum Command {
         split: omnisplat::splat::Split,
         #[arg(long)]
         white_background: bool,
+        /// Device-memory budget of every training (see `train --vram-budget`).
+        #[arg(long, value_parser = parse_size)]
+        vram_budget: Option<u64>,
     },
     /// PSNR / SSIM of a trained model on a dataset's held-out views, renders beside the images.
     Eval {
@@ -879,6 +889,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             checkpoints,
             white_background,
+            vram_budget,
+            max_gaussians,
         } => {
             let absolute = |p: &std::path::Path| {
                 std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e))
@@ -895,11 +907,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         sh_degree,
                         seed,
                         background: background(white_background),
+                        densify: Some(omnisplat::splat::densify::DensifyParams {
+                            max_gaussians,
+                            white_background,
+                            ..Default::default()
+                        }),
                         ..Default::default()
                     },
                     downscale,
                     split,
                     checkpoints,
+                    vram_budget,
                 },
             };
             let record = stage_command(Context::beside(&compute, &out), &stage, &out)?;
@@ -925,6 +943,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             downscale,
             split,
             white_background,
+            vram_budget,
         } => {
             let params = stages::sweep::SweepParams {
                 ns: n,
@@ -940,6 +959,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     downscale,
                     split,
                     checkpoints: Vec::new(),
+                    vram_budget,
                 },
             };
             let run = std::fs::canonicalize(&run).map_err(|e| omnisplat::Error::io(&run, e))?;
@@ -1158,6 +1178,10 @@ fn main() -> ExitCode {
 }
 
 /// `--n 1,5,10`: PRISM's n, each at least 1, none twice.
+fn parse_size(s: &str) -> Result<u64, String> {
+    omnisplat::splat::memory_plan::parse_bytes(s).map_err(|e| e.to_string())
+}
+
 fn parse_n_list(s: &str) -> Result<Vec<u32>, String> {
     stages::sweep::parse_list(s, true)?
         .into_iter()

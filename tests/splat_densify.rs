@@ -121,6 +121,88 @@ fn densified(
     (g, m, v, stats, report)
 }
 
+/// Densify `g` (moments zero, statistics `stats`) under `params` on `compute`.
+fn densify_on(
+    compute: &Compute,
+    params: &DensifyParams,
+    g: &Gaussians,
+    stats: &DensifyStats,
+) -> (Gaussians, DensifyReport) {
+    let (mut g, mut stats) = (g.clone(), stats.clone());
+    let (mut m, mut v) = (g.zeros_like(), g.zeros_like());
+    match compute {
+        Compute::Cpu => {
+            let r = densify_reference(params, &mut g, &mut m, &mut v, &mut stats, LATE, EXTENT)
+                .unwrap();
+            (g, r)
+        }
+        Compute::Gpu(ctx) => {
+            let mut dg = DeviceGaussians::upload(ctx, "g", &g).unwrap();
+            let mut dm = DeviceGaussians::upload(ctx, "m", &m).unwrap();
+            let mut dv = DeviceGaussians::upload(ctx, "v", &v).unwrap();
+            let mut ds = DeviceDensifyStats::upload(ctx, &stats).unwrap();
+            let r = densify_device(
+                ctx, params, &mut dg, &mut dm, &mut dv, &mut ds, LATE, EXTENT,
+            )
+            .unwrap();
+            let mut batch = ctx.batch("read");
+            let a = dg.read(&mut batch);
+            let back = batch.finish().unwrap();
+            (a.decode(&back), r)
+        }
+    }
+}
+
+#[test]
+fn a_cap_on_the_count_densifies_the_largest_gradients_first() {
+    // 40 small opaque Gaussians (all clone when dense), mean gradients
+    // rising 5 % apart from just above the threshold: uncapped all 40
+    // clone; capped at 40 + 7, exactly the 7 with the largest gradients do.
+    let n = 40;
+    let mut g = Gaussians::default();
+    let mut stats = DensifyStats::zeros(n);
+    for i in 0..n {
+        push(&mut g, i, 0.05, 0.5);
+        let mean = 2.1e-4 * 1.05f32.powi(i as i32);
+        stats.stats[i] = [mean * 3.0, 3.0, 2.0];
+    }
+    for compute in common::all_devices("densify cap") {
+        let free = DensifyParams::default();
+        let (_, r) = densify_on(&compute, &free, &g, &stats);
+        assert_eq!((r.cloned, r.after), (n, 2 * n), "{}", dev(&compute));
+        assert_eq!(r.grad_threshold, free.grad_threshold);
+        let capped = DensifyParams {
+            max_gaussians: Some(n as u32 + 7),
+            ..free
+        };
+        let (out, r) = densify_on(&compute, &capped, &g, &stats);
+        assert_eq!((r.cloned, r.after), (7, n + 7), "{}", dev(&compute));
+        assert!(r.grad_threshold > free.grad_threshold);
+        let clones: Vec<usize> = sources(&out)[n..].to_vec();
+        assert_eq!(clones, (n - 7..n).collect::<Vec<_>>(), "{}", dev(&compute));
+        // A cap below what is kept cannot be met by densifying less: prune only.
+        let tight = DensifyParams {
+            max_gaussians: Some(10),
+            ..free
+        };
+        let (_, r) = densify_on(&compute, &tight, &g, &stats);
+        assert_eq!((r.cloned, r.split, r.after), (0, 0, n), "{}", dev(&compute));
+    }
+    // Both paths choose the same threshold.
+    let capped = DensifyParams {
+        max_gaussians: Some(n as u32 + 7),
+        ..DensifyParams::default()
+    };
+    let thresholds: Vec<f32> = common::all_devices("densify cap threshold")
+        .iter()
+        .map(|c| densify_on(c, &capped, &g, &stats).1.grad_threshold)
+        .collect();
+    assert!(
+        thresholds.windows(2).all(|w| w[0] == w[1]),
+        "{thresholds:?}"
+    );
+}
+
 fn dev(c: &Compute) -> &'static str {
     match c {
         Compute::Cpu => "cpu",
@@ -152,7 +234,8 @@ fn known_pattern_clones_splits_and_prunes_exactly_the_expected_gaussians() {
                 cloned: 1,
                 split: 2,
                 pruned: 4,
-                after: 9
+                after: 9,
+                grad_threshold: 0.0002,
             },
             "{}",
             dev(&compute)

@@ -351,6 +351,35 @@ fn cli_train_eval_render() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/ds"));
     assert!(!tmp.path().join("never").exists());
+    // A budget below the init: refused before training with both numbers.
+    let o = std::process::Command::new(bin)
+        .args([
+            "--device",
+            "cpu",
+            "train",
+            d,
+            "--vram-budget",
+            "100KiB",
+            "--out",
+        ])
+        .arg(tmp.path().join("over"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("budget 100.00 KiB is too small") && err.contains("needs a predicted"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("over").join("stage.json").exists());
+    // Not a size: clap names the flag.
+    let o = std::process::Command::new(bin)
+        .args(["train", d, "--vram-budget", "lots", "--out"])
+        .arg(tmp.path().join("over"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a size"));
 }
 
 /// The whole chain the trainer differentiates, projection → binning →
@@ -536,6 +565,128 @@ fn densification_runs_inside_the_loop() {
     }
 }
 
+/// `n` small Gaussians spread through a 0.7 m ball at the origin (where
+/// every camera looks), deterministic.
+fn dense_init(n: usize) -> Model {
+    let mut g = Gaussians::default();
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut unit = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    while g.len() < n {
+        let p = [2.0 * unit() - 1.0, 2.0 * unit() - 1.0, 2.0 * unit() - 1.0];
+        if p.iter().map(|x| x * x).sum::<f32>() > 1.0 {
+            continue;
+        }
+        g.means.push(p.map(|x| 0.7 * x));
+        g.log_scales.push([(0.004 + 0.01 * unit()).ln(); 3]);
+        g.quats.push([1.0, 0.0, 0.0, 0.0]);
+        g.opacity_logits.push(-1.0);
+        g.sh_dc.push([unit() - 0.5, unit() - 0.5, unit() - 0.5]);
+        g.sh_rest.extend(std::iter::repeat_n(0.0, SH_REST));
+    }
+    Model {
+        sh_degree: 1,
+        gaussians: g,
+    }
+}
+
+/// The device-memory planner: a budget sets a densification cap that the
+/// run holds on both devices (a low gradient threshold wants more), and on
+/// a GPU the measured peak is within 5 % of the prediction at the largest
+/// size the run reached. A budget below the init is refused.
+#[test]
+fn memory_plan_predicts_the_measured_peak_and_its_cap_holds() {
+    use omnisplat::gpu::GpuOptions;
+    use omnisplat::splat::densify::DensifyParams;
+    use omnisplat::splat::memory_plan::{self, Footprint};
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path());
+    let data = Dataset::load(tmp.path(), 1).unwrap();
+    let (train_views, _) = data.split(Split::Llff8).unwrap();
+    let init = dense_init(12_000);
+    let views: Vec<_> = train_views.iter().map(|&i| &data.views[i]).collect();
+    let fp = Footprint::measure(&views, &init.gaussians, 16).unwrap();
+    let budget = fp.estimate(15_000).total_bytes;
+    let plan = memory_plan::plan(fp, budget, 12_000, None).unwrap();
+    assert_eq!(plan.max_gaussians, 15_000);
+    let e = memory_plan::plan(fp, fp.estimate(12_000).total_bytes - 1, 12_000, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("too small") && e.contains("12000 Gaussians"),
+        "{e}"
+    );
+    let mut devices = vec![Compute::Cpu];
+    devices.extend(common::gpu_with_or_skip(
+        "memory plan against the measured peak",
+        GpuOptions::default(),
+    ));
+    for compute in &devices {
+        let mut p = params(40);
+        p.densify = Some(DensifyParams {
+            densify_from: 5,
+            densify_every: 10,
+            densify_until: 36,
+            opacity_reset_every: 0,
+            grad_threshold: 1e-7,
+            max_gaussians: Some(plan.max_gaussians as u32),
+            ..Default::default()
+        });
+        if let Some(ctx) = compute.gpu() {
+            ctx.trim_pool();
+            ctx.reset_peak_memory();
+        }
+        let mut t = Trainer::new(
+            compute,
+            &data.views,
+            train_views.clone(),
+            init.clone(),
+            p,
+            data.spatial_scale(),
+        )
+        .unwrap();
+        for _ in 0..40 {
+            t.step().unwrap();
+        }
+        let name = compute.device_name();
+        let reached = t.max_len();
+        let capped = t
+            .densifications()
+            .iter()
+            .filter(|(_, r)| r.grad_threshold > 1e-7)
+            .count();
+        eprintln!("{name}: {reached} Gaussians at most, {capped} capped densifications");
+        assert!(reached <= 15_000, "{name}: {reached} over the cap");
+        assert!(
+            reached >= 14_000,
+            "{name}: the cap did not bind ({reached})"
+        );
+        assert!(capped > 0, "{name}: no densification was capped");
+        if compute.gpu().is_some() {
+            let measured = compute.peak_device_bytes();
+            let predicted = fp.estimate(reached as u64);
+            let err = measured as f64 / predicted.total_bytes as f64 - 1.0;
+            eprintln!(
+                "{name}: measured peak {measured} B, predicted {} B ({:+.2} %): {predicted:?}",
+                predicted.total_bytes,
+                100.0 * err
+            );
+            assert!(
+                err.abs() <= 0.05,
+                "{name}: measured {measured}, predicted {predicted:?}"
+            );
+            assert!(
+                measured as f64 <= budget as f64 * 1.05,
+                "{name}: {measured} over the budget {budget}"
+            );
+        }
+    }
+}
+
 #[test]
 fn sweep_trains_each_variant_and_seed_and_tabulates_their_records() {
     // A run folder with two fused variants of the tiny scene: vanilla, and
@@ -557,6 +708,7 @@ fn sweep_trains_each_variant_and_seed_and_tabulates_their_records() {
             downscale: 1,
             split: Split::Llff8,
             checkpoints: Vec::new(),
+            vram_budget: None,
         },
     };
     let t = omnisplat::stages::sweep::run(&Compute::Cpu, run, &params).unwrap();

@@ -22,6 +22,14 @@ use super::memory::{size_class, BufferPool, MemoryStats, MemoryTracker, TrackedB
 use super::pipeline::Kernel;
 use crate::error::{Error, Result};
 
+/// Usages of every storage buffer kernels bind. INDIRECT: a kernel may
+/// write the workgroup counts of a later dispatch (see
+/// `Batch::dispatch_indirect`).
+const POOLED_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
+    .union(wgpu::BufferUsages::COPY_SRC)
+    .union(wgpu::BufferUsages::COPY_DST)
+    .union(wgpu::BufferUsages::INDIRECT);
+
 /// What the user asked for on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -515,6 +523,18 @@ impl GpuContext {
         Ok(tracked)
     }
 
+    /// A storage buffer of exactly `size` bytes (rounded to a word) that is
+    /// not pooled: destroyed when dropped. For long-lived arrays whose size
+    /// is known and that dominate a stage's memory, such as the trainer's
+    /// per-Gaussian state: a pooled buffer may be up to an eighth larger
+    /// than asked (its size class) and lingers idle after it is dropped,
+    /// which is right for per-call scratch and wrong for the bulk of a
+    /// memory budget. Same usages as [`GpuContext::storage_buffer`].
+    pub fn resident_buffer(&self, label: &str, size: u64) -> Result<TrackedBuffer> {
+        // create_buffer fills a test context's sentinel (STORAGE | COPY_DST).
+        self.create_buffer(label, size, POOLED_USAGE)
+    }
+
     /// A storage buffer for a recording batch whose contents only that
     /// batch's commands produce (see [`super::Batch::scratch`]); it may be one
     /// the batch released, unless `exclude` says it is still to be read back.
@@ -550,12 +570,7 @@ impl GpuContext {
         size: u64,
         take: impl FnOnce(u64, wgpu::BufferUsages) -> Option<wgpu::Buffer>,
     ) -> Result<TrackedBuffer> {
-        // INDIRECT: a kernel may write the workgroup counts of a later
-        // dispatch (see `Batch::dispatch_indirect`).
-        let usage = wgpu::BufferUsages::STORAGE
-            | wgpu::BufferUsages::COPY_SRC
-            | wgpu::BufferUsages::COPY_DST
-            | wgpu::BufferUsages::INDIRECT;
+        let usage = POOLED_USAGE;
         self.check_buffer_size(label, size)?;
         let size = size.max(4).next_multiple_of(4);
         let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));

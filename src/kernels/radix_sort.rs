@@ -19,6 +19,12 @@ pub const BITS_PER_PASS: u32 = 4;
 /// histogram small (n/64 bytes) and amortises each block's offsets.
 pub const DEFAULT_TILES: u32 = 16;
 
+/// Words of one of the two histograms (counts and their offsets) a sort of
+/// `n` keys with the default options allocates (the memory planner's figure).
+pub fn histogram_words(n: u64) -> u64 {
+    RADIX * n.div_ceil(WG * DEFAULT_TILES as u64)
+}
+
 #[derive(Debug, Clone, Copy)]
 pub struct SortOptions {
     /// Only the low `key_bits` bits of each key are sorted on (1..=32).

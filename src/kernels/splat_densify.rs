@@ -75,7 +75,7 @@ pub struct Rules {
 /// How one densification step changed the model. Clones and children the
 /// prune removes are never counted as made: `after = before - pruned -
 /// split + cloned + N * split`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct DensifyReport {
     /// Gaussians before the step.
     pub before: usize,
@@ -87,12 +87,15 @@ pub struct DensifyReport {
     /// were all pruned).
     pub pruned: usize,
     pub after: usize,
+    /// The gradient threshold the step used: the rules' own, or the higher
+    /// one a cap on the Gaussian count chose (`crate::splat::densify`).
+    pub grad_threshold: f32,
 }
 
 impl DensifyReport {
-    /// From the device's four counts: kept originals, clones, split
-    /// parents, new length.
-    pub fn from_counts(before: usize, counts: [u32; 4]) -> Self {
+    /// From the plan's four counts (kept originals, clones, split parents,
+    /// new length) under `grad_threshold`.
+    pub fn from_counts(before: usize, counts: [u32; 4], grad_threshold: f32) -> Self {
         let [kept, cloned, split, after] = counts.map(|c| c as usize);
         DensifyReport {
             before,
@@ -100,6 +103,7 @@ impl DensifyReport {
             split,
             pruned: before - kept - split,
             after,
+            grad_threshold,
         }
     }
 }
@@ -283,10 +287,7 @@ pub fn densify_reference(
             )));
         }
     }
-    let decisions: Vec<Decision> = (0..n)
-        .into_par_iter()
-        .map(|i| rules.decide(params.log_scales[i], params.opacity_logits[i], stats[i]))
-        .collect();
+    let decisions = decide_all(rules, params, stats);
     let route = route_reference(&decisions, rules.split_n);
     let new_params = gather_reference(params, &route, |g, &(i, kind)| {
         let i = i as usize;
@@ -318,16 +319,40 @@ pub fn densify_reference(
     *m = moments(m);
     *v = moments(v);
     *params = new_params;
-    let count = |f: fn(&Decision) -> bool| decisions.iter().filter(|d| f(d)).count() as u32;
     Ok(DensifyReport::from_counts(
         n,
-        [
-            count(|d| d.keep),
-            count(|d| d.keep_clone),
-            count(|d| d.keep_children),
-            route.len() as u32,
-        ],
+        counts_of(&decisions, rules.split_n),
+        rules.grad_threshold,
     ))
+}
+
+fn decide_all(rules: &Rules, params: &Gaussians, stats: &[[f32; 3]]) -> Vec<Decision> {
+    (0..params.len())
+        .into_par_iter()
+        .map(|i| rules.decide(params.log_scales[i], params.opacity_logits[i], stats[i]))
+        .collect()
+}
+
+/// The plan's four counts of `decisions`: kept originals, kept clones,
+/// kept split parents, new length.
+fn counts_of(decisions: &[Decision], split_n: u32) -> [u32; 4] {
+    let count = |f: fn(&Decision) -> bool| decisions.iter().filter(|d| f(d)).count() as u32;
+    let (kept, clones, parents) = (
+        count(|d| d.keep),
+        count(|d| d.keep_clone),
+        count(|d| d.keep_children),
+    );
+    [kept, clones, parents, kept + clones + split_n * parents]
+}
+
+/// CPU reference of the plan alone: the four counts [`densify_reference`]
+/// would report under `rules`, without building the new arrays (what a
+/// cap on the Gaussian count probes). Inputs as [`densify_reference`]'s,
+/// unchecked but for the lengths.
+pub fn counts_reference(rules: &Rules, params: &Gaussians, stats: &[[f32; 3]]) -> Result<[u32; 4]> {
+    rules.check()?;
+    check_lengths(params, "the parameters", stats.len())?;
+    Ok(counts_of(&decide_all(rules, params, stats), rules.split_n))
 }
 
 fn append(a: &mut Gaussians, b: Gaussians) {
@@ -498,40 +523,40 @@ pub fn decode_counts(words: &[u32]) -> [u32; 4] {
     [words[0], words[1], words[2], words[3]]
 }
 
-/// New buffers for `n` Gaussians, not cleared: the gather writes every
-/// float (and a test context's sentinel shows any it misses).
-fn uninit(ctx: &GpuContext, label: &str, n: u32) -> Result<DeviceGaussians> {
-    let make = |g: usize| -> Result<TrackedBuffer> {
-        let what = format!("{label} {}", GROUP_NAMES[g]);
-        let bytes = (n as u64 * GROUP_FLOATS[g] as u64 * 4).max(4);
-        ctx.check_binding(&what, bytes)?;
-        ctx.storage_buffer(&what, bytes)
-    };
-    Ok(DeviceGaussians {
-        len: n,
-        means: make(0)?,
-        log_scales: make(1)?,
-        quats: make(2)?,
-        opacity_logits: make(3)?,
-        sh_dc: make(4)?,
-        sh_rest: make(5)?,
-    })
+/// A new buffer for group `g` of `n` Gaussians, not cleared: the gather
+/// writes every float (and a test context's sentinel shows any it misses).
+/// Resident (exact size, unpooled), as the trainer's state is.
+fn uninit_group(ctx: &GpuContext, label: &str, g: usize, n: u32) -> Result<TrackedBuffer> {
+    let what = format!("{label} {}", GROUP_NAMES[g]);
+    let bytes = (n as u64 * GROUP_FLOATS[g] as u64 * 4).max(4);
+    ctx.check_binding(&what, bytes)?;
+    ctx.resident_buffer(&what, bytes)
 }
+
+/// Submissions [`apply`] makes (the route with the means, then one per
+/// other group of the parameters and of both moments).
+pub const APPLY_SUBMISSIONS: u64 = 1 + 5 + 6 + 6;
 
 /// The second half: route every output slot, then gather the new
 /// parameters and moments (`new_len` from the plan's counts) into new
-/// buffers, returned as (params, m, v). Nothing is read back.
-pub fn record_apply(
-    batch: &mut Batch<'_>,
+/// buffers, returned as (params, m, v). The old `params`, `m` and `v` are
+/// consumed one group at a time: each group's gather is submitted on its
+/// own and the group it read is dropped right after, so besides the old
+/// state only one new group (at most the SH rest, 180 bytes a Gaussian)
+/// is ever allocated, instead of a whole second set of parameters and
+/// moments (708 bytes a Gaussian) — the difference between densification
+/// raising the trainer's peak and not (`crate::splat::memory_plan`).
+/// [`APPLY_SUBMISSIONS`] submissions, no host wait, nothing read back.
+pub fn apply(
+    ctx: &GpuContext,
     rules: &Rules,
     plan: &Plan,
     new_len: u32,
-    params: &DeviceGaussians,
-    m: &DeviceGaussians,
-    v: &DeviceGaussians,
+    params: DeviceGaussians,
+    m: DeviceGaussians,
+    v: DeviceGaussians,
 ) -> Result<[DeviceGaussians; 3]> {
-    let ctx = batch.ctx();
-    for (what, g) in [("the parameters", params), ("m", m), ("v", v)] {
+    for (what, g) in [("the parameters", &params), ("m", &m), ("v", &v)] {
         if g.len != plan.len {
             return Err(Error::InvalidArgument(format!(
                 "densify: {what} hold {} Gaussians, the plan {}",
@@ -544,18 +569,30 @@ pub fn record_apply(
             "densify: rules differ from the plan's".into(),
         ));
     }
-    let out = [
-        uninit(ctx, "densified params", new_len)?,
-        uninit(ctx, "densified adam m", new_len)?,
-        uninit(ctx, "densified adam v", new_len)?,
-    ];
+    const LABELS: [&str; 3] = ["densified params", "densified adam m", "densified adam v"];
     if new_len == 0 {
-        return Ok(out);
+        let none = |set: usize| -> Result<DeviceGaussians> {
+            let groups: Vec<TrackedBuffer> = (0..GROUP_NAMES.len())
+                .map(|g| uninit_group(ctx, LABELS[set], g, 0))
+                .collect::<Result<_>>()?;
+            Ok(DeviceGaussians::from_groups(0, groups))
+        };
+        return Ok([none(0)?, none(1)?, none(2)?]);
     }
     let n = plan.len as u64;
     let route_bytes = 8 * new_len as u64;
     ctx.check_binding("densify route", route_bytes)?;
     let route = ctx.storage_buffer("densify route", route_bytes)?;
+    let mut old: Vec<Vec<Option<TrackedBuffer>>> = [params, m, v]
+        .into_iter()
+        .map(|g| g.into_groups().into_iter().map(Some).collect())
+        .collect();
+    let mut new: Vec<Vec<Option<TrackedBuffer>>> = (0..3)
+        .map(|_| (0..GROUP_NAMES.len()).map(|_| None).collect())
+        .collect();
+    // First: the route, and the means, which read the old log scales and
+    // quaternions too (so those are dropped only later, with their groups).
+    let mut batch = ctx.batch("densify route and means");
     batch.dispatch(
         &*ctx.kernel(SHADER, SOURCE, "route")?,
         &rules.params(n, 0, 0, 0.0),
@@ -571,44 +608,73 @@ pub fn record_apply(
         ],
         grid(ctx, n.div_ceil(WG))?,
     )?;
+    let means = uninit_group(ctx, LABELS[0], 0, new_len)?;
+    {
+        let src = |g: usize| old[0][g].as_ref().expect("not yet dropped");
+        batch.dispatch(
+            &*ctx.kernel(SHADER, SOURCE, "split_means")?,
+            &rules.params(new_len as u64, 3, 0, 0.0),
+            &[
+                route.as_entire_binding(),
+                src(0).as_entire_binding(),
+                src(1).as_entire_binding(),
+                src(2).as_entire_binding(),
+                means.as_entire_binding(),
+            ],
+            grid(ctx, (new_len as u64).div_ceil(WG))?,
+        )?;
+    }
+    batch.submit()?;
+    old[0][0] = None;
+    new[0][0] = Some(means);
     let gather = ctx.kernel(SHADER, SOURCE, "gather")?;
-    for (set, src) in [params, m, v].into_iter().enumerate() {
-        let (srcs, dsts) = (src.groups(), out[set].groups());
+    for set in 0..3 {
         for k in 0..GROUP_NAMES.len() {
             if set == 0 && k == 0 {
-                continue; // the means: split_means below
+                continue; // the means, above
             }
             let mode = match (set, k) {
                 (0, 1) => MODE_SCALES,
                 (0, _) => MODE_COPY,
                 _ => MODE_MOMENT,
             };
+            let dst = uninit_group(ctx, LABELS[set], k, new_len)?;
             let floats = new_len as u64 * GROUP_FLOATS[k] as u64;
+            let mut batch = ctx.batch("densify gather");
             batch.dispatch(
                 &gather,
                 &rules.params(floats, GROUP_FLOATS[k] as u32, mode, 0.0),
                 &[
                     route.as_entire_binding(),
-                    srcs[k].as_entire_binding(),
-                    dsts[k].as_entire_binding(),
+                    old[set][k]
+                        .as_ref()
+                        .expect("each group read once")
+                        .as_entire_binding(),
+                    dst.as_entire_binding(),
                 ],
                 grid(ctx, floats.div_ceil(WG))?,
             )?;
+            batch.submit()?;
+            // Submitted: dropping the source now is safe (the device frees it
+            // once the gather has run) and makes room for the next group.
+            old[set][k] = None;
+            new[set][k] = Some(dst);
         }
     }
-    batch.dispatch(
-        &*ctx.kernel(SHADER, SOURCE, "split_means")?,
-        &rules.params(new_len as u64, 3, 0, 0.0),
-        &[
-            route.as_entire_binding(),
-            params.means.as_entire_binding(),
-            params.log_scales.as_entire_binding(),
-            params.quats.as_entire_binding(),
-            out[0].means.as_entire_binding(),
-        ],
-        grid(ctx, (new_len as u64).div_ceil(WG))?,
-    )?;
-    Ok(out)
+    let mut sets = new.into_iter().map(|groups| {
+        DeviceGaussians::from_groups(
+            new_len,
+            groups
+                .into_iter()
+                .map(|b| b.expect("every group gathered"))
+                .collect(),
+        )
+    });
+    Ok([
+        sets.next().expect("three sets"),
+        sets.next().expect("three sets"),
+        sets.next().expect("three sets"),
+    ])
 }
 
 /// Record the opacity reset of the first `len` Gaussians (logits and the

@@ -93,6 +93,12 @@ pub struct DensifyParams {
     pub white_background: bool,
     /// Seeds the children's positions (with the iteration).
     pub seed: u64,
+    /// At most this many Gaussians after a densification (None: no cap;
+    /// the device-memory planner sets one from a budget). A step that
+    /// would exceed it raises its gradient threshold until it does not
+    /// (see [`densify_reference`]), so the Gaussians with the largest
+    /// gradients are still the ones that densify.
+    pub max_gaussians: Option<u32>,
 }
 
 impl Default for DensifyParams {
@@ -112,6 +118,7 @@ impl Default for DensifyParams {
             reset_opacity: 0.01,
             white_background: false,
             seed: 0,
+            max_gaussians: None,
         }
     }
 }
@@ -268,8 +275,11 @@ impl DeviceDensifyStats {
     pub fn zeros(ctx: &GpuContext, n: u32) -> Result<Self> {
         let bytes = (12 * n as u64).max(4);
         ctx.check_binding("densify statistics", bytes)?;
-        let stats = ctx.storage_buffer("densify statistics", bytes)?;
-        ctx.write_bytes(&stats, 0, &vec![0u8; bytes as usize]);
+        // Resident, as the trainer's other per-Gaussian state.
+        let stats = ctx.resident_buffer("densify statistics", bytes)?;
+        let mut batch = ctx.batch("densify statistics zeros");
+        batch.clear(&stats, bytes);
+        batch.submit()?;
         Ok(DeviceDensifyStats { len: n, stats })
     }
 
@@ -304,10 +314,80 @@ impl DeviceDensifyStats {
     }
 }
 
+/// Probes of the threshold search under a cap: doublings of the threshold
+/// until the count fits (or [`f32::MAX`], which densifies nothing), then
+/// this many geometric bisections between the last that did not fit and
+/// the first that did.
+const CAP_BISECTIONS: u32 = 12;
+const CAP_DOUBLINGS: u32 = 64;
+/// Where the doublings start from a zero threshold (gradients are in NDC
+/// units, about 1e-4: this is far below any that matters).
+const CAP_SMALLEST: f32 = 1e-10;
+
+/// The gradient threshold a densification under `cap` uses: `base` when
+/// its plan fits (`after <= cap`), else the smallest threshold the search
+/// above finds that fits. `probe(t)` plans at threshold `t` and returns the
+/// plan and its four counts; the plan of the chosen threshold comes back
+/// with it, so the caller applies exactly what was counted. The search
+/// sees only the counts, which both paths compute identically, so the CPU
+/// and the device choose the same threshold. A cap below the Gaussians
+/// already kept cannot be met by densifying less: `f32::MAX` (prune only)
+/// is then the answer.
+fn threshold_under_cap<P>(
+    base: f32,
+    cap: Option<u32>,
+    mut probe: impl FnMut(f32) -> Result<(P, [u32; 4])>,
+) -> Result<(f32, P, [u32; 4])> {
+    let first = probe(base)?;
+    let Some(cap) = cap else {
+        return Ok((base, first.0, first.1));
+    };
+    if first.1[3] <= cap {
+        return Ok((base, first.0, first.1));
+    }
+    let mut lo = base;
+    let mut hi = (base * 2.0).max(CAP_SMALLEST);
+    let mut best = None;
+    for _ in 0..CAP_DOUBLINGS {
+        let (plan, counts) = probe(hi)?;
+        if counts[3] <= cap {
+            best = Some((hi, plan, counts));
+            break;
+        }
+        lo = hi;
+        hi *= 2.0;
+        if !hi.is_finite() {
+            break;
+        }
+    }
+    let mut best = match best {
+        Some(b) => b,
+        None => {
+            let (plan, counts) = probe(f32::MAX)?;
+            return Ok((f32::MAX, plan, counts));
+        }
+    };
+    for _ in 0..CAP_BISECTIONS {
+        let mid = ((lo as f64) * (best.0 as f64)).sqrt() as f32;
+        if !(mid > lo && mid < best.0) {
+            break;
+        }
+        let (plan, counts) = probe(mid)?;
+        if counts[3] <= cap {
+            best = (mid, plan, counts);
+        } else {
+            lo = mid;
+        }
+    }
+    Ok(best)
+}
+
 /// CPU reference of one densify-and-prune at `iteration`: `g`, its Adam
 /// moments `m` and `v` are replaced by the new arrays (kept Gaussians'
 /// moments kept, new ones zero) and `stats` is reset to zeros of the new
-/// length.
+/// length. Under [`DensifyParams::max_gaussians`] the gradient threshold
+/// rises until the result fits (see `threshold_under_cap`); the report
+/// says which threshold was used.
 pub fn densify_reference(
     params: &DensifyParams,
     g: &mut Gaussians,
@@ -318,18 +398,40 @@ pub fn densify_reference(
     extent: f32,
 ) -> Result<DensifyReport> {
     let rules = params.rules(iteration, extent)?;
+    let (threshold, (), _) =
+        threshold_under_cap(rules.grad_threshold, params.max_gaussians, |t| {
+            let r = Rules {
+                grad_threshold: t,
+                ..rules
+            };
+            Ok(((), splat_densify::counts_reference(&r, g, &stats.stats)?))
+        })?;
+    let rules = Rules {
+        grad_threshold: threshold,
+        ..rules
+    };
     let report = splat_densify::densify_reference(&rules, g, m, v, &stats.stats)?;
     *stats = DensifyStats::zeros(report.after);
     Ok(report)
 }
 
+/// Host waits and submissions of one [`densify_device`] (for the stage's
+/// counts): one wait per threshold probe (one without a cap), then the
+/// gather's submissions and the statistics' clear.
+pub fn device_submissions(probes: u64) -> u64 {
+    probes + splat_densify::APPLY_SUBMISSIONS + 1
+}
+
 /// The device densify-and-prune at `iteration`: the same result as
 /// [`densify_reference`] (bit for bit but the children's means, within f32
 /// rounding), with `g`, `m`, `v` and `stats` replaced by new device
-/// buffers of the new length. Two batches: the counts come back in one
-/// wait (four words: the new length sizes the buffers), the gather is
-/// submitted without one. The trainer must resize its gradient and splat
-/// buffers to `report.after`.
+/// buffers of the new length. The plan's counts come back in one wait per
+/// threshold probe (one without a cap: the new length sizes the buffers);
+/// the gather is submitted group by group without one
+/// ([`splat_densify::apply`]), the old statistics are dropped before the
+/// new ones are made, and nothing is uploaded. The trainer must drop its
+/// gradient and splat buffers before (they are not read here, and the
+/// peak is lower without them) and make them again at `report.after`.
 #[allow(clippy::too_many_arguments)]
 pub fn densify_device(
     ctx: &GpuContext,
@@ -348,28 +450,42 @@ pub fn densify_device(
             stats.len, g.len
         )));
     }
-    let mut batch = ctx.batch("densify plan");
-    let plan = splat_densify::record_plan(&mut batch, &rules, g, &stats.stats)?;
-    let slot = batch.read_words(&plan.counts, 0, 4);
-    let counts = splat_densify::decode_counts(&batch.finish()?.words(slot));
+    let (threshold, plan, counts) =
+        threshold_under_cap(rules.grad_threshold, params.max_gaussians, |t| {
+            let r = Rules {
+                grad_threshold: t,
+                ..rules
+            };
+            let mut batch = ctx.batch("densify plan");
+            let plan = splat_densify::record_plan(&mut batch, &r, g, &stats.stats)?;
+            let slot = batch.read_words(&plan.counts, 0, 4);
+            let counts = splat_densify::decode_counts(&batch.finish()?.words(slot));
+            Ok((plan, counts))
+        })?;
+    let rules = Rules {
+        grad_threshold: threshold,
+        ..rules
+    };
     let after = counts[3];
-    let mut batch = ctx.batch("densify apply");
-    let [ng, nm, nv] = splat_densify::record_apply(&mut batch, &rules, &plan, after, g, m, v)?;
-    // The new statistics are cleared in the same batch: no upload.
-    let bytes = (12 * after as u64).max(4);
-    ctx.check_binding("densify statistics", bytes)?;
-    let new_stats = ctx.storage_buffer("densify statistics", bytes)?;
-    batch.clear(&new_stats, bytes);
-    batch.submit()?;
     let before = g.len as usize;
+    // The statistics are read only by the plan: gone before the gather.
+    *stats = DeviceDensifyStats {
+        len: 0,
+        stats: ctx.resident_buffer("densify statistics", 4)?,
+    };
+    let placeholder = || DeviceGaussians::uninit(ctx, "densify placeholder", 0);
+    let (old_g, old_m, old_v) = (
+        std::mem::replace(g, placeholder()?),
+        std::mem::replace(m, placeholder()?),
+        std::mem::replace(v, placeholder()?),
+    );
+    let [ng, nm, nv] = splat_densify::apply(ctx, &rules, &plan, after, old_g, old_m, old_v)?;
+    drop(plan);
     *g = ng;
     *m = nm;
     *v = nv;
-    *stats = DeviceDensifyStats {
-        len: after,
-        stats: new_stats,
-    };
-    Ok(DensifyReport::from_counts(before, counts))
+    *stats = DeviceDensifyStats::zeros(ctx, after)?;
+    Ok(DensifyReport::from_counts(before, counts, threshold))
 }
 
 /// CPU reference of the opacity reset (see

@@ -45,31 +45,64 @@ pub struct GaussiansRead {
 }
 
 impl DeviceGaussians {
-    /// `n` Gaussians' worth of zeroed buffers (gradients, Adam moments).
-    pub fn zeros(ctx: &GpuContext, label: &str, n: u32) -> Result<DeviceGaussians> {
+    /// `n` Gaussians' worth of buffers, not cleared. Resident (exact size,
+    /// unpooled: see [`GpuContext::resident_buffer`]): these are most of a
+    /// trainer's device bytes and live for the whole run.
+    pub fn uninit(ctx: &GpuContext, label: &str, n: u32) -> Result<DeviceGaussians> {
         let make = |g: usize| -> Result<TrackedBuffer> {
+            let what = format!("{label} {}", GROUP_NAMES[g]);
             let bytes = (n as u64 * GROUP_FLOATS[g] as u64 * 4).max(4);
-            ctx.check_binding(&format!("{label} {}", GROUP_NAMES[g]), bytes)?;
-            let b = ctx.storage_buffer(&format!("{label} {}", GROUP_NAMES[g]), bytes)?;
-            ctx.write_bytes(&b, 0, &vec![0u8; bytes as usize]);
-            Ok(b)
+            ctx.check_binding(&what, bytes)?;
+            ctx.resident_buffer(&what, bytes)
         };
-        Ok(DeviceGaussians {
-            len: n,
-            means: make(0)?,
-            log_scales: make(1)?,
-            quats: make(2)?,
-            opacity_logits: make(3)?,
-            sh_dc: make(4)?,
-            sh_rest: make(5)?,
-        })
+        let groups: Vec<TrackedBuffer> = (0..GROUP_NAMES.len()).map(make).collect::<Result<_>>()?;
+        Ok(DeviceGaussians::from_groups(n, groups))
+    }
+
+    /// `n` Gaussians' worth of zeroed buffers (gradients, Adam moments),
+    /// cleared on the device (one submission, nothing uploaded).
+    pub fn zeros(ctx: &GpuContext, label: &str, n: u32) -> Result<DeviceGaussians> {
+        let d = DeviceGaussians::uninit(ctx, label, n)?;
+        let mut batch = ctx.batch(&format!("{label} zeros"));
+        for b in d.groups() {
+            batch.clear(b, b.size());
+        }
+        batch.submit()?;
+        Ok(d)
     }
 
     /// Upload `g` into new buffers.
     pub fn upload(ctx: &GpuContext, label: &str, g: &Gaussians) -> Result<DeviceGaussians> {
-        let d = DeviceGaussians::zeros(ctx, label, g.len() as u32)?;
+        let d = DeviceGaussians::uninit(ctx, label, g.len() as u32)?;
         d.write(ctx, g);
         Ok(d)
+    }
+
+    /// From six buffers in [`GROUP_NAMES`] order.
+    pub fn from_groups(len: u32, groups: Vec<TrackedBuffer>) -> DeviceGaussians {
+        let [means, log_scales, quats, opacity_logits, sh_dc, sh_rest]: [TrackedBuffer; 6] =
+            groups.try_into().expect("six parameter groups");
+        DeviceGaussians {
+            len,
+            means,
+            log_scales,
+            quats,
+            opacity_logits,
+            sh_dc,
+            sh_rest,
+        }
+    }
+
+    /// The six buffers in [`GROUP_NAMES`] order, by value.
+    pub fn into_groups(self) -> [TrackedBuffer; 6] {
+        [
+            self.means,
+            self.log_scales,
+            self.quats,
+            self.opacity_logits,
+            self.sh_dc,
+            self.sh_rest,
+        ]
     }
 
     /// Overwrite every group with `g` (same length) through the queue.

@@ -17,6 +17,7 @@ pub mod lpips;
 pub mod lpips_convert;
 pub mod lpips_weights;
 pub mod math;
+pub mod memory_plan;
 pub mod metrics;
 pub mod model;
 pub mod optim;

@@ -201,6 +201,12 @@ impl Renderer {
         self.frame_buffer(&self.last)
     }
 
+    /// Drop the last forward pass's bins (the backward pass then needs a
+    /// new forward pass); the output images stay.
+    pub fn release_frame(&mut self) {
+        self.frame = None;
+    }
+
     /// The bins of the last forward pass.
     pub fn bins(&self) -> Option<&DeviceBins> {
         self.frame.as_ref().map(|f| &f.bins)

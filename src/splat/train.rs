@@ -109,12 +109,13 @@ enum State {
 struct GpuState {
     ctx: Arc<GpuContext>,
     params: DeviceGaussians,
-    grads: DeviceGaussians,
     m: DeviceGaussians,
     v: DeviceGaussians,
-    /// Projected splats and their gradients (48 and 36 bytes a Gaussian).
-    splats: TrackedBuffer,
-    splat_grads: TrackedBuffer,
+    /// What a step overwrites, per Gaussian: gradients, projected splats
+    /// and their gradients. Dropped before a densification (which reads
+    /// none of them, and whose peak is lower without them) and made again
+    /// at the new length by the next step.
+    step: Option<StepBuffers>,
     stats: DeviceDensifyStats,
     renderer: Renderer,
     /// The view's image, dL/dimage, and the loss's scratch, for one size.
@@ -122,6 +123,26 @@ struct GpuState {
     /// Adam's skipped-float counters, one u32 per group, cumulative over
     /// the run; read back with the loss.
     nonfinite: TrackedBuffer,
+}
+
+struct StepBuffers {
+    grads: DeviceGaussians,
+    /// Projected splats and their gradients (48 and 36 bytes a Gaussian).
+    splats: TrackedBuffer,
+    splat_grads: TrackedBuffer,
+}
+
+impl StepBuffers {
+    fn new(ctx: &GpuContext, n: u32) -> Result<StepBuffers> {
+        Ok(StepBuffers {
+            // Adam reads every gradient the projection backward writes; no
+            // clear needed, but a fresh one is cheap and keeps a test
+            // context's sentinel out of any float a kernel skips.
+            grads: DeviceGaussians::zeros(ctx, "grads", n)?,
+            splats: records(ctx, "splats", n, 48)?,
+            splat_grads: records(ctx, "splat grads", n, 36)?,
+        })
+    }
 }
 
 struct ImageBuffers {
@@ -137,11 +158,9 @@ impl GpuState {
         let n = g.len() as u32;
         Ok(GpuState {
             params: DeviceGaussians::upload(ctx, "params", g)?,
-            grads: DeviceGaussians::zeros(ctx, "grads", n)?,
             m: DeviceGaussians::zeros(ctx, "adam m", n)?,
             v: DeviceGaussians::zeros(ctx, "adam v", n)?,
-            splats: records(ctx, "splats", n, 48)?,
-            splat_grads: records(ctx, "splat grads", n, 36)?,
+            step: Some(StepBuffers::new(ctx, n)?),
             stats: DeviceDensifyStats::zeros(ctx, n)?,
             renderer: Renderer::new(),
             images: None,
@@ -150,14 +169,36 @@ impl GpuState {
         })
     }
 
-    /// After densification: the per-Gaussian buffers the step overwrites,
-    /// at the new length.
-    fn resize(&mut self) -> Result<()> {
-        let n = self.params.len;
-        self.grads = DeviceGaussians::zeros(&self.ctx, "grads", n)?;
-        self.splats = records(&self.ctx, "splats", n, 48)?;
-        self.splat_grads = records(&self.ctx, "splat grads", n, 36)?;
-        Ok(())
+    /// The step's buffers at the current length (made again after a
+    /// densification dropped them).
+    fn step_buffers(&mut self) -> Result<&StepBuffers> {
+        if self.step.is_none() {
+            self.step = Some(StepBuffers::new(&self.ctx, self.params.len)?);
+        }
+        Ok(self.step.as_ref().expect("made above"))
+    }
+
+    /// Densify (see [`densify::densify_device`]): the step's buffers and
+    /// the renderer's last frame are dropped first, and the pool's idle
+    /// buffers after (they were sized for the old length), so the peak
+    /// of a densification stays below a step's.
+    fn densify(&mut self, p: &DensifyParams, step: u32, extent: f32) -> Result<DensifyReport> {
+        self.step = None;
+        self.renderer.release_frame();
+        self.ctx.trim_pool();
+        let ctx = self.ctx.clone();
+        let report = densify::densify_device(
+            &ctx,
+            p,
+            &mut self.params,
+            &mut self.m,
+            &mut self.v,
+            &mut self.stats,
+            step,
+            extent,
+        )?;
+        self.ctx.trim_pool();
+        Ok(report)
     }
 
     /// The image buffers for `w × h`, made again only when the size changes.
@@ -206,6 +247,8 @@ pub struct Trainer<'a> {
     adam: AdamConfig,
     state: State,
     len: usize,
+    /// The most Gaussians held at once (what the memory peak follows).
+    max_len: usize,
     step: u32,
     stack: Vec<usize>,
     rng: Stream,
@@ -260,6 +303,7 @@ impl<'a> Trainer<'a> {
             adam: AdamConfig::default(),
             state,
             len,
+            max_len: len,
             step: 0,
             stack: Vec::new(),
             rng: Stream::new(params.seed, 0x3D65),
@@ -374,22 +418,10 @@ impl<'a> Trainer<'a> {
                 });
                 let mut report = None;
                 if let (true, Some(p)) = (plan.densify, densify) {
-                    let ctx = gpu.ctx.clone();
-                    let g = &mut **gpu;
-                    report = Some(densify::densify_device(
-                        &ctx,
-                        p,
-                        &mut g.params,
-                        &mut g.m,
-                        &mut g.v,
-                        &mut g.stats,
-                        step,
-                        extent,
-                    )?);
-                    g.resize()?;
+                    report = Some(gpu.densify(p, step, extent)?);
                     if plan.reset {
-                        let mut batch = ctx.batch("opacity reset");
-                        densify::record_reset_opacity(&mut batch, p, &g.params, &g.m, &g.v)?;
+                        let mut batch = gpu.ctx.batch("opacity reset");
+                        densify::record_reset_opacity(&mut batch, p, &gpu.params, &gpu.m, &gpu.v)?;
                         batch.submit()?;
                     }
                 }
@@ -398,6 +430,7 @@ impl<'a> Trainer<'a> {
         };
         if let Some(r) = report {
             self.len = r.after;
+            self.max_len = self.max_len.max(r.after);
             self.densified.push((step, r));
         }
         Ok(totals.map(|t| LogRow {
@@ -417,6 +450,11 @@ impl<'a> Trainer<'a> {
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+
+    /// The most Gaussians trained at once so far.
+    pub fn max_len(&self) -> usize {
+        self.max_len
     }
 
     /// Bytes of per-Gaussian state: parameters, gradients, two moments.
@@ -467,16 +505,18 @@ fn gpu_step(
     let cam = &view.camera;
     let (w, h) = (cam.width, cam.height);
     gpu.images(w, h)?;
+    gpu.step_buffers()?;
     let ctx = gpu.ctx.clone();
     let images = gpu.images.as_ref().expect("made above");
+    let sb = gpu.step.as_ref().expect("made above");
     // Through the queue: lands before the batch below is submitted, after
     // the previous iteration's work, which is what the loss must read.
     ctx.write_bytes(&images.target, 0, bytemuck::cast_slice(&view.image));
     let mut batch = ctx.batch("train step");
-    splat_project_fwd::record(&mut batch, &gpu.params, cam, degree, &gpu.splats)?;
+    splat_project_fwd::record(&mut batch, &gpu.params, cam, degree, &sb.splats)?;
     let (mut batch, _) =
         gpu.renderer
-            .forward(batch, &gpu.splats, gpu.params.len, cam, background)?;
+            .forward(batch, &sb.splats, gpu.params.len, cam, background)?;
     splat_loss::record(
         &mut batch,
         &images.loss,
@@ -488,10 +528,10 @@ fn gpu_step(
         &images.v_image,
     )?;
     gpu.renderer
-        .backward(&mut batch, &gpu.splats, &images.v_image, &gpu.splat_grads)?;
+        .backward(&mut batch, &sb.splats, &images.v_image, &sb.splat_grads)?;
     if plan.accumulate {
         gpu.stats
-            .record_accumulate(&mut batch, &gpu.splats, &gpu.splat_grads, cam)?;
+            .record_accumulate(&mut batch, &sb.splats, &sb.splat_grads, cam)?;
     }
     // A densifying iteration replaces the parameters instead of stepping
     // them (densify_device runs after this batch, then the reset).
@@ -501,13 +541,13 @@ fn gpu_step(
             &gpu.params,
             cam,
             degree,
-            &gpu.splat_grads,
-            &gpu.grads,
+            &sb.splat_grads,
+            &sb.grads,
         )?;
         splat_adam::record_gaussians(
             &mut batch,
             &gpu.params,
-            &gpu.grads,
+            &sb.grads,
             &gpu.m,
             &gpu.v,
             &gpu.nonfinite,
@@ -562,8 +602,14 @@ impl Trainer<'_> {
             return None;
         };
         Some(DeviceMemory {
-            state_bytes: gpu.params.bytes() + gpu.grads.bytes() + gpu.m.bytes() + gpu.v.bytes(),
-            splat_bytes: gpu.splats.size() + gpu.splat_grads.size(),
+            state_bytes: gpu.params.bytes()
+                + gpu.step.as_ref().map_or(0, |s| s.grads.bytes())
+                + gpu.m.bytes()
+                + gpu.v.bytes(),
+            splat_bytes: gpu
+                .step
+                .as_ref()
+                .map_or(0, |s| s.splats.size() + s.splat_grads.size()),
             raster_bytes: gpu.renderer.device_bytes(),
             image_bytes: gpu
                 .images

@@ -32,6 +32,7 @@ use crate::gpu::Compute;
 use crate::splat::dataset::{Dataset, Split};
 use crate::splat::eval::{self, ViewScore};
 use crate::splat::lpips::Lpips;
+use crate::splat::memory_plan::{self, Footprint, MemoryEstimate, MemoryPlan};
 use crate::splat::model::Model;
 use crate::splat::train::{LogRow, TrainParams, Trainer};
 use crate::stages::{Context, Stage};
@@ -44,6 +45,10 @@ pub struct TrainStageParams {
     pub split: Split,
     /// Iterations at which the model is also written (the last always is).
     pub checkpoints: Vec<u32>,
+    /// Device-memory budget in bytes (`--vram-budget`): the planner caps
+    /// densification so the predicted peak holds it, and refuses an init
+    /// that does not fit before training (see `crate::splat::memory_plan`).
+    pub vram_budget: Option<u64>,
 }
 
 impl Default for TrainStageParams {
@@ -53,6 +58,7 @@ impl Default for TrainStageParams {
             downscale: 1,
             split: Split::Keyframe8,
             checkpoints: vec![7000, 30_000],
+            vram_budget: None,
         }
     }
 }
@@ -110,6 +116,22 @@ pub struct TrainResult {
     pub pruned: u64,
     /// Floats Adam skipped for a NaN / ±inf gradient, per parameter group.
     pub nonfinite_gradients: [u64; 6],
+    /// The device-memory plan and how it compared (on a GPU, or with a budget).
+    pub memory: Option<MemoryCheck>,
+}
+
+/// The planner's prediction beside what the run measured.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MemoryCheck {
+    /// What the run was planned under (None: no budget, only the estimate).
+    pub plan: Option<MemoryPlan>,
+    pub footprint: Footprint,
+    /// The most Gaussians the run held at once.
+    pub max_gaussians_reached: u64,
+    /// The estimate at that size: what the measured peak is compared with.
+    pub predicted: MemoryEstimate,
+    /// Measured peak over predicted, minus one (GPU only).
+    pub relative_error: Option<f64>,
 }
 
 /// The Gaussians training starts from: `init`, at SH degree `degree`.
@@ -155,7 +177,42 @@ pub fn train_into(
     let lpips = lpips_or_warn(writer)?;
     let model = initial_model(compute, &dataset, init, params.train.sh_degree)?;
     let init_gaussians = model.gaussians.len() as u64;
+    let mut train_params = params.train.clone();
+    // The footprint (intersections counted on the CPU) only where it is
+    // used: a GPU run reports its prediction, a budget plans the run.
+    let footprint = if compute.gpu().is_some() || params.vram_budget.is_some() {
+        let views: Vec<&crate::splat::View> = train.iter().map(|&i| &dataset.views[i]).collect();
+        Some(Footprint::measure(&views, &model.gaussians, 16)?)
+    } else {
+        None
+    };
+    let plan = match (params.vram_budget, footprint) {
+        (Some(budget), Some(fp)) => {
+            let cap = train_params
+                .densify
+                .as_ref()
+                .and_then(|d| d.max_gaussians)
+                .map(|c| c as u64);
+            let p = memory_plan::plan(fp, budget, init_gaussians, cap)?;
+            if let Some(d) = train_params.densify.as_mut() {
+                d.max_gaussians = Some(p.max_gaussians.min(u32::MAX as u64) as u32);
+            }
+            tracing::info!(
+                "{variant}: budget {} holds a predicted {} at the init's {} Gaussians; densification capped at {} ({})",
+                memory_plan::format_bytes(budget),
+                memory_plan::format_bytes(p.init.total_bytes),
+                init_gaussians,
+                p.max_gaussians,
+                memory_plan::format_bytes(p.at_cap.total_bytes)
+            );
+            Some(p)
+        }
+        _ => None,
+    };
     if let Some(g) = compute.gpu() {
+        // Idle buffers left by the init's kNN or an earlier stage are not
+        // the trainer's: give them back before the peak restarts.
+        g.trim_pool();
         g.reset_peak_memory();
     }
     let mut trainer = Trainer::new(
@@ -163,7 +220,7 @@ pub fn train_into(
         &dataset.views,
         train.clone(),
         model,
-        params.train.clone(),
+        train_params,
         dataset.spatial_scale(),
     )?;
     let iterations = params.train.iterations;
@@ -216,7 +273,20 @@ pub fn train_into(
         ));
     }
     let peak_device_bytes = compute.peak_device_bytes();
+    let max_gaussians_reached = trainer.max_len() as u64;
     drop(trainer);
+    let memory = footprint.map(|fp| {
+        let predicted = fp.estimate(max_gaussians_reached);
+        MemoryCheck {
+            plan,
+            footprint: fp,
+            max_gaussians_reached,
+            predicted,
+            relative_error: compute
+                .gpu()
+                .map(|_| peak_device_bytes as f64 / predicted.total_bytes as f64 - 1.0),
+        }
+    });
     save(writer, &model, iterations)?;
     writer.write_csv(
         &format!("{prefix}train_log.csv"),
@@ -265,6 +335,7 @@ pub fn train_into(
         split: densified.iter().map(|d| d.1.split as u64).sum(),
         pruned: densified.iter().map(|d| d.1.pruned as u64).sum(),
         nonfinite_gradients,
+        memory,
     })
 }
 
@@ -362,6 +433,26 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
         &k("nonfinite_gradients"),
         r.nonfinite_gradients.iter().sum::<u64>(),
     );
+    if let Some(m) = &r.memory {
+        if let Some(p) = &m.plan {
+            writer.count(&k("vram_budget_bytes"), p.budget_bytes);
+            writer.count(&k("planned_max_gaussians"), p.max_gaussians);
+            writer.count(&k("predicted_peak_bytes_at_cap"), p.at_cap.total_bytes);
+        }
+        writer.count(&k("max_gaussians_reached"), m.max_gaussians_reached);
+        writer.count(&k("predicted_peak_bytes"), m.predicted.total_bytes);
+        writer.count(
+            &k("predicted_bytes_per_gaussian"),
+            (m.predicted.per_gaussian() * 10.0).round() / 10.0,
+        );
+        writer.count(
+            &k("planned_intersections_per_gaussian"),
+            (m.footprint.intersections_per_gaussian * 1e3).round() / 1e3,
+        );
+        if let Some(e) = m.relative_error {
+            writer.count(&k("peak_vs_predicted_percent"), (e * 1e4).round() / 1e2);
+        }
+    }
     if let Some(m) = &r.device_memory {
         writer.count(&k("device_state_bytes"), m.state_bytes);
         writer.count(&k("device_splat_bytes"), m.splat_bytes);

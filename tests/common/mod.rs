@@ -11,10 +11,18 @@ use omnisplat::Error;
 /// The GPU path when an adapter exists. Without one this prints a SKIPPED
 /// line and returns None, unless OMNISPLAT_REQUIRE_GPU=1 makes it a failure.
 pub fn gpu_or_skip(test: &str) -> Option<Compute> {
-    let options = GpuOptions {
-        sentinel: Some(0xDEAD_BEEF),
-        ..Default::default()
-    };
+    gpu_with_or_skip(
+        test,
+        GpuOptions {
+            sentinel: Some(0xDEAD_BEEF),
+            ..Default::default()
+        },
+    )
+}
+
+/// As [`gpu_or_skip`] with `options` (e.g. no sentinel, whose source
+/// buffer a memory measurement would count).
+pub fn gpu_with_or_skip(test: &str, options: GpuOptions) -> Option<Compute> {
     match Compute::open_with(DeviceChoice::Gpu, options) {
         Ok(c) => Some(c),
         Err(Error::NoAdapter(why))
