@@ -166,6 +166,27 @@ fn fake_run(run: &Path) {
     .unwrap();
 }
 
+/// A plain point cloud in ASCII PLY: x y z per vertex, nothing 3DGS.
+const PLAIN_XYZ: &str =
+    "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+                         property float z\nend_header\n0 0 0\n1 0 0\n";
+
+/// A coloured point cloud as scanners write it: binary, x y z and red
+/// green blue, two points.
+fn xyz_rgb_ply() -> Vec<u8> {
+    let mut b = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\n\
+                  property float y\nproperty float z\nproperty uchar red\nproperty uchar green\n\
+                  property uchar blue\nend_header\n"
+        .to_vec();
+    for p in [[0.0f32, 1.0, 2.0], [3.0, 4.0, 5.0]] {
+        for v in p {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend_from_slice(&[255, 128, 0]);
+    }
+    b
+}
+
 fn loopback_any_port() -> ServeOptions {
     ServeOptions {
         host: IpAddr::V4(Ipv4Addr::LOCALHOST),
@@ -338,6 +359,9 @@ fn serves_only_the_allow_list_with_types_and_lengths() {
         serde_json::from_slice(&get(&server, "/api/scene.json").body).unwrap();
     assert_eq!(scene["splat"]["url"], "/files/splat.ply");
     assert_eq!(scene["splat"]["count"], 3);
+    assert!(scene["error"].is_null());
+    // A splat it can show: the page's model-error box is empty and hidden.
+    assert!(index.contains(r#"<div id="model-error" hidden></div>"#));
 
     // No directory listing, nothing unlisted, the query ignored for routing.
     for t in [
@@ -538,20 +562,8 @@ fn bad_input_is_a_clear_error_naming_the_path() {
     let err = Site::open(&missing, None).unwrap_err().to_string();
     assert!(err.contains(&missing.display().to_string()), "{err}");
 
-    // A PLY that is a point cloud, not 3DGS.
-    let cloud = dir.path().join("points.ply");
-    std::fs::write(
-        &cloud,
-        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n",
-    )
-    .unwrap();
-    let err = Site::open(&cloud, None).unwrap_err().to_string();
-    assert!(err.contains(&cloud.display().to_string()), "{err}");
-    // Not a PLY at all.
-    let junk = dir.path().join("junk.ply");
-    std::fs::write(&junk, b"\x00\x01 not a ply").unwrap();
-    let err = Site::open(&junk, None).unwrap_err().to_string();
-    assert!(err.contains(&junk.display().to_string()), "{err}");
+    // A file that is there but is not a 3DGS splat is not a start-up
+    // error: see a_file_that_is_not_3dgs_is_named_on_the_page.
 
     // A run with no train stage, and one whose train stage has no model.
     let run = dir.path().join("run");
@@ -575,11 +587,7 @@ fn bad_input_is_a_clear_error_naming_the_path() {
     );
 
     // The command line: non-zero exit, the path in the message, no panic.
-    for (path, what) in [
-        (&missing, "cannot open"),
-        (&cloud, ""),
-        (&run, "iteration_"),
-    ] {
+    for (path, what) in [(&missing, "cannot open"), (&run, "iteration_")] {
         let out = Command::new(env!("CARGO_BIN_EXE_omnisplat"))
             .args(["view", "--port", "0"])
             .arg(path)
@@ -594,6 +602,183 @@ fn bad_input_is_a_clear_error_naming_the_path() {
         assert!(stderr.contains(&path.display().to_string()), "{stderr}");
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
+}
+
+/// Files that can be read but are not a 3DGS splat, each with (a piece of)
+/// the problem the page must name.
+fn not_splats(dir: &Path) -> Vec<(PathBuf, &'static str)> {
+    let mut cases = Vec::new();
+    let mut add = |name: &str, bytes: &[u8], problem: &'static str| {
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        cases.push((path, problem));
+    };
+    add("plain-xyz.ply", PLAIN_XYZ.as_bytes(), "PLY format ascii");
+    add("xyz-rgb.ply", &xyz_rgb_ply(), "no property f_dc_0");
+    add("notes.txt", b"hello\nnot a splat\n", "no end_header");
+    add(
+        "<b>odd & \"named\"<i>.ply",
+        b"ply\n<script>alert(1)</script>\nend_header\n",
+        "header line 2 is not PLY",
+    );
+    let zero = dir.join("zero.ply");
+    small(0).write(&zero).unwrap();
+    cases.push((zero, "no Gaussians"));
+    let truncated = dir.join("truncated.ply");
+    small(3).write(&truncated).unwrap();
+    let mut bytes = std::fs::read(&truncated).unwrap();
+    bytes.truncate(bytes.len() - 7);
+    std::fs::write(&truncated, &bytes).unwrap();
+    cases.push((truncated, "3 vertices of"));
+    cases
+}
+
+#[test]
+fn a_file_that_is_not_3dgs_is_named_on_the_page() {
+    let dir = tempfile::tempdir().unwrap();
+    for (path, problem) in not_splats(dir.path()) {
+        let name = path.display().to_string();
+        let site = Site::open(&path, None).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let scene = site.scene();
+        assert!(scene.splat.is_none(), "{name}");
+        let error = scene
+            .error
+            .clone()
+            .unwrap_or_else(|| panic!("{name}: no error"));
+        assert!(
+            error.contains(&name) && error.contains("not a 3DGS splat") && error.contains(problem),
+            "{name}: {error}"
+        );
+        // Nothing of the file is served: the model URL is not on the list.
+        assert_eq!(site.files().count(), 0, "{name}");
+        let server = Server::start(site, &loopback_any_port()).unwrap();
+        assert_404(&server, &["/files/splat.ply"], &[]);
+        let json: serde_json::Value =
+            serde_json::from_slice(&get(&server, "/api/scene.json").body).unwrap();
+        assert!(json["splat"].is_null(), "{name}: {json}");
+        assert_eq!(json["error"].as_str(), Some(error.as_str()));
+        // The page itself carries the message, HTML-escaped, in its
+        // (unhidden) model-error box: a file name or a header line with
+        // markup in it stays text.
+        for url in ["/", "/index.html"] {
+            let r = get(&server, url);
+            assert_eq!(r.status, 200);
+            assert_eq!(r.header("Content-Type"), Some("text/html; charset=utf-8"));
+            let page = String::from_utf8(r.body).unwrap();
+            assert!(
+                page.contains(r#"<div id="model-error" role="alert">"#),
+                "{page}"
+            );
+            assert!(!page.contains(r#"<div id="model-error" hidden>"#));
+            assert!(page.contains("is not a 3DGS splat: "), "{page}");
+            assert!(page.contains(problem), "{name}: {page}");
+            assert!(
+                !page.contains("<b>") && !page.contains("<script>alert"),
+                "{page}"
+            );
+        }
+    }
+    // The markup in the name and in the quoted header line, escaped.
+    let odd = dir.path().join("<b>odd & \"named\"<i>.ply");
+    let server = Server::start(Site::open(&odd, None).unwrap(), &loopback_any_port()).unwrap();
+    let page = String::from_utf8(get(&server, "/").body).unwrap();
+    assert!(
+        page.contains("&lt;b&gt;odd &amp; &quot;named&quot;&lt;i&gt;.ply is not a 3DGS splat"),
+        "{page}"
+    );
+    assert!(
+        page.contains("&#39;&lt;script&gt;alert(1)&lt;/script&gt;&#39;"),
+        "{page}"
+    );
+    drop(server);
+
+    // The command line serves it, and the log names the file and the
+    // problem.
+    let plain = dir.path().join("plain-xyz.ply");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_omnisplat"))
+        .args(["view", "--port", "0"])
+        .arg(&plain)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+    let line = stdout
+        .lines()
+        .next()
+        .map(|l| l.unwrap())
+        .unwrap_or_default();
+    let _ = child.kill();
+    let _ = child.wait();
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    assert!(line.contains("http://127.0.0.1:"), "{line} / {stderr}");
+    assert!(
+        stderr.contains("WARN")
+            && stderr.contains(&plain.display().to_string())
+            && stderr.contains("not a 3DGS splat: PLY format ascii"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn a_run_whose_model_is_not_3dgs_says_so_and_keeps_its_layers() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    fake_run(&run);
+    let model = run.join("train/ours_n10/point_cloud/iteration_30/point_cloud.ply");
+    std::fs::write(&model, xyz_rgb_ply()).unwrap();
+    let site = Site::open(&run, None).unwrap();
+    let s = site.scene();
+    assert!(s.splat.is_none());
+    let error = s.error.as_deref().unwrap();
+    assert!(
+        error.contains(&model.display().to_string()) && error.contains("no property f_dc_0"),
+        "{error}"
+    );
+    // The other layers are there, framed by the init clouds (x 0..5 at
+    // y 0, z 1) since the model has no Gaussians to frame.
+    assert_eq!(s.init_clouds.len(), 2);
+    assert_eq!(s.cameras.len(), 2);
+    assert_eq!(s.trajectory.as_ref().unwrap().points.len(), 3);
+    assert!(s.notes.is_empty(), "{:?}", s.notes);
+    assert!((s.bounds.center[0] - 2.5).abs() < 1.0, "{:?}", s.bounds);
+    assert!(s.bounds.radius > 1.0 && s.frustum_depth > 0.0);
+    let urls: Vec<_> = site.files().map(|(u, _)| u.to_string()).collect();
+    assert_eq!(urls, ["/files/init-0.ply", "/files/init-1.ply"]);
+    let server = Server::start(site, &loopback_any_port()).unwrap();
+    assert_404(&server, &["/files/splat.ply"], &[]);
+    assert_eq!(get(&server, "/files/init-0.ply").status, 200);
+    let page = String::from_utf8(get(&server, "/").body).unwrap();
+    assert!(
+        page.contains(&format!("{} is not a 3DGS splat", model.display())),
+        "{page}"
+    );
+    drop(server);
+
+    // An init cloud that is not 3DGS: a note, not served; the rest stays.
+    fake_run(&run);
+    std::fs::write(run.join("fuse/vanilla/init.ply"), PLAIN_XYZ).unwrap();
+    let site = Site::open(&run, None).unwrap();
+    let s = site.scene();
+    assert!(s.splat.is_some() && s.error.is_none());
+    assert_eq!(s.init_clouds.len(), 1);
+    assert_eq!(s.init_clouds[0].label, "ours_n10");
+    assert!(
+        s.notes
+            .iter()
+            .any(|n| n.contains("init cloud vanilla not shown") && n.contains("PLY format ascii")),
+        "{:?}",
+        s.notes
+    );
+    let urls: Vec<_> = site.files().map(|(u, _)| u.to_string()).collect();
+    assert_eq!(urls, ["/files/init-0.ply", "/files/splat.ply"]);
 }
 
 #[test]
@@ -636,7 +821,8 @@ fn run_folder_layers_are_derived_in_the_model_frame() {
     let site = Site::open(&run, None).unwrap();
     let s = site.scene();
     // ours_n10 is preferred, at its last iteration (4 Gaussians).
-    assert_eq!(s.splat.count, 4);
+    assert_eq!(s.splat.as_ref().unwrap().count, 4);
+    assert!(s.error.is_none());
     assert!(
         s.title.contains("ours_n10") && s.title.contains("iteration_30"),
         "{}",
@@ -682,7 +868,7 @@ fn run_folder_layers_are_derived_in_the_model_frame() {
 
     // --variant vanilla: its model, its init cloud only.
     let v = Site::open(&run, Some("vanilla")).unwrap();
-    assert_eq!(v.scene().splat.count, 2);
+    assert_eq!(v.scene().splat.as_ref().unwrap().count, 2);
     assert_eq!(v.scene().init_clouds.len(), 1);
     // vanilla has no sparse model in this run: a note, not an error.
     assert!(v.scene().cameras.is_empty());
@@ -750,23 +936,25 @@ fn assert_close(what: &str, got: [f64; 3], want: [u8; 3], tol: f64) {
     );
 }
 
-#[test]
-fn headless_chromium_renders_the_splat() {
-    let Some(browser) = chromium() else {
+/// Chromium, or None after printing SKIPPED for `test` (a failure when
+/// OMNISPLAT_REQUIRE_BROWSER=1).
+fn chromium_or_skip(test: &str) -> Option<PathBuf> {
+    let found = chromium();
+    if found.is_none() {
         if std::env::var("OMNISPLAT_REQUIRE_BROWSER").as_deref() == Ok("1") {
             panic!("chromium is required (OMNISPLAT_REQUIRE_BROWSER=1) but is not on PATH");
         }
-        eprintln!(
-            "SKIPPED: headless_chromium_renders_the_splat: no chromium (apt-get install chromium)"
-        );
-        return;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let (server, _) = serve_ply(dir.path(), &tiny_splat());
-    let shot = dir.path().join("shot.png");
-    let (w, h) = (640u32, 480u32);
+        eprintln!("SKIPPED: {test}: no chromium (apt-get install chromium)");
+    }
+    found
+}
+
+/// Run headless Chromium on `url` at `w`x`h` with `output` (--screenshot=..
+/// or --dump-dom) and return what it printed on stdout; fails the test if
+/// it exits non-zero or runs past a minute.
+fn run_chromium(browser: &Path, dir: &Path, (w, h): (u32, u32), output: &str, url: &str) -> String {
     let started = Instant::now();
-    let mut child = Command::new(&browser)
+    let mut child = Command::new(browser)
         .args([
             "--headless",
             "--no-sandbox",
@@ -779,23 +967,25 @@ fn headless_chromium_renders_the_splat() {
             "--hide-scrollbars",
             "--force-device-scale-factor=1",
             &format!("--window-size={w},{h}"),
-            &format!("--user-data-dir={}", dir.path().join("profile").display()),
-            &format!("--screenshot={}", shot.display()),
-            // ?wait: the page holds its load event (and so the screenshot)
-            // until it has reported its first frame.
-            &format!("{}?wait", server.url()),
+            &format!("--user-data-dir={}", dir.join("profile").display()),
+            output,
+            url,
         ])
         .env("XDG_RUNTIME_DIR", std::env::temp_dir())
-        .stdout(Stdio::null())
+        .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let log = std::thread::spawn(move || {
-        let mut s = String::new();
-        let _ = std::io::BufReader::new(stderr).read_to_string(&mut s);
-        s
-    });
+    // Both pipes drained on threads, so a full one cannot stall chromium.
+    let drain = |pipe: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = std::io::BufReader::new(pipe).read_to_string(&mut s);
+            s
+        })
+    };
+    let out = drain(Box::new(child.stdout.take().unwrap()));
+    let log = drain(Box::new(child.stderr.take().unwrap()));
     let limit = Duration::from_secs(60);
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {
@@ -817,6 +1007,28 @@ fn headless_chromium_renders_the_splat() {
         "chromium failed ({status}); its log ends:\n{tail}"
     );
     eprintln!("chromium took {:.1} s", started.elapsed().as_secs_f64());
+    out.join().unwrap_or_default()
+}
+
+#[test]
+fn headless_chromium_renders_the_splat() {
+    let Some(browser) = chromium_or_skip("headless_chromium_renders_the_splat") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (server, _) = serve_ply(dir.path(), &tiny_splat());
+    let shot = dir.path().join("shot.png");
+    let (w, h) = (640u32, 480u32);
+    let started = Instant::now();
+    // ?wait: the page holds its load event (and so the screenshot) until
+    // it has reported its first frame.
+    run_chromium(
+        &browser,
+        dir.path(),
+        (w, h),
+        &format!("--screenshot={}", shot.display()),
+        &format!("{}?wait", server.url()),
+    );
 
     let reports = server.reports();
     let errors: Vec<_> = reports.iter().filter(|r| r.event == "error").collect();
@@ -859,6 +1071,60 @@ fn headless_chromium_renders_the_splat() {
     assert!(
         gap.iter().all(|&c| c < 40.0),
         "gap is {gap:?}, not background"
+    );
+    assert!(started.elapsed() < Duration::from_secs(60));
+}
+
+#[test]
+fn headless_chromium_says_a_plain_ply_is_not_a_splat() {
+    let Some(browser) = chromium_or_skip("headless_chromium_says_a_plain_ply_is_not_a_splat")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    // Markup in the name: it must reach the page as text.
+    let ply = dir.path().join("plain <xyz> & co.ply");
+    std::fs::write(&ply, PLAIN_XYZ).unwrap();
+    let server = Server::start(Site::open(&ply, None).unwrap(), &loopback_any_port()).unwrap();
+    let started = Instant::now();
+    // ?wait holds the load event, and so --dump-dom, until the page has
+    // reported that it has no model to show.
+    let dom = run_chromium(
+        &browser,
+        dir.path(),
+        (640, 480),
+        "--dump-dom",
+        &format!("{}?wait", server.url()),
+    );
+
+    let reports = server.reports();
+    let errors: Vec<_> = reports.iter().filter(|r| r.event == "error").collect();
+    assert!(errors.is_empty(), "the page logged errors: {errors:?}");
+    let said = reports
+        .iter()
+        .find(|r| r.event == "no-model")
+        .unwrap_or_else(|| panic!("the page did not report its missing model: {reports:?}"));
+    assert!(said.detail.contains("not a 3DGS splat"), "{said:?}");
+    // The message is on the page, naming the file (escaped) and the
+    // problem; the script saw it (the body's status) and made no canvas.
+    let dir_text = dir.path().display().to_string();
+    assert!(
+        dom.contains(&format!(
+            "{dir_text}/plain &lt;xyz&gt; &amp; co.ply is not a 3DGS splat: PLY format ascii"
+        )),
+        "{dom}"
+    );
+    assert!(dom.contains(r#"id="model-error""#), "{dom}");
+    assert!(
+        !dom.contains("<xyz>"),
+        "raw markup from the file name: {dom}"
+    );
+    assert!(dom.contains(r#"data-status="no-model""#), "{dom}");
+    assert!(!dom.contains("<canvas"), "{dom}");
+    // Nor the orbit/fly switch, with nothing to steer.
+    assert!(
+        dom.contains(r#"<label style="display: none;">controls"#),
+        "{dom}"
     );
     assert!(started.elapsed() < Duration::from_secs(60));
 }

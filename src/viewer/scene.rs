@@ -15,7 +15,12 @@ use crate::io::colmap::{self, CameraModel};
 pub struct Scene {
     /// What is shown, in words (the path, the variant, the iteration).
     pub title: String,
-    pub splat: SplatLayer,
+    /// The trained splat; None when its file is not a 3DGS splat.
+    pub splat: Option<SplatLayer>,
+    /// Why the model is not shown: a readable file that is not a 3DGS
+    /// splat, named with the problem. The page says so (in words, not a
+    /// blank canvas) and loads no model; the other layers still show.
+    pub error: Option<String>,
     /// Init clouds (3DGS PLY), drawn as points when switched on.
     pub init_clouds: Vec<CloudLayer>,
     /// Registered images, sorted by name; the page starts at the first.

@@ -32,6 +32,10 @@ pub const WAIT_LIMIT: Duration = Duration::from_secs(30);
 const READ_TIMEOUT: Duration = Duration::from_secs(10);
 const WRITE_TIMEOUT: Duration = Duration::from_secs(60);
 const REPORT_FIELD_CHARS: usize = 500;
+/// The page's reports that end an `/api/wait`: something to see (the
+/// first frame, or the message that there is no model to show) or an
+/// error.
+const WAIT_ENDS: [&str; 3] = ["first-frame", "no-model", "error"];
 
 /// Which port to listen on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -311,10 +315,10 @@ fn respond(out: &mut TcpStream, shared: &Shared, req: &Request) -> std::io::Resu
         "/api/wait" => {
             let session = http::query_value(req.query(), "session").unwrap_or_default();
             let got = wait_report(shared, WAIT_LIMIT, |r| {
-                r.session == session && (r.event == "first-frame" || r.event == "error")
+                r.session == session && WAIT_ENDS.contains(&r.event.as_str())
             });
             if got.is_none() {
-                tracing::warn!(%session, "the page reported no first frame within {WAIT_LIMIT:?}");
+                tracing::warn!(%session, "the page reported neither a first frame nor its message within {WAIT_LIMIT:?}");
             }
             out.write_all(http::response_head(204, None, None, &[]).as_bytes())?;
             return out.flush();

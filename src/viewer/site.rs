@@ -19,7 +19,15 @@
 //! `RUN/fuse/<variant>/sparse/0`; the LiDAR trajectory from
 //! `RUN/lidar-map/trajectory.tum`, placed in the model's frame with
 //! `RUN/align/alignment.json`. A missing layer is a note on the page; a
-//! corrupt file is an error.
+//! corrupt camera model, trajectory or alignment is an error.
+//!
+//! A model file that can be read but is not a 3DGS splat (a plain point
+//! cloud, missing 3DGS properties, no Gaussians, a truncated body, not a
+//! PLY at all) does not stop the viewer: it is logged, not served, and the
+//! page names the file and the problem ([`Scene::error`], also written into
+//! the page itself); a run's other layers still show. An init cloud like
+//! that is a note and is not served. A path that cannot be read at all
+//! stays an error at start-up.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -35,6 +43,12 @@ use super::scene::{self, CloudLayer, Scene, SplatLayer, TrajectoryLayer};
 pub const SPLAT_URL: &str = "/files/splat.ply";
 /// URL of the derived scene description.
 pub const SCENE_URL: &str = "/api/scene.json";
+/// The page's URLs: served from the site, which may name a model it
+/// cannot show in the page ([`assets::index_with_model_error`]).
+const INDEX_URLS: [&str; 2] = ["/", "/index.html"];
+/// Longest problem quoted on the page: a broken header line is quoted
+/// from the file, and a file's first line can be as long as the file.
+const PROBLEM_CHARS: usize = 300;
 
 /// A file on the allow-list.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -77,6 +91,7 @@ pub enum Content<'a> {
 pub struct Site {
     scene: Scene,
     scene_json: Vec<u8>,
+    index: Vec<u8>,
     files: BTreeMap<String, ServedFile>,
 }
 
@@ -103,20 +118,27 @@ impl Site {
     }
 
     fn open_ply(path: &Path) -> Result<Site> {
-        let cloud = read_splat(path)?;
+        let served = ServedFile::new(path)?;
+        let mut files = BTreeMap::new();
+        let (splat, error, bounds) = match read_splat(path)? {
+            Ok(cloud) => {
+                files.insert(SPLAT_URL.to_string(), served);
+                (Some(splat_layer(&cloud)), None, scene::bounds(&cloud.means))
+            }
+            Err(problem) => (None, Some(not_a_splat(path, &problem)), scene::bounds(&[])),
+        };
         let scene = Scene {
             title: path.display().to_string(),
-            splat: splat_layer(&cloud),
+            splat,
+            error,
             init_clouds: vec![],
             cameras: vec![],
             frustum_depth: 0.0,
             trajectory: None,
-            bounds: scene::bounds(&cloud.means),
+            bounds,
             up: [0.0, -1.0, 0.0],
             notes: vec![],
         };
-        let mut files = BTreeMap::new();
-        files.insert(SPLAT_URL.to_string(), ServedFile::new(path)?);
         Site::new(scene, files)
     }
 
@@ -153,7 +175,18 @@ impl Site {
             .unwrap_or_default();
         let mut notes = Vec::new();
         let mut files = BTreeMap::new();
-        files.insert(SPLAT_URL.to_string(), model);
+        // A model that is not a 3DGS splat is not served: the page says
+        // why instead of fetching it.
+        let (splat, error) = match &cloud {
+            Ok(c) => {
+                files.insert(SPLAT_URL.to_string(), model);
+                (Some(splat_layer(c)), None)
+            }
+            Err(problem) => (None, Some(not_a_splat(&model_path, problem))),
+        };
+        // Where the bounds come from without a model: the init clouds,
+        // else the cameras.
+        let mut other_means: Vec<[f32; 3]> = Vec::new();
 
         // Init clouds: the variant's, then vanilla's to compare with.
         let fuse = run.join("fuse");
@@ -179,7 +212,20 @@ impl Site {
                 ));
                 continue;
             }
-            let count = read_splat(&path)?.len();
+            let count = match read_splat(&path)? {
+                Ok(init) => {
+                    other_means.extend_from_slice(&init.means);
+                    init.len()
+                }
+                Err(problem) => {
+                    notes.push(format!(
+                        "init cloud {v} not shown: {} is not a 3DGS splat: {}",
+                        path.display(),
+                        clip(&problem)
+                    ));
+                    continue;
+                }
+            };
             let url = format!("/files/init-{}.ply", init_clouds.len());
             init_clouds.push(CloudLayer {
                 label: v.clone(),
@@ -198,10 +244,19 @@ impl Site {
         };
 
         let trajectory = run_trajectory(run, &mut notes)?;
-        let bounds = scene::bounds(&cloud.means);
+        let bounds = match &cloud {
+            Ok(c) => scene::bounds(&c.means),
+            Err(_) => {
+                if other_means.is_empty() {
+                    other_means.extend(cameras.iter().map(|c| c.position.map(|x| x as f32)));
+                }
+                scene::bounds(&other_means)
+            }
+        };
         let scene = Scene {
             title: format!("{} ({variant}, {iteration})", run.display()),
-            splat: splat_layer(&cloud),
+            splat,
+            error,
             init_clouds,
             frustum_depth: scene::FRUSTUM_FRACTION * bounds.radius,
             up: scene::scene_up(&cameras),
@@ -219,9 +274,17 @@ impl Site {
     fn new(scene: Scene, files: BTreeMap<String, ServedFile>) -> Result<Site> {
         let scene_json = serde_json::to_vec(&scene)
             .map_err(|e| Error::InvalidArgument(format!("scene description: {e}")))?;
+        let index = match &scene.error {
+            Some(error) => {
+                tracing::warn!("{error}");
+                assets::index_with_model_error(error)
+            }
+            None => assets::INDEX.to_vec(),
+        };
         Ok(Site {
             scene,
             scene_json,
+            index,
             files,
         })
     }
@@ -243,6 +306,12 @@ impl Site {
                 bytes: &self.scene_json,
             });
         }
+        if INDEX_URLS.contains(&path) {
+            return Some(Content::Bytes {
+                content_type: assets::HTML,
+                bytes: &self.index,
+            });
+        }
         if let Some(a) = assets::find(path) {
             return Some(Content::Bytes {
                 content_type: a.content_type,
@@ -261,17 +330,41 @@ fn splat_layer(cloud: &GaussianCloud) -> SplatLayer {
     }
 }
 
-/// A 3DGS PLY with at least one Gaussian (the reader refuses other layouts,
-/// naming the file).
-fn read_splat(path: &Path) -> Result<GaussianCloud> {
-    let cloud = read_gaussian_ply(path)?;
-    cloud
-        .validate()
-        .map_err(|e| Error::bad_file(path, format!("not a 3DGS splat: {e}")))?;
-    if cloud.is_empty() {
-        return Err(Error::bad_file(path, "a 3DGS PLY with no Gaussians"));
+/// A 3DGS PLY with at least one Gaussian, or (inner `Err`) why the file,
+/// which could be read, is not one. A file that cannot be read is an
+/// error.
+fn read_splat(path: &Path) -> Result<std::result::Result<GaussianCloud, String>> {
+    let problem = match read_gaussian_ply(path) {
+        Ok(cloud) => match cloud.validate() {
+            Ok(()) if cloud.is_empty() => "it holds no Gaussians (an empty vertex element)".into(),
+            Ok(()) => return Ok(Ok(cloud)),
+            Err(e) => e,
+        },
+        // The reader names the file; the problem is what the page needs.
+        Err(Error::BadFile { problem, .. }) => problem,
+        Err(e) => return Err(e),
+    };
+    Ok(Err(problem))
+}
+
+/// What the log and the page say about a model that is not a 3DGS splat.
+fn not_a_splat(path: &Path, problem: &str) -> String {
+    format!(
+        "{} is not a 3DGS splat: {}. The viewer renders the PLY that `omnisplat train` writes \
+         (x y z, f_dc_0..2, f_rest_*, opacity, scale_0..2, rot_0..3), so there is no model to show.",
+        path.display(),
+        clip(problem)
+    )
+}
+
+/// `problem` cut to [`PROBLEM_CHARS`] characters.
+fn clip(problem: &str) -> String {
+    let mut chars = problem.chars();
+    let mut out: String = chars.by_ref().take(PROBLEM_CHARS).collect();
+    if chars.next().is_some() {
+        out.push('…');
     }
-    Ok(cloud)
+    out
 }
 
 /// The variant to show and its model file.

@@ -10,6 +10,12 @@
 // answers only once this page has reported its first frame or an error:
 // that request holds the window's load event, and with it headless
 // Chromium's --screenshot, until there is something to see.
+//
+// A model file that is not a 3DGS splat: the scene has no splat and an
+// error, which the server has already written into the page (escaped, in
+// #model-error, so it shows even without this script). The page then
+// fetches no model and draws the run's other layers, if any; with none it
+// makes no canvas at all and reports "no-model" (which also ends a wait).
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -143,6 +149,18 @@ async function main() {
     line.textContent = note;
     document.getElementById("notes").appendChild(line);
   }
+  const otherLayers =
+    scene.init_clouds.length > 0 || scene.cameras.length > 0 || scene.trajectory !== null;
+  if (!scene.splat) {
+    document.body.dataset.status = "no-model";
+    if (!otherLayers) {
+      // Nothing to draw, so nothing to steer either.
+      // (style, not the hidden attribute: the panel's labels are display: block)
+      document.getElementById("mode").closest("label").style.display = "none";
+      report("no-model", scene.error);
+      return;
+    }
+  }
 
   const view = document.getElementById("view");
   const renderer = new THREE.WebGLRenderer({ antialias: false });
@@ -196,11 +214,13 @@ async function main() {
   setFly(false);
 
   const panel = document.getElementById("layers");
-  const splat = new SplatMesh({ url: scene.splat.url });
-  root.add(splat);
-  toggle(panel, `trained splat (${scene.splat.count} Gaussians)`, true, (on) => {
-    splat.visible = on;
-  });
+  const splat = scene.splat ? new SplatMesh({ url: scene.splat.url }) : null;
+  if (splat) {
+    root.add(splat);
+    toggle(panel, `trained splat (${scene.splat.count} Gaussians)`, true, (on) => {
+      splat.visible = on;
+    });
+  }
   for (const cloud of scene.init_clouds) {
     let points = null;
     toggle(panel, `init cloud ${cloud.label} (${cloud.count} points)`, false, async (on) => {
@@ -247,16 +267,21 @@ async function main() {
   };
   resize();
 
-  setStatus(`loading ${scene.splat.url}…`);
   let loadedAt = null;
-  splat.initialized.then(
-    () => {
-      loadedAt = performance.now();
-      setStatus("");
-      report("loaded", `${splat.numSplats} Gaussians`);
-    },
-    (e) => fail(`the splat ${scene.splat.url} could not be loaded as a 3DGS PLY: ${e}`),
-  );
+  if (splat) {
+    setStatus(`loading ${scene.splat.url}…`);
+    splat.initialized.then(
+      () => {
+        loadedAt = performance.now();
+        setStatus("");
+        report("loaded", `${splat.numSplats} Gaussians`);
+      },
+      (e) => fail(`the splat ${scene.splat.url} could not be loaded as a 3DGS PLY: ${e}`),
+    );
+  } else {
+    // No model to wait for: the other layers are drawn from the start.
+    loadedAt = performance.now();
+  }
 
   // The first frame counts once the splat has been drawn for a few frames
   // and a moment (Spark sorts in a worker; the first draws may precede
@@ -272,7 +297,7 @@ async function main() {
     framesSinceLoad += 1;
     if (framesSinceLoad >= 10 && performance.now() - loadedAt > 300) {
       firstFrame = true;
-      if (!failed) document.body.dataset.status = "rendered";
+      if (!failed && splat) document.body.dataset.status = "rendered";
       report("first-frame", `${renderer.domElement.width}x${renderer.domElement.height}`);
     }
   });
