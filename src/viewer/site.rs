@@ -185,7 +185,7 @@ impl Site {
             Err(problem) => (None, Some(not_a_splat(&model_path, problem))),
         };
         // Where the bounds come from without a model: the init clouds,
-        // else the cameras.
+        // else the cameras (gathered only then).
         let mut other_means: Vec<[f32; 3]> = Vec::new();
 
         // Init clouds: the variant's, then vanilla's to compare with.
@@ -214,7 +214,9 @@ impl Site {
             }
             let count = match read_splat(&path)? {
                 Ok(init) => {
-                    other_means.extend_from_slice(&init.means);
+                    if cloud.is_err() {
+                        other_means.extend_from_slice(&init.means);
+                    }
                     init.len()
                 }
                 Err(problem) => {
