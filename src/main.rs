@@ -1038,6 +1038,9 @@ fn view_command(
         server.site().scene().title,
         server.url()
     );
+    if let Some(e) = &server.site().scene().error {
+        println!("  no model shown: {e}");
+    }
     for note in &server.site().scene().notes {
         println!("  note: {note}");
     }
