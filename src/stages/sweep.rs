@@ -192,6 +192,9 @@ pub struct RunRow {
     pub gaussians: u64,
     pub model_mb: f64,
     pub peak_device_mb: f64,
+    /// The memory planner's estimate for a GPU at the most Gaussians the
+    /// run held (present on every device; the CPU path's peak is 0).
+    pub predicted_device_mb: Option<f64>,
 }
 
 /// One variant over its seeds, with deltas against vanilla.
@@ -210,6 +213,7 @@ pub struct VariantRow {
     pub gaussians: f64,
     pub model_mb: f64,
     pub peak_device_mb: f64,
+    pub predicted_device_mb: Option<f64>,
     pub delta_psnr: Option<f64>,
     pub delta_ssim: Option<f64>,
     pub delta_lpips: Option<f64>,
@@ -272,6 +276,11 @@ pub fn read_run(dir: &Path, variant: &Variant, seed: u64) -> Result<RunRow> {
         gaussians: c("gaussians")? as u64,
         model_mb: model_bytes(&record) as f64 / 1e6,
         peak_device_mb: record.peak_device_bytes as f64 / 1e6,
+        predicted_device_mb: record
+            .counts
+            .get("predicted_peak_bytes")
+            .and_then(|v| v.as_f64())
+            .map(|b| b / 1e6),
     })
 }
 
@@ -307,6 +316,11 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
             gaussians: mean(rs.iter().map(|r| r.gaussians as f64)),
             model_mb: mean(rs.iter().map(|r| r.model_mb)),
             peak_device_mb: rs.iter().map(|r| r.peak_device_mb).fold(0.0, f64::max),
+            predicted_device_mb: rs
+                .iter()
+                .map(|r| r.predicted_device_mb)
+                .collect::<Option<Vec<f64>>>()
+                .map(|v| v.into_iter().fold(0.0, f64::max)),
             delta_psnr: None,
             delta_ssim: None,
             delta_lpips: None,
@@ -338,7 +352,7 @@ fn signed(x: Option<f64>, digits: usize) -> String {
 }
 
 impl SweepTables {
-    pub const VARIANT_HEADER: [&'static str; 17] = [
+    pub const VARIANT_HEADER: [&'static str; 18] = [
         "variant",
         "n",
         "seeds",
@@ -351,6 +365,7 @@ impl SweepTables {
         "gaussians",
         "model_mb",
         "peak_device_mb",
+        "predicted_device_mb",
         "delta_psnr",
         "delta_ssim",
         "delta_lpips",
@@ -377,6 +392,7 @@ impl SweepTables {
             format!("{:.0}", r.gaussians),
             format!("{:.2}", r.model_mb),
             format!("{:.1}", r.peak_device_mb),
+            opt(r.predicted_device_mb, 1),
             signed(r.delta_psnr, 3),
             signed(r.delta_ssim, 4),
             signed(r.delta_lpips, 4),
@@ -401,6 +417,7 @@ impl SweepTables {
             "gaussians",
             "model_mb",
             "peak_device_mb",
+            "predicted_device_mb",
         ];
         let run_rows = self.runs.iter().map(|r| {
             vec![
@@ -416,6 +433,7 @@ impl SweepTables {
                 r.gaussians.to_string(),
                 format!("{:.3}", r.model_mb),
                 format!("{:.2}", r.peak_device_mb),
+                opt(r.predicted_device_mb, 2),
             ]
         });
         let table_err = |name: &str| {
@@ -454,6 +472,8 @@ mod tests {
         if let Some(l) = lpips {
             counts["test_lpips"] = l.into();
         }
+        // The planner's estimate, distinct per training (max over seeds below).
+        counts["predicted_peak_bytes"] = ((model_bytes * 3) as f64 + psnr * 1000.0).round().into();
         let rec = serde_json::json!({
             "stage": "train", "format_version": "1", "fingerprint": "x",
             "parameters": {}, "inputs": [], "upstream": [],
@@ -529,6 +549,14 @@ mod tests {
         assert!((n10.delta_ssim.unwrap() - 0.05).abs() < 1e-12);
         // The model is the highest iteration's PLY, not the largest file.
         assert!((n10.model_mb - 4.0).abs() < 1e-12);
+        let most = t
+            .runs
+            .iter()
+            .filter(|r| r.variant == "ours_n10")
+            .filter_map(|r| r.predicted_device_mb)
+            .fold(0.0, f64::max);
+        assert_eq!(n10.predicted_device_mb, Some(most));
+        assert!((most - (12e6 + 21_050.0) / 1e6).abs() < 1e-9, "{most}");
         assert_eq!(n10.n, Some(10));
         t.write(sweep).unwrap();
         let csv = std::fs::read_to_string(sweep.join("sweep.csv")).unwrap();

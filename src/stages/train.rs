@@ -178,13 +178,13 @@ pub fn train_into(
     let model = initial_model(compute, &dataset, init, params.train.sh_degree)?;
     let init_gaussians = model.gaussians.len() as u64;
     let mut train_params = params.train.clone();
-    // The footprint (intersections counted on the CPU) only where it is
-    // used: a GPU run reports its prediction, a budget plans the run.
-    let footprint = if compute.gpu().is_some() || params.vram_budget.is_some() {
+    // The footprint (intersections counted on the CPU, a second or two at
+    // the demo's scale): a budget plans the run with it, and every run
+    // reports the device bytes it predicts, also where it trains on the
+    // CPU, whose device peak is 0.
+    let footprint = {
         let views: Vec<&crate::splat::View> = train.iter().map(|&i| &dataset.views[i]).collect();
         Some(Footprint::measure(&views, &model.gaussians, 16)?)
-    } else {
-        None
     };
     let plan = match (params.vram_budget, footprint) {
         (Some(budget), Some(fp)) => {
