@@ -652,6 +652,9 @@ fn memory_plan_predicts_the_measured_peak_and_its_cap_holds() {
         for _ in 0..40 {
             t.step().unwrap();
         }
+        // As the train stage does: the model comes back before the peak is read.
+        let trained = t.model().unwrap();
+        assert_eq!(trained.gaussians.len(), t.len());
         let name = compute.device_name();
         let reached = t.max_len();
         let capped = t

@@ -309,11 +309,25 @@ impl<'a> Batch<'a> {
     /// footprint with every step. Under the test sentinel it is filled by a
     /// copy in command order.
     pub fn scratch(&mut self, label: &str, size: u64) -> Result<TrackedBuffer> {
+        self.scratch_reserving(label, size, 0)
+    }
+
+    /// As [`Batch::scratch`], allocated at the pool's size class of
+    /// `reserve` bytes when that is larger: a caller whose array length
+    /// varies call to call (a view's intersection count) asks for its
+    /// high-water mark, so one set of buffers serves every call instead of
+    /// one set per size class lingering idle in the pool.
+    pub fn scratch_reserving(
+        &mut self,
+        label: &str,
+        size: u64,
+        reserve: u64,
+    ) -> Result<TrackedBuffer> {
         // A buffer this batch still has to read back is not free yet.
         let reads = &self.reads;
         let buffer = self
             .ctx
-            .scratch_buffer(label, size, &|b| reads.iter().any(|r| &r.src == b))?;
+            .scratch_buffer(label, size, reserve, &|b| reads.iter().any(|r| &r.src == b))?;
         if let Some(src) = self.ctx.sentinel_source(buffer.size())? {
             let n = buffer.size();
             self.encoder().copy_buffer_to_buffer(&src, 0, &buffer, 0, n);

@@ -542,9 +542,10 @@ impl GpuContext {
         &self,
         label: &str,
         size: u64,
+        reserve: u64,
         exclude: &dyn Fn(&wgpu::Buffer) -> bool,
     ) -> Result<TrackedBuffer> {
-        self.pooled_buffer(label, size, |capacity, usage| {
+        self.pooled_buffer_reserving(label, size, reserve, |capacity, usage| {
             self.pool.take_scratch(capacity, usage, exclude)
         })
     }
@@ -570,10 +571,23 @@ impl GpuContext {
         size: u64,
         take: impl FnOnce(u64, wgpu::BufferUsages) -> Option<wgpu::Buffer>,
     ) -> Result<TrackedBuffer> {
+        self.pooled_buffer_reserving(label, size, 0, take)
+    }
+
+    /// As [`Self::pooled_buffer`], allocated (and matched in the pool) at
+    /// the size class of `reserve` bytes when that is larger than `size`.
+    fn pooled_buffer_reserving(
+        &self,
+        label: &str,
+        size: u64,
+        reserve: u64,
+        take: impl FnOnce(u64, wgpu::BufferUsages) -> Option<wgpu::Buffer>,
+    ) -> Result<TrackedBuffer> {
         let usage = POOLED_USAGE;
         self.check_buffer_size(label, size)?;
         let size = size.max(4).next_multiple_of(4);
-        let capacity = size_class(size).min(self.limits.max_buffer_size.max(size));
+        let wanted = size.max(reserve.min(self.limits.max_buffer_size));
+        let capacity = size_class(wanted).min(self.limits.max_buffer_size.max(wanted));
         let (buffer, fresh) = match take(capacity, usage) {
             Some(b) => (b, false),
             None => {

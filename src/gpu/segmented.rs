@@ -60,13 +60,25 @@ impl SegmentedBuffer {
 
     /// `len` elements as scratch of `batch` (see [`Batch::scratch`]).
     pub fn scratch(batch: &mut Batch<'_>, label: &str, len: u64) -> Result<SegmentedBuffer> {
+        Self::scratch_reserving(batch, label, len, 0)
+    }
+
+    /// As [`SegmentedBuffer::scratch`], each segment allocated for its share
+    /// of `reserve` elements when that is more (see [`Batch::scratch_reserving`]).
+    pub fn scratch_reserving(
+        batch: &mut Batch<'_>,
+        label: &str,
+        len: u64,
+        reserve: u64,
+    ) -> Result<SegmentedBuffer> {
         let ctx = batch.ctx();
         let seg_elems = ctx.segment_elems();
         let count = len.div_ceil(seg_elems);
         let mut segments = Vec::with_capacity(count as usize);
         for s in 0..count {
             let n = (len - s * seg_elems).min(seg_elems);
-            segments.push(batch.scratch(&format!("{label}[{s}]"), n * 4)?);
+            let r = reserve.saturating_sub(s * seg_elems).min(seg_elems);
+            segments.push(batch.scratch_reserving(&format!("{label}[{s}]"), n * 4, r * 4)?);
         }
         ctx.traffic_counters().segmented(count);
         Ok(SegmentedBuffer {

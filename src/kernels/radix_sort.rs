@@ -134,6 +134,20 @@ pub fn record(
     values: SegmentedBuffer,
     options: SortOptions,
 ) -> Result<(SegmentedBuffer, SegmentedBuffer)> {
+    record_reserving(batch, keys, values, options, 0)
+}
+
+/// As [`record`], its scratch (histograms, ping-pong arrays) allocated for
+/// `reserve` keys when that is more than the keys given (see
+/// `Batch::scratch_reserving`: the rasterizer's tile sort, whose length
+/// changes every view).
+pub fn record_reserving(
+    batch: &mut Batch<'_>,
+    keys: SegmentedBuffer,
+    values: SegmentedBuffer,
+    options: SortOptions,
+    reserve: u64,
+) -> Result<(SegmentedBuffer, SegmentedBuffer)> {
     validate(keys.len() as usize, values.len() as usize, options)?;
     let ctx = batch.ctx();
     let n = keys.len();
@@ -155,13 +169,15 @@ pub fn record(
     let scatter = ctx.kernel(SHADER, SOURCE, "scatter")?;
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
     let blocks_per_segment = keys.seg_elems() / block_len;
-    let hist = SegmentedBuffer::scratch(batch, "sort histogram", hist_len)?;
-    let offsets = SegmentedBuffer::scratch(batch, "sort digit offsets", hist_len)?;
+    let hist_reserve = RADIX * reserve.div_ceil(block_len);
+    let hist = SegmentedBuffer::scratch_reserving(batch, "sort histogram", hist_len, hist_reserve)?;
+    let offsets =
+        SegmentedBuffer::scratch_reserving(batch, "sort digit offsets", hist_len, hist_reserve)?;
     let offsets_total = batch.scratch("sort histogram total", 4)?;
     let mut src = (keys, values);
     let mut dst = (
-        SegmentedBuffer::scratch(batch, "sort keys alt", n)?,
-        SegmentedBuffer::scratch(batch, "sort values alt", n)?,
+        SegmentedBuffer::scratch_reserving(batch, "sort keys alt", n, reserve)?,
+        SegmentedBuffer::scratch_reserving(batch, "sort values alt", n, reserve)?,
     );
     let passes = options.key_bits.div_ceil(BITS_PER_PASS);
     for pass in 0..passes {

@@ -243,7 +243,7 @@ fn bin_gpu(ctx: &GpuContext, splats: &[Splat2d], cam: &Camera) -> Result<TileBin
     let total = batch.read_words(&ranked.total, 0, 1);
     let intersections = batch.finish()?.words(total)[0];
     let mut batch = ctx.batch("splat_intersect emit");
-    let bins = record_bins(&mut batch, &buf, cam, ranked, intersections)?;
+    let bins = record_bins(&mut batch, &buf, cam, ranked, intersections, 0)?;
     let n = intersections as u64;
     let values = batch.read_words(bins.isect_value(), 0, n);
     let gaussians = batch.read_words(bins.gaussian_of(), 0, n);
@@ -292,6 +292,9 @@ pub struct DeviceBins {
     pub n: u32,
     pub tiles: u32,
     pub intersections: u32,
+    /// Intersections the per-intersection arrays were allocated for (at
+    /// least `intersections`; the backward's gradient slots follow it).
+    pub reserve: u32,
     pub ranked: SegmentedBuffer,
     pub counts: SegmentedBuffer,
     pub offsets: SegmentedBuffer,
@@ -330,7 +333,17 @@ impl DeviceBins {
 
 /// One binding of `len.max(1)` words (kernels bind segment 0).
 fn one_segment(batch: &mut Batch<'_>, label: &str, len: u64) -> Result<SegmentedBuffer> {
-    let b = SegmentedBuffer::scratch(batch, label, len.max(1))?;
+    one_segment_reserving(batch, label, len, 0)
+}
+
+/// As [`one_segment`], allocated for `reserve` words when that is more.
+fn one_segment_reserving(
+    batch: &mut Batch<'_>,
+    label: &str,
+    len: u64,
+    reserve: u64,
+) -> Result<SegmentedBuffer> {
+    let b = SegmentedBuffer::scratch_reserving(batch, label, len.max(1), reserve)?;
     if b.segment_count() > 1 {
         return Err(Error::OverLimit {
             what: format!("{label} ({len} words)"),
@@ -423,12 +436,16 @@ pub fn record_rank_and_count(
 
 /// Record the emission, the tile sort and the tile ranges, given the
 /// intersection count the host read from `ranked.total`. No host wait.
+/// `reserve` (0 for none): allocate the per-intersection arrays for that
+/// many when it is more (a caller's high-water mark, so its buffers keep
+/// one size; see `Batch::scratch_reserving`).
 pub fn record_bins(
     batch: &mut Batch<'_>,
     splats: &TrackedBuffer,
     cam: &Camera,
     ranked: RankedCounts,
     intersections: u32,
+    reserve: u32,
 ) -> Result<DeviceBins> {
     let ctx = batch.ctx();
     let max_dim = ctx.limits().max_compute_workgroups_per_dimension;
@@ -436,9 +453,10 @@ pub fn record_bins(
     let n = ranked.n;
     let m = intersections as u64;
     let p = params(n, cam, intersections);
-    let keys = one_segment(batch, "splat tile keys", m)?;
-    let values = one_segment(batch, "splat intersections", m)?;
-    let isect_gaussian = one_segment(batch, "splat intersection gaussians", m)?;
+    let reserve = reserve as u64;
+    let keys = one_segment_reserving(batch, "splat tile keys", m, reserve)?;
+    let values = one_segment_reserving(batch, "splat intersections", m, reserve)?;
+    let isect_gaussian = one_segment_reserving(batch, "splat intersection gaussians", m, reserve)?;
     if m > 0 {
         batch.dispatch(
             &*ctx.kernel(SHADER, SOURCE, "emit")?,
@@ -456,7 +474,7 @@ pub fn record_bins(
     }
     let key_bits = (32 - (tiles.max(2) - 1).leading_zeros()).max(1);
     let (sorted_keys, sorted_values) = if m > 1 {
-        radix_sort::record(
+        radix_sort::record_reserving(
             batch,
             keys,
             values,
@@ -464,6 +482,7 @@ pub fn record_bins(
                 key_bits,
                 ..SortOptions::default()
             },
+            reserve,
         )?
     } else {
         (keys, values)
@@ -484,6 +503,7 @@ pub fn record_bins(
         n,
         tiles,
         intersections,
+        reserve: reserve.max(m) as u32,
         ranked: ranked.ranked,
         counts: ranked.counts,
         offsets: ranked.offsets,

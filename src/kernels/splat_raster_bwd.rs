@@ -265,7 +265,11 @@ pub fn record(
     }
     let slot_bytes = (SLOT * 4 * bins.intersections as u64).max(4);
     ctx.check_binding("splat gradient slots", slot_bytes)?;
-    let slots = batch.scratch("splat gradient slots", slot_bytes)?;
+    let slots = batch.scratch_reserving(
+        "splat gradient slots",
+        slot_bytes,
+        SLOT * 4 * bins.reserve as u64,
+    )?;
     let params = |tiles: u32| Params {
         width: cam.width,
         height: cam.height,

@@ -22,7 +22,10 @@
 //!   and last contributor (20 bytes), the target and dL/dimage (24), the
 //!   loss's eight SSIM maps (96): 140 bytes, excluded from the per-Gaussian
 //!   figure;
-//! - **fixed**: uniform chunks and the readback staging buffer.
+//! - **the model's readback** (a checkpoint, the end): the staging buffer
+//!   it goes through, 236 bytes a Gaussian up to the 64 MiB a round holds;
+//!   it stays allocated beside the step's buffers;
+//! - **fixed**: uniform chunks.
 //!
 //! Densification does not raise the peak above a step's: the trainer drops
 //! the step's buffers first and the gather replaces one parameter group at
@@ -37,7 +40,7 @@
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::gpu::size_class;
+use crate::gpu::{size_class, STAGING_MAX};
 use crate::kernels::{radix_sort, splat_intersect_cpu, splat_project_fwd, splat_raster_bwd};
 
 use super::dataset::View;
@@ -56,8 +59,8 @@ const WORDS_PER_INTERSECTION: u64 = 5;
 /// Pixel bytes: render 12, transmittance 4, last contributor 4, target 12,
 /// dL/dimage 12, and the loss's eight maps of 12.
 const BYTES_PER_PIXEL: u64 = 20 + 24 + 8 * 12;
-/// Two uniform chunks (a step's two batches) and a small staging buffer.
-const FIXED_BYTES: u64 = 2 * (64 << 10) + (1 << 16);
+/// Two uniform chunks (a step's two batches).
+const FIXED_BYTES: u64 = 2 * (64 << 10);
 
 /// What a training run's memory depends on besides the model size.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -82,6 +85,8 @@ pub struct MemoryEstimate {
     pub intersection_bytes: u64,
     /// Images and the loss's maps.
     pub image_bytes: u64,
+    /// The staging buffer the model is read back through.
+    pub readback_bytes: u64,
     pub fixed_bytes: u64,
     pub total_bytes: u64,
 }
@@ -139,6 +144,7 @@ impl Footprint {
             + size_class(8 * tiles);
         let pixels = self.width as u64 * self.height as u64;
         let image = BYTES_PER_PIXEL * pixels;
+        let readback = size_class((BYTES_PER_GAUSSIAN * n).max(4)).min(STAGING_MAX);
         MemoryEstimate {
             gaussians: n,
             resident_bytes: resident,
@@ -146,8 +152,9 @@ impl Footprint {
             intersections: m,
             intersection_bytes: intersection,
             image_bytes: image,
+            readback_bytes: readback,
             fixed_bytes: FIXED_BYTES,
-            total_bytes: resident + sort + intersection + image + FIXED_BYTES,
+            total_bytes: resident + sort + intersection + image + readback + FIXED_BYTES,
         }
     }
 
@@ -339,8 +346,15 @@ mod tests {
         assert!((24.0..24.0 * 1.13 + 1.0).contains(&per_g), "{per_g}");
         assert_eq!(
             a.total_bytes,
-            a.resident_bytes + a.sort_bytes + a.intersection_bytes + a.image_bytes + a.fixed_bytes
+            a.resident_bytes
+                + a.sort_bytes
+                + a.intersection_bytes
+                + a.image_bytes
+                + a.readback_bytes
+                + a.fixed_bytes
         );
+        assert_eq!(a.readback_bytes, size_class(236 * 100_000));
+        assert_eq!(f.estimate(1_000_000).readback_bytes, STAGING_MAX);
     }
 
     #[test]

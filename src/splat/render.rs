@@ -56,6 +56,12 @@ struct Frame {
 #[derive(Default)]
 pub struct Renderer {
     frame: Option<Frame>,
+    /// The most intersections of any forward pass so far: the bins, the
+    /// tile sort and the gradient slots are allocated for this many, so
+    /// their buffers keep one size class while the count changes view to
+    /// view (one set in the pool, not one per class; see
+    /// `crate::splat::memory_plan`).
+    reserve: u32,
     image: Option<TrackedBuffer>,
     final_t: Option<TrackedBuffer>,
     last: Option<TrackedBuffer>,
@@ -121,7 +127,23 @@ impl Renderer {
         let back = batch.finish()?;
         let intersections = back.words(total)[0];
         let mut batch = ctx.batch("splat render");
-        let bins = splat_intersect::record_bins(&mut batch, splats, cam, ranked, intersections)?;
+        if intersections > self.reserve {
+            // A new high-water mark: from here on every view's arrays are
+            // allocated at its size class. The smaller ones idle in the pool
+            // would only ever be counted, never used again: give them back.
+            if self.reserve > 0 {
+                ctx.trim_pool();
+            }
+            self.reserve = intersections;
+        }
+        let bins = splat_intersect::record_bins(
+            &mut batch,
+            splats,
+            cam,
+            ranked,
+            intersections,
+            self.reserve,
+        )?;
         let pixels = cam.pixels() as u64;
         ensure(ctx, &mut self.image, "splat image", 12 * pixels)?;
         ensure(

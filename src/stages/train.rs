@@ -130,9 +130,17 @@ pub struct MemoryCheck {
     pub max_gaussians_reached: u64,
     /// The estimate at that size: what the measured peak is compared with.
     pub predicted: MemoryEstimate,
-    /// Measured peak over predicted, minus one (GPU only).
+    /// Device bytes live when training started (not the trainer's).
+    pub baseline_device_bytes: u64,
+    /// The measured peak above that baseline over the prediction, minus
+    /// one (GPU only).
     pub relative_error: Option<f64>,
 }
+
+/// Training views the memory planner counts intersections in (evenly
+/// spaced; all of them in smaller datasets): the worst view sizes the
+/// rasterizer's per-intersection arrays for the whole run.
+const FOOTPRINT_VIEWS: usize = 48;
 
 /// The Gaussians training starts from: `init`, at SH degree `degree`.
 pub fn initial_model(
@@ -184,7 +192,11 @@ pub fn train_into(
     // CPU, whose device peak is 0.
     let footprint = {
         let views: Vec<&crate::splat::View> = train.iter().map(|&i| &dataset.views[i]).collect();
-        Some(Footprint::measure(&views, &model.gaussians, 16)?)
+        Some(Footprint::measure(
+            &views,
+            &model.gaussians,
+            FOOTPRINT_VIEWS,
+        )?)
     };
     let plan = match (params.vram_budget, footprint) {
         (Some(budget), Some(fp)) => {
@@ -209,12 +221,15 @@ pub fn train_into(
         }
         _ => None,
     };
-    if let Some(g) = compute.gpu() {
-        // Idle buffers left by the init's kNN or an earlier stage are not
-        // the trainer's: give them back before the peak restarts.
+    // Idle buffers left by the init's kNN or an earlier stage are not the
+    // trainer's: give them back before the peak restarts. What stays live
+    // (kernel constant tables, anything an earlier stage still holds) is
+    // the baseline the planner's estimate sits on.
+    let baseline_device_bytes = compute.gpu().map_or(0, |g| {
         g.trim_pool();
         g.reset_peak_memory();
-    }
+        g.memory().live_bytes
+    });
     let mut trainer = Trainer::new(
         compute,
         &dataset.views,
@@ -237,7 +252,19 @@ pub fn train_into(
         Ok(())
     };
     for _ in 0..iterations {
-        if let Some(row) = trainer.step()? {
+        let row = trainer.step()?;
+        if let Some(g) = compute.gpu() {
+            let m = g.memory();
+            tracing::debug!(
+                iteration = trainer.iteration(),
+                gaussians = trainer.len(),
+                live = m.live_bytes,
+                peak = m.peak_bytes,
+                pool_idle = g.pool_idle_bytes(),
+                "device memory"
+            );
+        }
+        if let Some(row) = row {
             bar.set_message(format!(
                 "loss {:.4} psnr {:.2} dB, {} Gaussians, peak {} MB",
                 row.loss,
@@ -282,9 +309,12 @@ pub fn train_into(
             footprint: fp,
             max_gaussians_reached,
             predicted,
-            relative_error: compute
-                .gpu()
-                .map(|_| peak_device_bytes as f64 / predicted.total_bytes as f64 - 1.0),
+            baseline_device_bytes,
+            relative_error: compute.gpu().map(|_| {
+                peak_device_bytes.saturating_sub(baseline_device_bytes) as f64
+                    / predicted.total_bytes as f64
+                    - 1.0
+            }),
         }
     });
     save(writer, &model, iterations)?;
@@ -440,6 +470,7 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
             writer.count(&k("predicted_peak_bytes_at_cap"), p.at_cap.total_bytes);
         }
         writer.count(&k("max_gaussians_reached"), m.max_gaussians_reached);
+        writer.count(&k("baseline_device_bytes"), m.baseline_device_bytes);
         writer.count(&k("predicted_peak_bytes"), m.predicted.total_bytes);
         writer.count(
             &k("predicted_bytes_per_gaussian"),
