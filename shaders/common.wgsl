@@ -205,6 +205,103 @@ fn pinhole_ray(cam: PinholeCamera, pixel: vec2<f32>) -> vec3<f32> {
     return vec3<f32>((pixel - cam.principal) / cam.focal, 1.0);
 }
 
+// The equirectangular camera (CONVENTIONS.md, "ERP pixel ↔ ray"), as
+// CameraF64::erp_{pixel, jacobian, backward, ray} in
+// src/kernels/splat_project_fwd.rs. Named equirect_* because erp_pixel
+// above is taken (the ERP images' texel-centre mapping the sampling kernels
+// use) and WGSL has no overloading. `size` is (W, H), W = 2 H.
+struct EquirectCamera {
+    size: vec2<f32>,
+}
+
+// Gaussians with sqrt(x² + z²) < EQUIRECT_POLE_CAP |t| (within 0.057° of
+// the zenith or nadir) are culled: the longitude's derivative grows as
+// 1 / sqrt(x² + z²) there (ERP_POLE_CAP on the host says more).
+const EQUIRECT_POLE_CAP: f32 = 1e-3;
+
+// Longitude θ = atan2(x, z) grows to the right, latitude
+// φ = atan2(-y, sqrt(x² + z²)) upwards (y is down). CONVENTIONS gives pixel
+// centres u = (θ/2π + 0.5) W - 0.5, v = (0.5 - φ/π) H - 0.5; the splat
+// kernels sample pixel (x, y) at (x + 0.5, y + 0.5), so here
+// px = (θ/2π + 0.5) W, py = (0.5 - φ/π) H. px is put in [0, W) (θ = π, and
+// rounding just below it, give W: the column of 0); the shift is a
+// constant, so equirect_jacobian is the derivative everywhere. A splat
+// whose box crosses the ±180° seam is drawn on its mean's side only (the
+// binning and the rasterizer do not wrap): a known limitation.
+fn equirect_pixel(cam: EquirectCamera, t: vec3<f32>) -> vec2<f32> {
+    let theta = atan2(t.x, t.z);
+    let phi = atan2(-t.y, sqrt(t.x * t.x + t.z * t.z));
+    var px = (theta / (2.0 * PI) + 0.5) * cam.size.x;
+    if px >= cam.size.x {
+        px = px - cam.size.x;
+    }
+    if px < 0.0 {
+        px = px + cam.size.x;
+    }
+    return vec2<f32>(px, (0.5 - phi / PI) * cam.size.y);
+}
+
+// The exact Jacobian of equirect_pixel (no clamp: the polar cap culls).
+// With r² = x² + z², ρ² = r² + y²: dθ/dt = (z, 0, -x) / r²,
+// dφ/dt = (x y, -r², z y) / (r ρ²), scaled by W/2π and -H/π.
+fn equirect_jacobian(cam: EquirectCamera, t: vec3<f32>) -> Jacobian2x3 {
+    let a = cam.size.x / (2.0 * PI);
+    let b = -cam.size.y / PI;
+    let r2 = t.x * t.x + t.z * t.z;
+    let r = sqrt(r2);
+    let rho2 = r2 + t.y * t.y;
+    let q = 1.0 / (r * rho2);
+    return Jacobian2x3(
+        vec3<f32>(a * t.z / r2, 0.0, -a * t.x / r2),
+        vec3<f32>(b * t.x * t.y * q, -b * r / rho2, b * t.z * t.y * q),
+    );
+}
+
+// dL/dt from dL/dpixel and dL/dJ (rows) through both functions above:
+// Jᵀ dL/dpixel plus each entry of J differentiated. q = 1 / (r ρ²) has
+// dq/dx = -q x s, dq/dz = -q z s (s = (ρ² + 2 r²) / (r² ρ²)),
+// dq/dy = -2 q y / ρ².
+fn equirect_backward(cam: EquirectCamera, t: vec3<f32>, d_pixel: vec2<f32>, d_j: Jacobian2x3) -> vec3<f32> {
+    let x = t.x;
+    let y = t.y;
+    let z = t.z;
+    let a = cam.size.x / (2.0 * PI);
+    let b = -cam.size.y / PI;
+    let j = equirect_jacobian(cam, t);
+    var d_t = j.r0 * d_pixel.x + j.r1 * d_pixel.y;
+    let r2 = x * x + z * z;
+    let r = sqrt(r2);
+    let rho2 = r2 + y * y;
+    let q = 1.0 / (r * rho2);
+    // Row 0: a (z, 0, -x) / r².
+    let ar4 = a / (r2 * r2);
+    let g00 = d_j.r0.x;
+    let g02 = d_j.r0.z;
+    d_t.x = d_t.x + ar4 * (-2.0 * x * z * g00 + (x * x - z * z) * g02);
+    d_t.z = d_t.z + ar4 * ((x * x - z * z) * g00 + 2.0 * x * z * g02);
+    // Row 1: b (x y q, -r / ρ², z y q).
+    let s = (rho2 + 2.0 * r2) / (r2 * rho2);
+    let wy = 1.0 - 2.0 * y * y / rho2;
+    let rho4 = rho2 * rho2;
+    let g10 = d_j.r1.x;
+    let g11 = d_j.r1.y;
+    let g12 = d_j.r1.z;
+    let m = (rho2 - 2.0 * r2) / (r * rho4);
+    let xyzqs = x * y * z * q * s;
+    d_t.x = d_t.x + b * (g10 * y * q * (1.0 - x * x * s) - g11 * x * m - g12 * xyzqs);
+    d_t.y = d_t.y + b * (g10 * x * q * wy + g11 * 2.0 * r * y / rho4 + g12 * z * q * wy);
+    d_t.z = d_t.z + b * (-g10 * xyzqs - g11 * z * m + g12 * y * q * (1.0 - z * z * s));
+    return d_t;
+}
+
+// The unit ray through continuous pixel coordinates: θ = (px/W - 0.5) 2π,
+// φ = (0.5 - py/H) π, d = (cos φ sin θ, -sin φ, cos φ cos θ).
+fn equirect_ray(cam: EquirectCamera, pixel: vec2<f32>) -> vec3<f32> {
+    let theta = (pixel.x / cam.size.x - 0.5) * 2.0 * PI;
+    let phi = (0.5 - pixel.y / cam.size.y) * PI;
+    return vec3<f32>(cos(phi) * sin(theta), -sin(phi), cos(phi) * cos(theta));
+}
+
 // The rotation of quaternion q = (w, x, y, z), which the caller has
 // normalised (splat_project_fwd and _bwd, as splat::math::quat_to_rotation).
 fn quat_rotation(q: vec4<f32>) -> mat3x3<f32> {

@@ -9,6 +9,7 @@
 //   M = R diag(s) : log scales through exp, R through the quaternion
 //                   formula and its normalisation (dq orthogonal to q)
 //   J at z clamp(x/z) : a clamped axis gives x nothing, z the clamped term
+//                       (equirect: J unclamped, equirect_backward)
 //   mean, SH view direction, colour clamp (no gradient where clamped),
 //   opacity through the sigmoid
 //
@@ -40,7 +41,7 @@ struct Params {
     lim_y: f32,
     count: u32, // Gaussians
     sh_degree: u32,
-    pad0: u32,
+    model: u32, // 0 pinhole, 1 equirectangular (CameraModel::code)
     pad1: u32,
 }
 
@@ -133,7 +134,15 @@ fn project_backward(
     let p = vec3<f32>(means[3u * i], means[3u * i + 1u], means[3u * i + 2u]);
     let rot_cw = transpose(mat3x3<f32>(params.row0.xyz, params.row1.xyz, params.row2.xyz));
     let t = rot_cw * p + vec3<f32>(params.row0.w, params.row1.w, params.row2.w);
-    if !(t.z >= NEAR && t.z <= FAR) {
+    // The equirectangular camera sees all around: its depth is the
+    // distance, and it culls the polar caps instead of a frustum.
+    let erp = params.model == 1u;
+    let depth = select(t.z, length(t), erp);
+    if !(depth >= NEAR && depth <= FAR) {
+        write_zero(i);
+        return;
+    }
+    if erp && !(sqrt(t.x * t.x + t.z * t.z) >= EQUIRECT_POLE_CAP * depth) {
         write_zero(i);
         return;
     }
@@ -152,7 +161,13 @@ fn project_backward(
         vec2<f32>(params.cx, params.cy),
         vec2<f32>(params.lim_x, params.lim_y),
     );
-    let jac = pinhole_jacobian(cam, t);
+    let ecam = EquirectCamera(vec2<f32>(params.width, params.height));
+    var jac: Jacobian2x3;
+    if erp {
+        jac = equirect_jacobian(ecam, t);
+    } else {
+        jac = pinhole_jacobian(cam, t);
+    }
     let j0 = jac.r0;
     let j1 = jac.r1;
     let w_t = transpose(rot_cw);
@@ -179,7 +194,12 @@ fn project_backward(
     }
     let q_max = 2.0 * log(opacity / MIN_ALPHA);
     let extent = vec2<f32>(sqrt(q_max * a), sqrt(q_max * c));
-    let mean = pinhole_pixel(cam, t);
+    var mean: vec2<f32>;
+    if erp {
+        mean = equirect_pixel(ecam, t);
+    } else {
+        mean = pinhole_pixel(cam, t);
+    }
     let overlaps = mean.x + extent.x > 0.0 && mean.x - extent.x < params.width
         && mean.y + extent.y > 0.0 && mean.y - extent.y < params.height;
     if !overlaps {
@@ -290,7 +310,12 @@ fn project_backward(
     d_quats[4u * i + 3u] = d_q.w;
 
     // The camera-frame mean, through J and the projected mean.
-    let d_t = pinhole_backward(cam, t, d_mean2d, Jacobian2x3(dj0, dj1));
+    var d_t: vec3<f32>;
+    if erp {
+        d_t = equirect_backward(ecam, t, d_mean2d, Jacobian2x3(dj0, dj1));
+    } else {
+        d_t = pinhole_backward(cam, t, d_mean2d, Jacobian2x3(dj0, dj1));
+    }
     d_p = d_p + w_t * d_t;
     d_means[3u * i] = d_p.x;
     d_means[3u * i + 1u] = d_p.y;

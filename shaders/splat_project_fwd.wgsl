@@ -2,7 +2,8 @@
 // invocation per Gaussian turns its parameters into the 12-float Splat2d
 // record the rasterizer reads (EWA splatting as the original 3DGS):
 //
-//   t      = R_cw p + t_cw, culled outside [NEAR, FAR] in z
+//   t      = R_cw p + t_cw, culled outside [NEAR, FAR] in z (equirect:
+//            in |t|, and within the polar caps; see common.wgsl)
 //   Σ      = M Mᵀ with M = R(q / |q|) diag(exp(log_scales))
 //   Σ2d    = K Kᵀ + BLUR I with K = J W M, J the camera's Jacobian at t
 //            (pinhole_jacobian in common.wgsl: x/z, y/z clamped to ±lim,
@@ -12,6 +13,10 @@
 //            f32 never loses a thin splat's determinant to cancellation
 //   extent = sqrt(q_max diag Σ2d), q_max = 2 ln(opacity / MIN_ALPHA)
 //   colour = max(SH(normalize(p - centre)) + 0.5, 0)
+//   depth  = t.z (equirect: |t|)
+//
+// params.model picks the camera: pinhole_* or equirect_* (common.wgsl),
+// the only place the two differ.
 //
 // A culled Gaussian's record is all zeros. The per-Gaussian parameters are
 // the flat f32 arrays of DeviceGaussians (one buffer per group).
@@ -40,7 +45,7 @@ struct Params {
     lim_y: f32,
     count: u32, // Gaussians
     sh_degree: u32,
-    pad0: u32,
+    model: u32, // 0 pinhole, 1 equirectangular (CameraModel::code)
     pad1: u32,
 }
 
@@ -73,7 +78,15 @@ fn project(
     let rot_cw = transpose(mat3x3<f32>(params.row0.xyz, params.row1.xyz, params.row2.xyz));
     let t = rot_cw * p + vec3<f32>(params.row0.w, params.row1.w, params.row2.w);
     // Written so that NaN culls too.
-    if !(t.z >= NEAR && t.z <= FAR) {
+    // The equirectangular camera sees all around: its depth is the
+    // distance, and it culls the polar caps instead of a frustum.
+    let erp = params.model == 1u;
+    let depth = select(t.z, length(t), erp);
+    if !(depth >= NEAR && depth <= FAR) {
+        write_zero(i);
+        return;
+    }
+    if erp && !(sqrt(t.x * t.x + t.z * t.z) >= EQUIRECT_POLE_CAP * depth) {
         write_zero(i);
         return;
     }
@@ -94,7 +107,13 @@ fn project(
         vec2<f32>(params.lim_x, params.lim_y),
     );
     // Rows of J.
-    let jac = pinhole_jacobian(cam, t);
+    let ecam = EquirectCamera(vec2<f32>(params.width, params.height));
+    var jac: Jacobian2x3;
+    if erp {
+        jac = equirect_jacobian(ecam, t);
+    } else {
+        jac = pinhole_jacobian(cam, t);
+    }
     let j0 = jac.r0;
     let j1 = jac.r1;
     // Rows of T = J W (W = rot_cw): row r of T is Wᵀ jr.
@@ -123,7 +142,12 @@ fn project(
     }
     let q_max = 2.0 * log(opacity / MIN_ALPHA);
     let extent = vec2<f32>(sqrt(q_max * a), sqrt(q_max * c));
-    let mean = pinhole_pixel(cam, t);
+    var mean: vec2<f32>;
+    if erp {
+        mean = equirect_pixel(ecam, t);
+    } else {
+        mean = pinhole_pixel(cam, t);
+    }
     let overlaps = mean.x + extent.x > 0.0 && mean.x - extent.x < params.width
         && mean.y + extent.y > 0.0 && mean.y - extent.y < params.height;
     if !overlaps {
@@ -151,7 +175,7 @@ fn project(
     splats[o + 2u] = c / det;
     splats[o + 3u] = -b0 / det;
     splats[o + 4u] = a / det;
-    splats[o + 5u] = t.z;
+    splats[o + 5u] = depth;
     splats[o + 6u] = colour.x;
     splats[o + 7u] = colour.y;
     splats[o + 8u] = colour.z;

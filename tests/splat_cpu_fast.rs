@@ -267,6 +267,7 @@ fn view_camera(width: u32, height: u32) -> Camera {
         cy: height as f32 / 2.0,
         rotation: [[0.8, 0.0, 0.6], [0.0, 1.0, 0.0], [-0.6, 0.0, 0.8]],
         translation: [0.1, -0.2, 0.3],
+        model: omnisplat::splat::types::CameraModel::Pinhole,
     }
 }
 
@@ -419,6 +420,7 @@ fn cube_cameras(size: u32) -> Vec<Camera> {
             cy: size as f32 / 2.0,
             rotation,
             translation: [0.0; 3],
+            model: omnisplat::splat::types::CameraModel::Pinhole,
         })
         .collect()
 }

@@ -462,6 +462,7 @@ fn statistics_are_the_ndc_gradient_norm_count_and_three_sigma_radius() {
         cy: 16.0,
         rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         translation: [0.0; 3],
+        model: omnisplat::splat::types::CameraModel::Pinhole,
     };
     // Covariance diag(4, 9): conic diag(1/4, 1/9); λ_max 9, radius 9.
     let visible = Splat2d {

@@ -11,12 +11,16 @@ mod common;
 use omnisplat::kernels::splat_project_bwd::{
     self as bwd, project_backward, project_backward_reference,
 };
-use omnisplat::kernels::splat_project_fwd::cases::{case_camera, case_gaussians, Rng};
+use omnisplat::kernels::splat_project_fwd::cases::{
+    case_camera, case_erp_camera, case_gaussians, Rng,
+};
 use omnisplat::kernels::splat_project_fwd::{
     self as fwd, project, project_one, project_reference, CameraF64,
 };
 use omnisplat::splat::math::SH_C0;
-use omnisplat::splat::types::{sh_coeffs, Camera, Gaussians, Splat2d, Splat2dGrad, SH_REST};
+use omnisplat::splat::types::{
+    sh_coeffs, Camera, CameraModel, Gaussians, Splat2d, Splat2dGrad, SH_REST,
+};
 use omnisplat::Error;
 
 /// `loss = Σ grad · record` of Gaussian i, in f64 (the record's f64 values).
@@ -68,12 +72,13 @@ fn grads_of(seed: u64, n: usize) -> Vec<Splat2dGrad> {
 }
 
 /// Ordinary Gaussians, huge ones, tiny opaque ones and ones past the
-/// Jacobian clamp (the `extremes` kinds 4, 5 and 7): all visible, none
-/// near a cull threshold or the colour clamp, so the loss is smooth.
-fn fd_gaussians(seed: u64) -> Gaussians {
-    let cam = case_camera();
-    let random = case_gaussians("random", 24, seed, &cam).unwrap();
-    let extremes = case_gaussians("extremes", 8 * 6, seed, &cam).unwrap();
+/// Jacobian clamp (the `extremes` kinds 4, 5 and 7; for the
+/// equirectangular camera the last are by the seam and near the poles):
+/// all visible, none near a cull threshold or the colour clamp, so the
+/// loss is smooth.
+fn fd_gaussians(cam: &Camera, seed: u64) -> Gaussians {
+    let random = case_gaussians("random", 24, seed, cam).unwrap();
+    let extremes = case_gaussians("extremes", 8 * 6, seed, cam).unwrap();
     let mut g = random;
     for i in (0..extremes.len()).filter(|i| [4, 5, 7].contains(&(i % 8))) {
         g.means.push(extremes.means[i]);
@@ -98,7 +103,36 @@ fn fd_gaussians(seed: u64) -> Gaussians {
 /// the truncation error and far below the error of any missing chain term.
 #[test]
 fn backward_reference_matches_central_differences_of_the_forward_reference() {
-    let cam = case_camera();
+    let clamped_seen = backward_reference_against_differences(&case_camera());
+    assert!(clamped_seen > 0, "the data reach the Jacobian clamp");
+}
+
+/// As above for the equirectangular camera: Gaussians all around, by the
+/// ±180° seam and near the poles.
+#[test]
+fn erp_backward_reference_matches_central_differences_of_the_forward_reference() {
+    let cam = case_erp_camera();
+    assert_eq!(
+        backward_reference_against_differences(&cam),
+        0,
+        "the equirectangular Jacobian is never clamped"
+    );
+    // The data do reach the seam and the poles' neighbourhood.
+    let c = CameraF64::new(&cam);
+    let g = fd_gaussians(&cam, 11);
+    let (mut seam, mut polar) = (0, 0);
+    for i in 0..g.len() {
+        let p = project_one(&g, i, &c, 3).unwrap();
+        seam += (p.mean[0] < 1.0 || p.mean[0] > cam.width as f64 - 1.0) as usize;
+        polar += ((p.t[0].powi(2) + p.t[2].powi(2)).sqrt() < 0.25 * p.depth) as usize;
+    }
+    assert!(seam > 0 && polar > 0, "{seam} by the seam, {polar} polar");
+}
+
+/// The FD check of the test above on `cam`; returns how many Gaussians
+/// had a clamped Jacobian.
+fn backward_reference_against_differences(cam: &Camera) -> usize {
+    let cam = *cam;
     let c = CameraF64::new(&cam);
     let mut clamped_seen = 0;
     // One record field at a time, so that a small chain term (the
@@ -131,7 +165,7 @@ fn backward_reference_matches_central_differences_of_the_forward_reference() {
         },
     ];
     for (deg, mask) in (0..=3u32).flat_map(|d| masks.iter().map(move |m| (d, m))) {
-        let g = fd_gaussians(11 + deg as u64);
+        let g = fd_gaussians(&cam, 11 + deg as u64);
         let mut grads = grads_of(5 + deg as u64, g.len());
         grads.iter_mut().for_each(mask);
         let analytic = project_backward_reference(&g, &cam, deg, &grads);
@@ -186,7 +220,7 @@ fn backward_reference_matches_central_differences_of_the_forward_reference() {
             }
         }
     }
-    assert!(clamped_seen > 0, "the data reach the Jacobian clamp");
+    clamped_seen
 }
 
 fn identity_camera(f: f32) -> Camera {
@@ -199,6 +233,7 @@ fn identity_camera(f: f32) -> Camera {
         cy: 24.25,
         rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         translation: [0.0; 3],
+        model: CameraModel::Pinhole,
     }
 }
 
@@ -625,4 +660,259 @@ fn camera_interface_is_consistent_pixel_ray_jacobian_and_backward() {
         }
     }
     assert_eq!(clamped_seen, [true, true], "both clamps exercised");
+}
+
+const IDENTITY: [[f32; 3]; 3] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+
+/// The equirectangular camera's interface, as the pinhole's above: the ray
+/// of a point's pixel points at it, the Jacobian is the derivative of the
+/// pixel (entry by entry, central differences), and the backward is the
+/// gradient of a scalar of (pixel, J). Points ahead, behind, up, down, by
+/// the seam and near (not in) the polar caps.
+#[test]
+fn erp_camera_interface_is_consistent_pixel_ray_jacobian_and_backward() {
+    let cam = CameraF64::new(&Camera::equirect(64, IDENTITY, [0.0; 3]));
+    assert_eq!(cam.model, CameraModel::Equirect);
+    let points = [
+        [0.3, -0.2, 2.0],
+        [-0.05, 0.4, 0.7],
+        [3.0, 0.1, -1.5],    // behind and to the right
+        [0.2, -5.0, 2.5],    // well up
+        [0.03, 4.0, -0.04],  // 0.7° from the nadir
+        [1e-3, 0.5, -2.0],   // just right of the seam (θ → π)
+        [-1e-3, -0.5, -2.0], // just left of it (θ → -π)
+    ];
+    let (d_pixel, d_j) = ([0.7, -1.3], [[0.2, -0.4, 1.1], [0.9, 0.3, -0.6]]);
+    let scalar = |t: [f64; 3]| {
+        let p = cam.pixel(t);
+        let (j, _) = cam.jacobian(t);
+        let mut s = d_pixel[0] * p[0] + d_pixel[1] * p[1];
+        for r in 0..2 {
+            for c in 0..3 {
+                s += d_j[r][c] * j[r][c];
+            }
+        }
+        s
+    };
+    for t in points {
+        assert!(cam.in_range(t), "{t:?}");
+        let p = cam.pixel(t);
+        assert!((0.0..cam.width).contains(&p[0]) && (0.0..=cam.height).contains(&p[1]));
+        let ray = cam.ray(p);
+        let rho = cam.depth(t);
+        assert!((rho - (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt()).abs() < 1e-15);
+        for a in 0..3 {
+            assert!((ray[a] * rho - t[a]).abs() < 1e-12, "ray of {t:?}: {ray:?}");
+        }
+        let (j, clamped) = cam.jacobian(t);
+        assert_eq!(clamped, [false; 2]);
+        let h = 1e-6;
+        let grad = cam.backward(t, d_pixel, d_j);
+        for a in 0..3 {
+            let (mut up, mut down) = (t, t);
+            up[a] += h;
+            down[a] -= h;
+            let fd = (scalar(up) - scalar(down)) / (2.0 * h);
+            assert!(
+                (grad[a] - fd).abs() <= 1e-6 * fd.abs().max(1.0),
+                "d/dt{a} at {t:?}: backward {} vs differences {fd}",
+                grad[a]
+            );
+            for r in 0..2 {
+                let dp = (cam.pixel(up)[r] - cam.pixel(down)[r]) / (2.0 * h);
+                assert!(
+                    (j[r][a] - dp).abs() < 1e-6 * dp.abs().max(1.0),
+                    "J[{r}][{a}] at {t:?}: {} vs differences {dp}",
+                    j[r][a]
+                );
+            }
+        }
+    }
+    // The polar cap and the near distance are out of range.
+    for t in [[0.0, -3.0, 0.0], [1e-4, 2.0, 1e-4], [0.0, 0.0, 0.005]] {
+        assert!(!cam.in_range(t), "{t:?}");
+    }
+}
+
+/// Where CONVENTIONS.md puts things: straight ahead (+z) is the centre
+/// column, θ = 90° (+x) three quarters across, -x a quarter, up (-y) 45°
+/// a quarter down, on the equator the middle row; the depth is the
+/// distance; behind (-z) is on the seam, at x = 0 (in [0, W)). On every
+/// device. And `erp_ray` of a pixel centre is `geometry::erp`'s ray of it
+/// (CONVENTIONS' formula), whose pixel it is again.
+#[test]
+fn erp_gaussians_project_where_the_conventions_say() {
+    let cam = Camera::equirect(64, IDENTITY, [0.0; 3]);
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let s45 = 5.0 * std::f32::consts::FRAC_1_SQRT_2;
+    let cases: [([f32; 3], [f64; 2], f64); 6] = [
+        ([0.0, 0.0, 5.0], [w / 2.0, h / 2.0], 5.0),
+        ([5.0, 0.0, 0.0], [0.75 * w, h / 2.0], 5.0),
+        ([-4.0, 0.0, 0.0], [0.25 * w, h / 2.0], 4.0),
+        ([0.0, -s45, s45], [w / 2.0, 0.25 * h], 5.0),
+        (
+            [3.0, 0.0, 4.0],
+            [
+                w / 2.0 + w * 0.6435011087932844 / (2.0 * std::f64::consts::PI),
+                h / 2.0,
+            ],
+            5.0,
+        ),
+        ([0.0, 0.0, -5.0], [0.0, h / 2.0], 5.0),
+    ];
+    let mut g = Gaussians::default();
+    for (m, _, _) in &cases {
+        g.means.push(*m);
+        g.log_scales.push([0.05f32.ln(); 3]);
+        g.quats.push([1.0, 0.0, 0.0, 0.0]);
+        g.opacity_logits.push(1.0);
+        g.sh_dc.push([0.5; 3]);
+        g.sh_rest.extend_from_slice(&[0.0; SH_REST]);
+    }
+    for compute in common::all_devices("erp placement") {
+        let s = project(&compute, &g, &cam, 0).unwrap();
+        for (k, (m, want, depth)) in cases.iter().enumerate() {
+            let what = format!("{} mean {m:?}: {:?}", compute.device_name(), s[k]);
+            assert!((0.0..w as f32).contains(&s[k].mean[0]), "{what}");
+            // Behind: on the seam, either side of it in f32.
+            let dx = (s[k].mean[0] as f64 - want[0]).abs();
+            assert!(dx.min(w - dx) < 1e-4, "{what}: want {want:?}");
+            assert!((s[k].mean[1] as f64 - want[1]).abs() < 1e-4, "{what}");
+            assert!((s[k].depth as f64 - depth).abs() < 1e-6 * depth, "{what}");
+            // An isotropic Gaussian on the equator: the conic is the
+            // inverse of ((W/2π σ/ρ)² + blur, (H/π σ/ρ)² + blur), W/2π = H/π.
+            if m[1] == 0.0 {
+                let var = (w / (2.0 * std::f64::consts::PI) * 0.05 / depth).powi(2) + 0.3;
+                assert!(close(s[k].conic[0], 1.0 / var, 1e-5), "{what}");
+                assert!(close(s[k].conic[2], 1.0 / var, 1e-5), "{what}");
+                assert!(s[k].conic[1].abs() < 1e-5 / var as f32, "{what}");
+            }
+        }
+    }
+    let c = CameraF64::new(&cam);
+    for (u, v) in [
+        (0.0, 0.0),
+        (31.5, 17.0),
+        (63.0, 31.0),
+        (100.25, 5.5),
+        (127.0, 63.0),
+    ] {
+        let want = omnisplat::geometry::erp::ray_from_pixel(u, v, cam.width, cam.height);
+        let ray = c.erp_ray([u + 0.5, v + 0.5]);
+        assert!(
+            (ray[0] - want.x).abs() < 1e-12
+                && (ray[1] - want.y).abs() < 1e-12
+                && (ray[2] - want.z).abs() < 1e-12,
+            "pixel ({u}, {v}): {ray:?} vs {want:?}"
+        );
+        let back = c.erp_pixel(ray);
+        assert!((back[0] - (u + 0.5)).abs() < 1e-9 && (back[1] - (v + 0.5)).abs() < 1e-9);
+    }
+}
+
+/// Nothing is NaN at the ±180° seam or the poles: Gaussians exactly on the
+/// seam, a hair either side of it, straddling it, and exactly at the
+/// zenith and nadir (culled: zero records and zero gradients) give finite
+/// records with means in [0, W) and finite gradients, on every device.
+#[test]
+fn erp_seam_and_poles_are_finite() {
+    let cam = Camera::equirect(32, IDENTITY, [0.0; 3]);
+    let w = cam.width as f32;
+    let means: [[f32; 3]; 8] = [
+        [0.0, 0.0, -3.0],    // on the seam
+        [-0.0, 0.0, -3.0],   // on the seam, from the other side
+        [1e-4, 0.2, -3.0],   // a hair right of it
+        [-1e-4, -0.2, -3.0], // a hair left of it
+        [0.05, 0.0, -2.0],   // straddling it (σ = 0.3)
+        [0.0, -3.0, 0.0],    // the zenith
+        [0.0, 3.0, 1e-6],    // the nadir
+        [0.02, 3.0, 0.0],    // 0.4° from the nadir: visible
+    ];
+    let culled = [5, 6];
+    let mut g = Gaussians::default();
+    for (k, m) in means.iter().enumerate() {
+        g.means.push(*m);
+        g.log_scales
+            .push([if k == 4 { 0.3f32.ln() } else { -3.0 }; 3]);
+        g.quats.push([0.9, 0.1, -0.2, 0.3]);
+        g.opacity_logits.push(2.0);
+        g.sh_dc.push([0.4, 0.5, 0.6]);
+        g.sh_rest.extend_from_slice(&[0.05; SH_REST]);
+    }
+    let grads = grads_of(6, g.len());
+    for compute in common::all_devices("erp seam and poles") {
+        let s = project(&compute, &g, &cam, 3).unwrap();
+        let d = project_backward(&compute, &g, &cam, 3, &grads).unwrap();
+        let name = compute.device_name();
+        for k in 0..means.len() {
+            let floats: &[f32] = bytemuck::cast_slice(std::slice::from_ref(&s[k]));
+            assert!(
+                floats.iter().all(|x| x.is_finite()),
+                "{name} {k}: {:?}",
+                s[k]
+            );
+            let gk = [&d.means[k][..], &d.log_scales[k], &d.quats[k], &d.sh_dc[k]];
+            assert!(
+                gk.iter().all(|v| v.iter().all(|x| x.is_finite())),
+                "{name} {k}"
+            );
+            if culled.contains(&k) {
+                assert_eq!(s[k], Splat2d::default(), "{name} {k}");
+                assert_eq!(d.means[k], [0.0; 3], "{name} {k}");
+                assert_eq!(d.quats[k], [0.0; 4], "{name} {k}");
+            } else {
+                assert_ne!(s[k], Splat2d::default(), "{name} {k}");
+                assert!((0.0..w).contains(&s[k].mean[0]), "{name} {k}: {:?}", s[k]);
+                assert!(d.means[k] != [0.0; 3], "{name} {k}");
+            }
+        }
+        // A hair either side of the seam: the last and the first column.
+        assert!(
+            s[2].mean[0] > w - 0.01 && s[3].mean[0] < 0.01,
+            "{name}: {:?} {:?}",
+            s[2],
+            s[3]
+        );
+    }
+}
+
+/// An equirectangular camera must be 2:1 (and its pose finite); its
+/// intrinsics are not used, so they are not checked.
+#[test]
+fn erp_camera_must_be_two_to_one() {
+    let cam = case_erp_camera();
+    let g = case_gaussians("random", 5, 1, &cam).unwrap();
+    for compute in common::all_devices("erp bad input") {
+        for bad in [
+            Camera { width: 255, ..cam },
+            Camera { height: 127, ..cam },
+            Camera {
+                width: 0,
+                height: 0,
+                ..cam
+            },
+        ] {
+            match project(&compute, &g, &bad, 3) {
+                Err(Error::InvalidArgument(m)) => {
+                    assert!(m.contains("2:1") || m.contains("positive"), "{m}")
+                }
+                other => panic!("{}x{}: {other:?}", bad.width, bad.height),
+            }
+        }
+        let mut nan_pose = cam;
+        nan_pose.translation[1] = f32::NAN;
+        assert!(matches!(
+            project(&compute, &g, &nan_pose, 3),
+            Err(Error::InvalidArgument(_))
+        ));
+        let unused = Camera {
+            fx: f32::NAN,
+            cx: -1.0,
+            ..cam
+        };
+        assert_eq!(
+            project(&compute, &g, &unused, 3).unwrap(),
+            project(&compute, &g, &cam, 3).unwrap()
+        );
+    }
 }

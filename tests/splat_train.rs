@@ -67,6 +67,7 @@ fn camera(pose: &Se3) -> Camera {
         cy: H as f32 / 2.0,
         rotation: [row(0), row(1), row(2)],
         translation: [t.x as f32, t.y as f32, t.z as f32],
+        model: omnisplat::splat::types::CameraModel::Pinhole,
     }
 }
 

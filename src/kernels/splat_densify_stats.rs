@@ -224,6 +224,7 @@ pub mod cases {
             cy: 24.0,
             rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             translation: [0.0; 3],
+            model: crate::splat::types::CameraModel::Pinhole,
         };
         let upload = |label: &str, bytes: &[u8]| -> Result<TrackedBuffer> {
             let b = ctx.storage_buffer(label, (bytes.len() as u64).max(4))?;

@@ -515,6 +515,7 @@ pub mod cases {
             cy: height as f32 / 2.0,
             rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             translation: [0.0; 3],
+            model: crate::splat::types::CameraModel::Pinhole,
         }
     }
 

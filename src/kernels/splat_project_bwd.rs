@@ -16,7 +16,9 @@
 //!   `q` is orthogonal to `q`);
 //! - `J` at the clamped `x = z · clamp(x/z)`: in a clamped axis `x` gets
 //!   nothing and `z` gets the term of the clamped position (the exact
-//!   derivative; the original 3DGS zeroes the `x` term the same way);
+//!   derivative; the original 3DGS zeroes the `x` term the same way); the
+//!   equirectangular camera's `J` is unclamped, its exact derivative
+//!   ([`CameraF64::erp_backward`]);
 //! - the mean's projection, and the SH view direction `normalize(p - c)`;
 //! - colour `max(sh + 0.5, 0)`: no gradient in a clamped channel; SH
 //!   coefficients above the active degree get exactly zero;
@@ -322,7 +324,7 @@ pub fn record(
         lim_y: p.lim_y,
         count: p.count,
         sh_degree: p.sh_degree,
-        pad0: 0,
+        model: p.model,
         pad1: 0,
     };
     batch.dispatch(&kernel, &params, &bindings, grid)
@@ -339,7 +341,9 @@ pub mod cases {
     use std::sync::Arc;
 
     use crate::kernels::conformance::{CaseReport, CaseSpec, SENTINEL};
-    use crate::kernels::splat_project_fwd::cases::{case_camera, case_gaussians, sample, Rng};
+    use crate::kernels::splat_project_fwd::cases::{
+        case_camera_named, case_gaussians, sample, Rng,
+    };
     use crate::splat::device::GROUP_FLOATS;
 
     /// Record gradients of the size a rasterizer hands back: each field
@@ -418,9 +422,9 @@ pub mod cases {
     }
 
     pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-        case.allow(&["sh_degree"])?;
+        case.allow(&["sh_degree", "camera"])?;
         let sh_degree = case.u32_or("sh_degree", 3)?;
-        let cam = case_camera();
+        let cam = case_camera_named(case.str_or("camera", "pinhole")?)?;
         let n = case.n;
         let g = case_gaussians(&case.data, n, case.seed, &cam)?;
         let grads = case_grads(n, case.seed);

@@ -13,6 +13,17 @@
 //! (culled when it misses the image), colour from the SH at the direction
 //! from the camera centre, depth `t.z`. Culled records are all zeros.
 //!
+//! An equirectangular camera ([`CameraModel::Equirect`]) changes only the
+//! camera functions ([`CameraF64::erp_pixel`] and its siblings, as
+//! `equirect_*` in `shaders/common.wgsl`): the mean projects by longitude
+//! and latitude, `J` is that map's exact Jacobian (no clamp), the depth is
+//! the distance `ρ = |t|` (culled outside `[NEAR, FAR]`), nothing is culled
+//! for lying outside a frustum, and Gaussians within the polar cap
+//! `sqrt(x² + z²) < ERP_POLE_CAP ρ` are culled (see [`ERP_POLE_CAP`]). The
+//! projected mean's x is in `[0, W)`; a splat whose box crosses the ±180°
+//! seam is drawn on the mean's side only (the binning and the rasterizer do
+//! not wrap): a known limitation, see [`CameraF64::erp_pixel`].
+//!
 //! The determinant of `Σ2d` is formed by Cauchy-Binet (the sum of the
 //! squared 2x2 minors of `J W M` plus the blur terms), a sum of
 //! non-negative terms, rather than `ac - b²`: for a needle-thin Gaussian
@@ -25,6 +36,8 @@
 //! ~700 GB/s. A workgroup is one warp of the users' GPU (32): the
 //! invocations share nothing, so a larger group would buy nothing.
 
+use std::f64::consts::PI;
+
 use rayon::prelude::*;
 
 use super::wgsl::splat_project_fwd::{Params, SOURCE};
@@ -35,7 +48,8 @@ use crate::splat::math::{
     dot3, mat_vec, normalize_quat, quat_to_rotation, sh_basis, sigmoid, to_f64, transpose, Mat3,
 };
 use crate::splat::types::{
-    sh_coeffs, Camera, Gaussians, Splat2d, COV2D_BLUR, FAR, MAX_SH_DEGREE, MIN_ALPHA, NEAR, SH_REST,
+    sh_coeffs, Camera, CameraModel, Gaussians, Splat2d, COV2D_BLUR, FAR, MAX_SH_DEGREE, MIN_ALPHA,
+    NEAR, SH_REST,
 };
 
 pub const SHADER: &str = super::wgsl::splat_project_fwd::NAME;
@@ -46,6 +60,15 @@ pub const RECORD_FLOATS: u64 = 12;
 /// `x/z` and `y/z` are clamped to this multiple of the half field of
 /// view's tangent before the Jacobian is formed (the original's 1.3).
 pub const JACOBIAN_CLAMP: f64 = 1.3;
+/// The polar cap an equirectangular camera culls: a Gaussian whose mean is
+/// within `sqrt(x² + z²) < ERP_POLE_CAP · ρ` of the zenith or nadir axis
+/// (0.057° of the pole) is culled. The longitude's derivative grows as
+/// `1 / sqrt(x² + z²)`; the cap keeps every visible splat's Jacobian (and
+/// its gradient, which goes as the square of that) finite in f32, and is a
+/// third of a pixel row of a 1024-row panorama, so only splats that are
+/// mostly within the first or last row are lost. `EQUIRECT_POLE_CAP` in
+/// `shaders/common.wgsl` is the same number.
+pub const ERP_POLE_CAP: f64 = 1e-3;
 
 /// The camera in f64, with what the projection derives from it.
 #[derive(Debug, Clone, Copy)]
@@ -60,8 +83,10 @@ pub struct CameraF64 {
     pub rotation: Mat3,
     pub translation: [f64; 3],
     pub centre: [f64; 3],
-    /// Clamp of `x/z`, `y/z`: `1.3 · width / (2 fx)`, likewise y.
+    /// Clamp of `x/z`, `y/z`: `1.3 · width / (2 fx)`, likewise y
+    /// (pinhole only).
     pub lim: [f64; 2],
+    pub model: CameraModel,
 }
 
 impl CameraF64 {
@@ -86,30 +111,92 @@ impl CameraF64 {
                 JACOBIAN_CLAMP * width / (2.0 * fx),
                 JACOBIAN_CLAMP * height / (2.0 * fy),
             ],
+            model: cam.model,
+        }
+    }
+
+    /// The depth of camera-frame point `t` that culls and sorts: `z` for
+    /// the pinhole, the distance `|t|` for the equirectangular camera
+    /// (which sees all around, so `z` can be anything).
+    pub fn depth(&self, t: [f64; 3]) -> f64 {
+        match self.model {
+            CameraModel::Pinhole => t[2],
+            CameraModel::Equirect => dot3(t, t).sqrt(),
+        }
+    }
+
+    /// Whether the camera can project `t` at all: depth within
+    /// `[NEAR, FAR]` (false for NaN), and for the equirectangular camera
+    /// outside the polar cap ([`ERP_POLE_CAP`]). The frustum test is the
+    /// projection's (on the splat's box).
+    pub fn in_range(&self, t: [f64; 3]) -> bool {
+        let depth = self.depth(t);
+        if !(depth >= NEAR as f64 && depth <= FAR as f64) {
+            return false;
+        }
+        match self.model {
+            CameraModel::Pinhole => true,
+            CameraModel::Equirect => (t[0] * t[0] + t[2] * t[2]).sqrt() >= ERP_POLE_CAP * depth,
         }
     }
 }
 
 /// The camera model, behind the functions the projection reaches it by
-/// (as `shaders/common.wgsl`'s `pinhole_*`): a camera-frame point's pixel,
-/// the Jacobian EWA splatting linearises with, the backward of both, and a
-/// pixel's ray. The tile binning and the rasterizer work in pixels and never
-/// see the camera, so another model (the equirectangular camera) is another
-/// implementation of these, not another rasterizer.
+/// (as `shaders/common.wgsl`'s `pinhole_*` and `equirect_*`): a
+/// camera-frame point's pixel, the Jacobian EWA splatting linearises with,
+/// the backward of both, and a pixel's ray. The tile binning and the
+/// rasterizer work in pixels and never see the camera, so the
+/// equirectangular camera is another implementation of these, not another
+/// rasterizer. Each dispatches on [`CameraF64::model`].
 impl CameraF64 {
     /// The pixel of camera-frame point `t` (continuous coordinates: pixel
     /// `(x, y)` is sampled at `(x + 0.5, y + 0.5)`).
     pub fn pixel(&self, t: [f64; 3]) -> [f64; 2] {
+        match self.model {
+            CameraModel::Pinhole => self.pinhole_pixel(t),
+            CameraModel::Equirect => self.erp_pixel(t),
+        }
+    }
+
+    /// Rows of `J = d pixel / d t` as EWA uses it, and whether each axis
+    /// was clamped (the pinhole's guard; the equirectangular Jacobian is
+    /// never clamped: the polar cap culls instead).
+    pub fn jacobian(&self, t: [f64; 3]) -> ([[f64; 3]; 2], [bool; 2]) {
+        match self.model {
+            CameraModel::Pinhole => self.pinhole_jacobian(t),
+            CameraModel::Equirect => (self.erp_jacobian(t), [false; 2]),
+        }
+    }
+
+    /// `dL/dt` from `dL/dpixel` and `dL/dJ` (rows) through [`Self::pixel`]
+    /// and [`Self::jacobian`].
+    pub fn backward(&self, t: [f64; 3], d_pixel: [f64; 2], d_j: [[f64; 3]; 2]) -> [f64; 3] {
+        match self.model {
+            CameraModel::Pinhole => self.pinhole_backward(t, d_pixel, d_j),
+            CameraModel::Equirect => self.erp_backward(t, d_pixel, d_j),
+        }
+    }
+
+    /// The direction (camera frame) of the ray through continuous pixel
+    /// coordinates `pixel`: [`Self::pixel`]'s inverse up to the ray's
+    /// length (`z = 1` for the pinhole, unit for the equirectangular).
+    pub fn ray(&self, pixel: [f64; 2]) -> [f64; 3] {
+        match self.model {
+            CameraModel::Pinhole => self.pinhole_ray(pixel),
+            CameraModel::Equirect => self.erp_ray(pixel),
+        }
+    }
+
+    pub fn pinhole_pixel(&self, t: [f64; 3]) -> [f64; 2] {
         [
             self.fx * t[0] / t[2] + self.cx,
             self.fy * t[1] / t[2] + self.cy,
         ]
     }
 
-    /// Rows of `J = d pixel / d t` as EWA uses it: formed at `x/z`, `y/z`
-    /// clamped to `±lim` (the original 3DGS's guard against splats far
-    /// outside the view), and whether each axis was clamped.
-    pub fn jacobian(&self, t: [f64; 3]) -> ([[f64; 3]; 2], [bool; 2]) {
+    /// Formed at `x/z`, `y/z` clamped to `±lim` (the original 3DGS's guard
+    /// against splats far outside the view).
+    pub fn pinhole_jacobian(&self, t: [f64; 3]) -> ([[f64; 3]; 2], [bool; 2]) {
         let z = t[2];
         let mut clamped = [false; 2];
         let mut at = [0.0; 2];
@@ -126,10 +213,9 @@ impl CameraF64 {
         (j, clamped)
     }
 
-    /// `dL/dt` from `dL/dpixel` and `dL/dJ` (rows) through [`Self::pixel`]
-    /// and [`Self::jacobian`]: in a clamped axis `x` gets nothing from `J`
-    /// and `z` the term of the clamped position (the exact derivative).
-    pub fn backward(&self, t: [f64; 3], d_pixel: [f64; 2], d_j: [[f64; 3]; 2]) -> [f64; 3] {
+    /// In a clamped axis `x` gets nothing from `J` and `z` the term of the
+    /// clamped position (the exact derivative).
+    pub fn pinhole_backward(&self, t: [f64; 3], d_pixel: [f64; 2], d_j: [[f64; 3]; 2]) -> [f64; 3] {
         let [x, y, z] = t;
         let (fx, fy) = (self.fx, self.fy);
         let mut d_t = [0.0; 3];
@@ -153,14 +239,116 @@ impl CameraF64 {
         d_t
     }
 
-    /// The direction (in the camera frame, `z = 1`) of the ray through
-    /// continuous pixel coordinates `pixel`: [`Self::pixel`]'s inverse.
-    pub fn ray(&self, pixel: [f64; 2]) -> [f64; 3] {
+    /// `z = 1`.
+    pub fn pinhole_ray(&self, pixel: [f64; 2]) -> [f64; 3] {
         [
             (pixel[0] - self.cx) / self.fx,
             (pixel[1] - self.cy) / self.fy,
             1.0,
         ]
+    }
+
+    /// Equirectangular: longitude `θ = atan2(x, z)` (growing to the right),
+    /// latitude `φ = atan2(-y, sqrt(x² + z²))` (growing upwards; y is
+    /// down), as CONVENTIONS.md's "ERP pixel ↔ ray". CONVENTIONS gives
+    /// pixel *centres* `u = (θ/2π + 0.5)·W − 0.5`, `v = (0.5 − φ/π)·H −
+    /// 0.5`; the splat kernels sample pixel `(x, y)` at `(x + 0.5, y +
+    /// 0.5)`, so here `px = (θ/2π + 0.5)·W`, `py = (0.5 − φ/π)·H`.
+    ///
+    /// The ±180° seam: `px` is put in `[0, W)` (θ = π, and f32 rounding
+    /// just below it, give `W`, the same column as 0). A splat whose box
+    /// crosses the seam is drawn on the mean's side only, because the
+    /// binning and the rasterizer measure plain (not wrapped) distances to
+    /// the mean: a known limitation (the part beyond the seam is missing,
+    /// nothing is NaN). The shift is a constant, so the derivative is
+    /// [`Self::erp_jacobian`] everywhere.
+    pub fn erp_pixel(&self, t: [f64; 3]) -> [f64; 2] {
+        let [x, y, z] = t;
+        let theta = x.atan2(z);
+        let phi = (-y).atan2((x * x + z * z).sqrt());
+        let mut px = (theta / (2.0 * PI) + 0.5) * self.width;
+        if px >= self.width {
+            px -= self.width;
+        }
+        if px < 0.0 {
+            px += self.width;
+        }
+        [px, (0.5 - phi / PI) * self.height]
+    }
+
+    /// The exact Jacobian of [`Self::erp_pixel`]: with `r² = x² + z²`,
+    /// `ρ² = r² + y²`, `dθ/dt = (z, 0, −x)/r²` and
+    /// `dφ/dt = (x y, −r², z y)/(r ρ²)` (φ = atan2(−y, r): y down, φ up),
+    /// scaled by `W/2π` and `−H/π`. Row 0 grows as `1/r` towards the
+    /// poles; [`Self::in_range`] culls the cap where it would blow up.
+    pub fn erp_jacobian(&self, t: [f64; 3]) -> [[f64; 3]; 2] {
+        let [x, y, z] = t;
+        let (a, b) = self.erp_scales();
+        let r2 = x * x + z * z;
+        let r = r2.sqrt();
+        let rho2 = r2 + y * y;
+        let q = 1.0 / (r * rho2);
+        [
+            [a * z / r2, 0.0, -a * x / r2],
+            [b * x * y * q, -b * r / rho2, b * z * y * q],
+        ]
+    }
+
+    /// `dL/dt` through [`Self::erp_pixel`] (`Jᵀ dL/dpixel`) and
+    /// [`Self::erp_jacobian`] (the derivative of each entry of `J`,
+    /// weighted by `dL/dJ`).
+    pub fn erp_backward(&self, t: [f64; 3], d_pixel: [f64; 2], d_j: [[f64; 3]; 2]) -> [f64; 3] {
+        let [x, y, z] = t;
+        let (a, b) = self.erp_scales();
+        let j = self.erp_jacobian(t);
+        let r2 = x * x + z * z;
+        let r = r2.sqrt();
+        let rho2 = r2 + y * y;
+        let q = 1.0 / (r * rho2);
+        let mut d_t = [0.0; 3];
+        for (c, dc) in d_t.iter_mut().enumerate() {
+            *dc = j[0][c] * d_pixel[0] + j[1][c] * d_pixel[1];
+        }
+        // Row 0: a (z, 0, -x) / r².
+        let r4 = r2 * r2;
+        let (g00, g02) = (d_j[0][0], d_j[0][2]);
+        d_t[0] += a / r4 * (-2.0 * x * z * g00 + (x * x - z * z) * g02);
+        d_t[2] += a / r4 * ((x * x - z * z) * g00 + 2.0 * x * z * g02);
+        // Row 1: b (x y q, -r / ρ², z y q), q = 1 / (r ρ²), whose partials
+        // are dq/dx = -q x s, dq/dz = -q z s (s = (ρ² + 2 r²) / (r² ρ²)),
+        // dq/dy = -2 q y / ρ².
+        let s = (rho2 + 2.0 * r2) / (r2 * rho2);
+        let wy = 1.0 - 2.0 * y * y / rho2;
+        let rho4 = rho2 * rho2;
+        let (g10, g11, g12) = (d_j[1][0], d_j[1][1], d_j[1][2]);
+        // J10 = b x y q.
+        d_t[0] += g10 * b * y * q * (1.0 - x * x * s);
+        d_t[1] += g10 * b * x * q * wy;
+        d_t[2] += g10 * -b * x * y * z * q * s;
+        // J11 = -b r / ρ².
+        let m = (rho2 - 2.0 * r2) / (r * rho4);
+        d_t[0] += g11 * -b * x * m;
+        d_t[1] += g11 * 2.0 * b * r * y / rho4;
+        d_t[2] += g11 * -b * z * m;
+        // J12 = b z y q.
+        d_t[0] += g12 * -b * x * y * z * q * s;
+        d_t[1] += g12 * b * z * q * wy;
+        d_t[2] += g12 * b * y * q * (1.0 - z * z * s);
+        d_t
+    }
+
+    /// The unit ray through continuous pixel coordinates `pixel`:
+    /// `θ = (px/W − 0.5)·2π`, `φ = (0.5 − py/H)·π`,
+    /// `d = [cos φ sin θ, −sin φ, cos φ cos θ]`.
+    pub fn erp_ray(&self, pixel: [f64; 2]) -> [f64; 3] {
+        let theta = (pixel[0] / self.width - 0.5) * 2.0 * PI;
+        let phi = (0.5 - pixel[1] / self.height) * PI;
+        [phi.cos() * theta.sin(), -phi.sin(), phi.cos() * theta.cos()]
+    }
+
+    /// `(W/2π, −H/π)`: d px / dθ and d py / dφ.
+    fn erp_scales(&self) -> (f64, f64) {
+        (self.width / (2.0 * PI), -self.height / PI)
     }
 }
 
@@ -170,6 +358,9 @@ impl CameraF64 {
 pub struct Projected {
     /// Camera-frame mean.
     pub t: [f64; 3],
+    /// Its depth ([`CameraF64::depth`]: `z`, or the distance for the
+    /// equirectangular camera).
+    pub depth: f64,
     /// Unit quaternion and the norm of the stored one.
     pub qn: [f64; 4],
     pub qnorm: f64,
@@ -203,7 +394,7 @@ impl Projected {
         Splat2d {
             mean: self.mean.map(|x| x as f32),
             conic: self.conic.map(|x| x as f32),
-            depth: self.t[2] as f32,
+            depth: self.depth as f32,
             colour: self.colour.map(|x| x as f32),
             opacity: self.opacity as f32,
             extent: self.extent.map(|x| x as f32),
@@ -235,9 +426,10 @@ pub fn project_one(g: &Gaussians, i: usize, cam: &CameraF64, sh_degree: u32) -> 
         tr[1] + cam.translation[1],
         tr[2] + cam.translation[2],
     ];
-    if !(t[2] >= NEAR as f64 && t[2] <= FAR as f64) {
+    if !cam.in_range(t) {
         return None;
     }
+    let depth = cam.depth(t);
     let (qn, qnorm) = normalize_quat(to_f64(g.quats[i]))?;
     let rot = quat_to_rotation(qn);
     let scale = to_f64(g.log_scales[i]).map(f64::exp);
@@ -298,6 +490,7 @@ pub fn project_one(g: &Gaussians, i: usize, cam: &CameraF64, sh_degree: u32) -> 
     }
     Some(Projected {
         t,
+        depth,
         qn,
         qnorm,
         rot,
@@ -327,6 +520,28 @@ pub fn validate_camera(cam: &Camera) -> Result<()> {
             "camera is {}x{} pixels: both sizes must be positive",
             cam.width, cam.height
         )));
+    }
+    if cam.model == CameraModel::Equirect {
+        // 360° across and 180° down at the same angle per pixel; the
+        // intrinsics are unused (and not checked).
+        if cam.width as u64 != 2 * cam.height as u64 {
+            return Err(Error::InvalidArgument(format!(
+                "equirectangular camera is {}x{} pixels: the width must be twice the height (2:1)",
+                cam.width, cam.height
+            )));
+        }
+        if let Some(x) = cam
+            .rotation
+            .iter()
+            .flatten()
+            .chain(&cam.translation)
+            .find(|x| !x.is_finite())
+        {
+            return Err(Error::InvalidArgument(format!(
+                "camera pose holds {x}: it must be finite"
+            )));
+        }
+        return Ok(());
     }
     for (name, f) in [("fx", cam.fx), ("fy", cam.fy)] {
         if !(f.is_finite() && f > 0.0) {
@@ -464,7 +679,7 @@ pub fn params(cam: &Camera, sh_degree: u32, n: u32) -> Params {
         lim_y: c.lim[1] as f32,
         count: n,
         sh_degree,
-        pad0: 0,
+        model: cam.model.code(),
         pad1: 0,
     }
 }
@@ -586,8 +801,40 @@ pub mod cases {
             cy: 57.5,
             rotation: r,
             translation: [0.3, -0.2, 1.5],
+            model: CameraModel::Pinhole,
         }
     }
+
+    /// The equirectangular test camera: 256 x 128, posed as [`case_camera`].
+    pub fn case_erp_camera() -> Camera {
+        let c = case_camera();
+        Camera::equirect(128, c.rotation, c.translation)
+    }
+
+    /// A case's `camera` key: `pinhole` ([`case_camera`], the default) or
+    /// `erp` ([`case_erp_camera`]).
+    pub fn case_camera_named(name: &str) -> Result<Camera> {
+        match name {
+            "pinhole" => Ok(case_camera()),
+            "erp" => Ok(case_erp_camera()),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown case camera '{other}' (pinhole | erp)"
+            ))),
+        }
+    }
+
+    /// Kinds of Gaussian in the `extremes` data for an equirectangular
+    /// camera, one in eight each.
+    pub const ERP_KINDS: [&str; 8] = [
+        "exactly at the zenith or nadir (in the polar cap)",
+        "nearer than the near distance",
+        "beyond the far distance",
+        "too faint",
+        "huge scales",
+        "tiny scales, opacity 1",
+        "quaternion norm 1e-12 or 1e12, SH coefficients up to 1e3",
+        "within 2e-3..1e-2 rad of the ±180° seam (odd ones also 3-11° from a pole)",
+    ];
 
     /// Kinds of Gaussian in the `extremes` data, one in eight each.
     pub const KINDS: [&str; 8] = [
@@ -650,12 +897,100 @@ pub mod cases {
             None => {}
         }
         let tc = [u * z.abs(), v * z.abs(), z];
+        let shape = Shape {
+            log_rel,
+            logit,
+            qscale,
+            sh_dc_range,
+            sh_rest,
+        };
+        finish(rng, cam, tc, z.abs(), &shape)
+    }
+
+    /// What [`one`] and [`one_erp`] choose besides the camera-frame mean.
+    struct Shape {
+        log_rel: f64,
+        logit: f64,
+        qscale: f64,
+        sh_dc_range: (f64, f64),
+        sh_rest: f64,
+    }
+
+    /// One Gaussian of `kind` (`None`: an ordinary visible one) for the
+    /// equirectangular `cam`: directions all around (latitudes within 78°
+    /// of the equator), distances 0.5 to 10. Every value is far from the
+    /// cull thresholds and the seam (f32 and f64 agree on both).
+    fn one_erp(rng: &mut Rng, kind: Option<usize>, cam: &Camera) -> OneGaussian {
+        use std::f64::consts::PI;
+        let mut rho = rng.uniform(0.5, 10.0);
+        let mut theta = rng.uniform(-PI, PI);
+        let mut sin_phi = rng.uniform(-0.98, 0.98);
+        let mut shape = Shape {
+            log_rel: rng.uniform(-5.0, -2.0),
+            logit: rng.uniform(-4.0, 4.0),
+            qscale: rng.uniform(0.5, 2.0),
+            sh_dc_range: (0.0, 1.5),
+            sh_rest: 0.02,
+        };
+        let sign = |rng: &mut Rng| if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
+        match kind {
+            // f32 rounding leaves sqrt(x² + z²) about 1e-7 |p|, deep in the cap.
+            Some(0) => sin_phi = sign(rng),
+            Some(1) => rho = rng.uniform(1e-3, 5e-3),
+            Some(2) => rho = rng.uniform(2e10, 5e10),
+            Some(3) => shape.logit = rng.uniform(-30.0, -7.0),
+            Some(4) => {
+                rho = rng.uniform(2.0, 10.0);
+                shape.log_rel = rng.uniform(4.0, 7.0) - rho.ln();
+            }
+            Some(5) => {
+                shape.log_rel = rng.uniform(-16.0, -12.0);
+                shape.logit = 30.0;
+            }
+            Some(6) => {
+                shape.qscale = if rng.next_u64() & 1 == 0 { 1e-12 } else { 1e12 };
+                shape.sh_dc_range = (-1e3, 1e3);
+                shape.sh_rest = 1e3;
+            }
+            Some(_) => {
+                // At 2..10 a finite difference step of the mean (1e-4 of
+                // a coordinate) turns it by under 6e-4 rad: not across.
+                rho = rng.uniform(2.0, 10.0);
+                theta = sign(rng) * (PI - rng.uniform(2e-3, 1e-2));
+                if rng.next_u64() & 1 == 1 {
+                    // cos φ 0.05..0.2 (at 2..10): f32 keeps sqrt(x² + z²)
+                    // (the Jacobian's 1/r) to a few 1e-6.
+                    let c: f64 = rng.uniform(0.05, 0.2);
+                    sin_phi = sign(rng) * (1.0 - c * c).sqrt();
+                }
+            }
+            None => {}
+        }
+        let cos_phi = (1.0 - sin_phi * sin_phi).max(0.0).sqrt();
+        let tc = [
+            rho * cos_phi * theta.sin(),
+            -rho * sin_phi,
+            rho * cos_phi * theta.cos(),
+        ];
+        finish(rng, cam, tc, rho, &shape)
+    }
+
+    /// The rest of a Gaussian at camera-frame `tc` (`dist` from the camera
+    /// along its depth): moved to the world, scales relative to `dist`.
+    fn finish(rng: &mut Rng, cam: &Camera, tc: [f64; 3], dist: f64, s: &Shape) -> OneGaussian {
+        let Shape {
+            log_rel,
+            logit,
+            qscale,
+            sh_dc_range,
+            sh_rest,
+        } = *s;
         // World point: Rᵀ (tc - t).
         let r = cam.rotation.map(to_f64);
         let t = to_f64(cam.translation);
         let d = [tc[0] - t[0], tc[1] - t[1], tc[2] - t[2]];
         let p = mat_vec(&transpose(&r), d).map(|x| x as f32);
-        let base = log_rel + z.abs().ln();
+        let base = log_rel + dist.ln();
         let log_scales = [0; 3].map(|_| (base + rng.uniform(-1.0, 1.0)) as f32);
         let mut q = [0.0; 4];
         for c in q.iter_mut() {
@@ -671,7 +1006,8 @@ pub mod cases {
     }
 
     /// `n` Gaussians for `cam`: `random` (all visible, inside the image,
-    /// colours away from the clamp) or `extremes` (the [`KINDS`] in turn).
+    /// colours away from the clamp) or `extremes` (the [`KINDS`], or for an
+    /// equirectangular camera the [`ERP_KINDS`], in turn).
     pub fn case_gaussians(data: &str, n: u64, seed: u64, cam: &Camera) -> Result<Gaussians> {
         let extremes = match data {
             "random" => false,
@@ -686,7 +1022,11 @@ pub mod cases {
             .into_par_iter()
             .map(|i| {
                 let mut rng = Rng::new(seed, i);
-                one(&mut rng, extremes.then_some(i as usize % KINDS.len()), cam)
+                let kind = extremes.then_some(i as usize % KINDS.len());
+                match cam.model {
+                    CameraModel::Pinhole => one(&mut rng, kind, cam),
+                    CameraModel::Equirect => one_erp(&mut rng, kind, cam),
+                }
             })
             .collect();
         let mut g = Gaussians {
@@ -760,11 +1100,16 @@ pub mod cases {
     }
 
     /// Compare one device record with the reference's; `scale_colour` is
-    /// the sum of the SH terms' magnitudes (the colour's f32 error scale).
+    /// the sum of the SH terms' magnitudes (the colour's f32 error scale),
+    /// `scale_mean` is added to the mean's (`|mean| + 1` px): 0 for the
+    /// pinhole, `W/2π` (a radian) for the equirectangular camera, whose
+    /// mean is an angle with an absolute f32 error (about 1e-7 rad
+    /// wherever the mean is, at the image's top left too).
     pub fn compare_record(
         got: &Splat2d,
         want: &Splat2d,
         scale_colour: f64,
+        scale_mean: f64,
         errors: &mut FwdErrors,
     ) -> Option<String> {
         let culled = |s: &Splat2d| *s == Splat2d::default();
@@ -774,7 +1119,10 @@ pub mod cases {
         }
         let rel = |d: Vec<f64>, scale: f64| norm(&d) / scale;
         let e = FwdErrors {
-            mean: rel(diff(&got.mean, &want.mean), norm(&f64s(&want.mean)) + 1.0),
+            mean: rel(
+                diff(&got.mean, &want.mean),
+                norm(&f64s(&want.mean)) + 1.0 + scale_mean,
+            ),
             conic: rel(diff(&got.conic, &want.conic), norm(&f64s(&want.conic))),
             depth: rel(diff(&[got.depth], &[want.depth]), want.depth.abs() as f64),
             colour: rel(diff(&got.colour, &want.colour), scale_colour),
@@ -822,9 +1170,9 @@ pub mod cases {
     }
 
     pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-        case.allow(&["sh_degree"])?;
+        case.allow(&["sh_degree", "camera"])?;
         let sh_degree = case.u32_or("sh_degree", 3)?;
-        let cam = case_camera();
+        let cam = case_camera_named(case.str_or("camera", "pinhole")?)?;
         let g = case_gaussians(&case.data, case.n, case.seed, &cam)?;
         let n = case.n;
         // The device path as the trainer uses it: upload, record, read.
@@ -854,6 +1202,10 @@ pub mod cases {
         let c = CameraF64::new(&cam);
         let idx = sample(n);
         report.compared = idx.len() as u64;
+        let scale_mean = match cam.model {
+            CameraModel::Pinhole => 0.0,
+            CameraModel::Equirect => cam.width as f64 / (2.0 * std::f64::consts::PI),
+        };
         let mut errors = FwdErrors::default();
         let mut culled = 0;
         for &i in &idx {
@@ -861,9 +1213,13 @@ pub mod cases {
                 .map(|p| p.record())
                 .unwrap_or_default();
             culled += (want == Splat2d::default()) as u64;
-            if let Some(m) =
-                compare_record(&got[i], &want, colour_scale(&g, i, sh_degree), &mut errors)
-            {
+            if let Some(m) = compare_record(
+                &got[i],
+                &want,
+                colour_scale(&g, i, sh_degree),
+                scale_mean,
+                &mut errors,
+            ) {
                 report.mismatch = Some(format!("Gaussian {i}: {m}"));
                 break;
             }

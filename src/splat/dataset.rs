@@ -241,6 +241,7 @@ fn pinhole(cam: &colmap::Camera, im: &colmap::Image, sparse: &Path) -> Result<Ca
         cy: cy as f32,
         rotation: [row(0), row(1), row(2)],
         translation: [t.x as f32, t.y as f32, t.z as f32],
+        model: super::types::CameraModel::Pinhole,
     })
 }
 

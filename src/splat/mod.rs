@@ -28,4 +28,4 @@ pub mod types;
 pub use dataset::{Dataset, Split, View};
 pub use device::DeviceGaussians;
 pub use model::Model;
-pub use types::{Camera, Gaussians, RasterOutput, Splat2d, Splat2dGrad};
+pub use types::{Camera, CameraModel, Gaussians, RasterOutput, Splat2d, Splat2dGrad};

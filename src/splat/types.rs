@@ -14,7 +14,10 @@
 //! into it; pixel `(i, j)` covers `[i, i+1) x [j, j+1)` and its centre is
 //! `(i + 0.5, j + 0.5)`, so a point projects to `(fx x/z + cx, fy y/z + cy)`
 //! in the same coordinates. Quaternions are `w x y z`, not necessarily
-//! normalised (the projection normalises). Images are interleaved RGB `f32`
+//! normalised (the projection normalises). An equirectangular camera
+//! ([`CameraModel::Equirect`]) uses the same pixel coordinates with the
+//! panorama mapping of CONVENTIONS.md ("ERP pixel ↔ ray") in place of the
+//! pinhole's. Images are interleaved RGB `f32`
 //! in `[0, 1]`, row-major, `3 * (y * width + x) + c`.
 
 use bytemuck::{Pod, Zeroable};
@@ -43,7 +46,29 @@ pub const fn sh_coeffs(degree: u32) -> usize {
     ((degree + 1) * (degree + 1)) as usize
 }
 
-/// A PINHOLE camera (COLMAP model 1) with its pose.
+/// How a camera maps its frame to pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CameraModel {
+    /// COLMAP `PINHOLE`: `(fx x/z + cx, fy y/z + cy)`.
+    #[default]
+    Pinhole,
+    /// A full 360° x 180° equirectangular panorama (CONVENTIONS.md): the
+    /// longitude `atan2(x, z)` across, the latitude down from the top row.
+    /// `width` must be `2 * height`; `fx`, `fy`, `cx`, `cy` are unused.
+    Equirect,
+}
+
+impl CameraModel {
+    /// The model's number in the projection kernels' uniform (`Params.model`).
+    pub fn code(self) -> u32 {
+        match self {
+            CameraModel::Pinhole => 0,
+            CameraModel::Equirect => 1,
+        }
+    }
+}
+
+/// A camera (PINHOLE, COLMAP model 1, or equirectangular) with its pose.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Camera {
     pub width: u32,
@@ -56,9 +81,26 @@ pub struct Camera {
     pub rotation: [[f32; 3]; 3],
     /// Translation of `cam_from_world`.
     pub translation: [f32; 3],
+    pub model: CameraModel,
 }
 
 impl Camera {
+    /// An equirectangular camera of `height` rows (and `2 * height`
+    /// columns) at pose `cam_from_world` = (rotation, translation).
+    pub fn equirect(height: u32, rotation: [[f32; 3]; 3], translation: [f32; 3]) -> Camera {
+        Camera {
+            width: height.saturating_mul(2),
+            height,
+            fx: 0.0,
+            fy: 0.0,
+            cx: 0.0,
+            cy: 0.0,
+            rotation,
+            translation,
+            model: CameraModel::Equirect,
+        }
+    }
+
     /// The camera centre in the world (`-Rᵀ t`), where SH view directions start.
     pub fn centre(&self) -> [f32; 3] {
         let (r, t) = (&self.rotation, &self.translation);
