@@ -916,3 +916,64 @@ fn erp_camera_must_be_two_to_one() {
         );
     }
 }
+
+/// An equirectangular view renders through the unchanged binning and
+/// rasterizer (they work in pixels): a red Gaussian straight ahead lights
+/// the centre of the image, a green one at θ = 90° the pixel three
+/// quarters across, a blue one behind-left (θ = -170°) the pixels near the
+/// left edge, and the image is finite everywhere. On every device.
+#[test]
+fn erp_view_renders_through_the_rasterizer() {
+    let cam = Camera::equirect(64, IDENTITY, [0.0; 3]);
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let angle = -170f32.to_radians();
+    let means = [
+        [0.0, 0.0, 4.0],
+        [4.0, 0.0, 0.0],
+        [4.0 * angle.sin(), 0.0, 4.0 * angle.cos()],
+    ];
+    // Colour max(C0 dc + 0.5, 0): 1 in the chosen channel, 0 in the others.
+    let on = 0.5 / SH_C0 as f32;
+    let mut g = Gaussians::default();
+    for (k, m) in means.iter().enumerate() {
+        g.means.push(*m);
+        g.log_scales.push([0.1f32.ln(); 3]);
+        g.quats.push([1.0, 0.0, 0.0, 0.0]);
+        g.opacity_logits.push(4.0);
+        let mut dc = [-on; 3];
+        dc[k] = on;
+        g.sh_dc.push(dc);
+        g.sh_rest.extend_from_slice(&[0.0; SH_REST]);
+    }
+    let pixel = |image: &[f32], x: usize, y: usize| -> [f32; 3] {
+        let o = 3 * (y * w + x);
+        [image[o], image[o + 1], image[o + 2]]
+    };
+    for compute in common::all_devices("erp render") {
+        let name = compute.device_name();
+        let splats = project(&compute, &g, &cam, 0).unwrap();
+        let out =
+            omnisplat::kernels::splat_raster_fwd::rasterize(&compute, &splats, &cam, [0.0; 3])
+                .unwrap();
+        assert!(out.image.iter().all(|x| x.is_finite()), "{name}");
+        // Pixel (x, y) is sampled at (x + 0.5, y + 0.5): the mean at
+        // (W/2, H/2) is the corner of pixels W/2 - 1 and W/2.
+        let (cx, cy) = (w / 2, h / 2);
+        for (x, y, ch) in [(cx, cy, 0), (cx - 1, cy - 1, 0), (3 * w / 4, cy, 1)] {
+            let p = pixel(&out.image, x, y);
+            assert!(p[ch] > 0.5, "{name}: pixel ({x}, {y}) {p:?}");
+            assert!(
+                (0..3).all(|c| c == ch || p[c] < 0.05),
+                "{name}: ({x}, {y}) {p:?}"
+            );
+        }
+        // θ = -170°: px = W (10 / 360) = 3.6.
+        let p = pixel(&out.image, 3, cy);
+        assert!(p[2] > 0.5 && p[0] < 0.05 && p[1] < 0.05, "{name}: {p:?}");
+        // Nothing lit a quarter across (θ = -90°): no Gaussian there.
+        assert!(
+            pixel(&out.image, w / 4, cy).iter().all(|&c| c < 1e-3),
+            "{name}"
+        );
+    }
+}
