@@ -977,3 +977,21 @@ fn erp_view_renders_through_the_rasterizer() {
         );
     }
 }
+
+/// The trainer's fast CPU backward (which skips Gaussians by their culled
+/// records) is the reference on equirectangular data too: the polar cap,
+/// near and far culls leave all-zero records exactly where the reference
+/// culls.
+#[test]
+fn erp_fast_cpu_backward_is_the_reference() {
+    let cam = case_erp_camera();
+    let g = case_gaussians("extremes", 801, 17, &cam).unwrap();
+    let grads = grads_of(9, g.len());
+    let splats = project_reference(&g, &cam, 3);
+    let culled = splats.iter().filter(|s| **s == Splat2d::default()).count();
+    assert!(culled >= 300 && culled < g.len(), "{culled} culled");
+    assert_eq!(
+        omnisplat::kernels::splat_project_cpu::project_backward_cpu(&g, &cam, 3, &splats, &grads),
+        project_backward_reference(&g, &cam, 3, &grads)
+    );
+}
