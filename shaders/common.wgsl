@@ -219,6 +219,23 @@ struct EquirectCamera {
 // 1 / sqrt(x² + z²) there (ERP_POLE_CAP on the host says more).
 const EQUIRECT_POLE_CAP: f32 = 1e-3;
 
+// The depth a camera model sorts and culls by (z for the pinhole; the
+// distance for the equirectangular camera, which sees all around), or -1
+// when the point is culled: outside [near, far] (NaN too: every comparison
+// is false) or, equirectangular, inside a polar cap. The projection forward
+// and backward both cull through this, so they agree on which Gaussians
+// exist.
+fn camera_depth(erp: bool, t: vec3<f32>, near: f32, far: f32) -> f32 {
+    let depth = select(t.z, length(t), erp);
+    if !(depth >= near && depth <= far) {
+        return -1.0;
+    }
+    if erp && !(sqrt(t.x * t.x + t.z * t.z) >= EQUIRECT_POLE_CAP * depth) {
+        return -1.0;
+    }
+    return depth;
+}
+
 // Longitude θ = atan2(x, z) grows to the right, latitude
 // φ = atan2(-y, sqrt(x² + z²)) upwards (y is down). CONVENTIONS gives pixel
 // centres u = (θ/2π + 0.5) W - 0.5, v = (0.5 - φ/π) H - 0.5; the splat

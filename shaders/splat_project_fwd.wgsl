@@ -81,12 +81,8 @@ fn project(
     // The equirectangular camera sees all around: its depth is the
     // distance, and it culls the polar caps instead of a frustum.
     let erp = params.model == 1u;
-    let depth = select(t.z, length(t), erp);
-    if !(depth >= NEAR && depth <= FAR) {
-        write_zero(i);
-        return;
-    }
-    if erp && !(sqrt(t.x * t.x + t.z * t.z) >= EQUIRECT_POLE_CAP * depth) {
+    let depth = camera_depth(erp, t, NEAR, FAR);
+    if depth < 0.0 {
         write_zero(i);
         return;
     }
