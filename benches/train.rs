@@ -1,7 +1,8 @@
 //! 3DGS training end to end on a COLMAP dataset (by default the demo's
 //! `ours_n10`): a fixed number of iterations on each device, then the
-//! held-out views scored. Prints iterations/s, peak device bytes, the
-//! trainer's device-memory breakdown, held-out PSNR / SSIM, and what one
+//! held-out views scored. Prints iterations/s, training's peak device
+//! bytes beside the memory planner's prediction, the trainer's
+//! device-memory breakdown, held-out PSNR / SSIM, and what one
 //! iteration asks of the GPU (submissions, host waits, bytes each way)
 //! priced by the RTX 4080 cost model beside the measured lavapipe time.
 //! Criterion then times single iterations of a warm trainer.
@@ -25,6 +26,7 @@ use omnisplat::gpu::CostModel;
 use omnisplat::splat::dataset::{Dataset, Split};
 use omnisplat::splat::eval;
 use omnisplat::splat::lpips::Lpips;
+use omnisplat::splat::memory_plan::Footprint;
 use omnisplat::splat::train::{TrainParams, Trainer};
 use omnisplat::stages::train::{initial_model, Init};
 
@@ -75,7 +77,11 @@ fn bench(c: &mut Criterion) {
         }
         let model = initial_model(&dev, &dataset, &Init::Dataset, params.sh_degree).expect("init");
         let init = model.gaussians.len();
+        let train_views: Vec<_> = train.iter().map(|&i| &dataset.views[i]).collect();
+        let footprint =
+            Footprint::measure(&train_views, &model.gaussians, 48).expect("memory footprint");
         if let Some(g) = dev.gpu() {
+            g.trim_pool();
             g.reset_peak_memory();
         }
         let mut trainer = Trainer::new(
@@ -95,6 +101,8 @@ fn bench(c: &mut Criterion) {
         let seconds = t.elapsed().as_secs_f64();
         let traffic = dev.traffic().since(&traffic0);
         let trained = trainer.model().expect("model");
+        // Training's peak, before the evaluation below allocates its own.
+        let training_peak = dev.peak_device_bytes();
         let views: Vec<_> = test.iter().map(|&i| &dataset.views[i]).collect();
         let lpips = Lpips::load_default().ok().flatten();
         let scores = eval::evaluate(
@@ -111,11 +119,32 @@ fn bench(c: &mut Criterion) {
             eval::mean_lpips(&scores).map_or("n/a (no weights)".into(), |l| format!("{l:.4}"));
         println!(
             "train {name}: {:.2} it/s ({:.1} ms/it) over {iterations} iterations, {init} -> {} \
-             Gaussians, held-out PSNR {psnr:.3} dB SSIM {ssim:.4} LPIPS {lpips}, peak device {:.1} MB",
+             Gaussians, held-out PSNR {psnr:.3} dB SSIM {ssim:.4} LPIPS {lpips}, training peak device {:.1} MB",
             iterations as f64 / seconds,
             seconds / iterations.max(1) as f64 * 1e3,
             trained.gaussians.len(),
-            dev.peak_device_bytes() as f64 / 1e6
+            training_peak as f64 / 1e6
+        );
+        // The memory planner's estimate at the most Gaussians the run held,
+        // beside training's measured peak (the model's readback included).
+        let predicted = footprint.estimate(trainer.max_len() as u64);
+        let measured = dev.gpu().map(|_| training_peak).map_or(
+            "no device memory on the CPU".to_string(),
+            |b| {
+                format!(
+                    "measured {:.1} MB ({:+.1} %)",
+                    b as f64 / 1e6,
+                    100.0 * (b as f64 / predicted.total_bytes as f64 - 1.0)
+                )
+            },
+        );
+        println!(
+            "train {name}: planner: {:.1} MB predicted on a GPU at {} Gaussians ({:.0} B a \
+             Gaussian at {:.2} intersections each), {measured}",
+            predicted.total_bytes as f64 / 1e6,
+            predicted.gaussians,
+            predicted.per_gaussian(),
+            footprint.intersections_per_gaussian
         );
         if let Some(m) = trainer.device_memory() {
             println!(
