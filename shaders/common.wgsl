@@ -236,6 +236,15 @@ fn camera_depth(erp: bool, t: vec3<f32>, near: f32, far: f32) -> f32 {
     return depth;
 }
 
+// Rows of J = d pixel / d t for the camera in use (the projection forward
+// and backward both form it here, so they linearise alike).
+fn camera_jacobian(erp: bool, pinhole: PinholeCamera, equirect: EquirectCamera, t: vec3<f32>) -> Jacobian2x3 {
+    if erp {
+        return equirect_jacobian(equirect, t);
+    }
+    return pinhole_jacobian(pinhole, t);
+}
+
 // Longitude θ = atan2(x, z) grows to the right, latitude
 // φ = atan2(-y, sqrt(x² + z²)) upwards (y is down). CONVENTIONS gives pixel
 // centres u = (θ/2π + 0.5) W - 0.5, v = (0.5 - φ/π) H - 0.5; the splat

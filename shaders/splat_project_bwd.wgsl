@@ -158,12 +158,7 @@ fn project_backward(
         vec2<f32>(params.lim_x, params.lim_y),
     );
     let ecam = EquirectCamera(vec2<f32>(params.width, params.height));
-    var jac: Jacobian2x3;
-    if erp {
-        jac = equirect_jacobian(ecam, t);
-    } else {
-        jac = pinhole_jacobian(cam, t);
-    }
+    let jac = camera_jacobian(erp, cam, ecam, t);
     let j0 = jac.r0;
     let j1 = jac.r1;
     let w_t = transpose(rot_cw);

@@ -104,12 +104,7 @@ fn project(
     );
     // Rows of J.
     let ecam = EquirectCamera(vec2<f32>(params.width, params.height));
-    var jac: Jacobian2x3;
-    if erp {
-        jac = equirect_jacobian(ecam, t);
-    } else {
-        jac = pinhole_jacobian(cam, t);
-    }
+    let jac = camera_jacobian(erp, cam, ecam, t);
     let j0 = jac.r0;
     let j1 = jac.r1;
     // Rows of T = J W (W = rot_cw): row r of T is Wᵀ jr.
