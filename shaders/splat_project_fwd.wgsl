@@ -103,7 +103,9 @@ fn project(
         vec2<f32>(params.lim_x, params.lim_y),
     );
     // Rows of J.
-    let ecam = EquirectCamera(vec2<f32>(params.width, params.height));
+    // The sphere's rows are W / 2; the image may keep only the first
+    // `height` of them (cropped above the nadir).
+    let ecam = EquirectCamera(vec2<f32>(params.width, 0.5 * params.width));
     let jac = camera_jacobian(erp, cam, ecam, t);
     let j0 = jac.r0;
     let j1 = jac.r1;

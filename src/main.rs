@@ -27,6 +27,20 @@ struct Cli {
     command: Command,
 }
 
+/// Which views of a dataset folder `train`, `eval` and `render` read.
+#[derive(clap::Args, Debug, Clone, Copy)]
+struct ViewArgs {
+    /// pinhole: the COLMAP images (images/ + sparse/0, the cube faces); erp: the panoramas
+    /// (panoramas/ + panoramas.json, which fuse writes beside them) through the
+    /// equirectangular camera.
+    #[arg(long, default_value = "pinhole")]
+    camera: omnisplat::splat::dataset::ViewCamera,
+    /// Degrees above the nadir cropped from every panorama (--camera erp): the vehicle or
+    /// mount below a roof rig, neither rendered nor trained on.
+    #[arg(long, default_value_t = 0.0)]
+    nadir_crop_deg: f32,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Print the compute device: adapter, backend, limits, whether it is software.
@@ -232,7 +246,7 @@ enum Command {
     },
     /// Fuse SfM and LiDAR into 3DGS datasets (vanilla, no-prism, ours_n<N>: images/, sparse/0, init.ply).
     Fuse {
-        /// The run folder: reads RUN/{sfm,colorize,prism,align}, writes RUN/fuse.
+        /// The run folder: reads RUN/{ingest,sfm,colorize,prism,align}, writes RUN/fuse.
         #[arg(long)]
         run: PathBuf,
         /// PRISM n of the ours_n<N> datasets, e.g. 5,10 (default: every n the prism stage wrote).
@@ -242,12 +256,15 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         sh_degree: u32,
     },
-    /// Train 3DGS on a COLMAP PINHOLE dataset (images/ + sparse/0) with our rasterizer; evaluate the held-out views.
+    /// Train 3DGS on a COLMAP PINHOLE dataset (images/ + sparse/0), or on its panoramas
+    /// (--camera erp), with our rasterizer; evaluate the held-out views.
     Train {
         /// The dataset folder (e.g. RUN/fuse/ours_n10).
         dataset: PathBuf,
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        views: ViewArgs,
         #[arg(long, default_value_t = 30_000)]
         iterations: u32,
         /// SH degree of the model (0 to 3; one more is activated every 1,000 iterations).
@@ -314,6 +331,8 @@ enum Command {
         dataset: PathBuf,
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        views: ViewArgs,
         #[arg(long, default_value_t = 1)]
         downscale: u32,
         #[arg(long, default_value = "keyframe8")]
@@ -328,6 +347,8 @@ enum Command {
         dataset: PathBuf,
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        views: ViewArgs,
         #[arg(long, default_value_t = 1)]
         downscale: u32,
         #[arg(long)]
@@ -881,6 +902,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train {
             dataset,
             out,
+            views,
             iterations,
             sh_degree,
             downscale,
@@ -918,6 +940,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     split,
                     checkpoints,
                     vram_budget,
+                    camera: views.camera,
+                    nadir_crop_deg: views.nadir_crop_deg,
                 },
             };
             let record = stage_command(Context::beside(&compute, &out), &stage, &out)?;
@@ -960,6 +984,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     split,
                     checkpoints: Vec::new(),
                     vram_budget,
+                    ..Default::default()
                 },
             };
             let run = std::fs::canonicalize(&run).map_err(|e| omnisplat::Error::io(&run, e))?;
@@ -971,6 +996,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             model,
             dataset,
             out,
+            views,
             downscale,
             split,
             white_background,
@@ -979,6 +1005,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             model,
             dataset,
             out,
+            views,
             downscale,
             split,
             white_background,
@@ -988,6 +1015,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             model,
             dataset,
             out,
+            views,
             downscale,
             white_background,
         } => eval_command(
@@ -995,6 +1023,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             model,
             dataset,
             out,
+            views,
             downscale,
             Default::default(),
             white_background,
@@ -1086,6 +1115,7 @@ fn eval_command(
     model: PathBuf,
     dataset: PathBuf,
     out: PathBuf,
+    views: ViewArgs,
     downscale: u32,
     split: omnisplat::splat::Split,
     white_background: bool,
@@ -1100,6 +1130,8 @@ fn eval_command(
         split,
         background: background(white_background),
         all_views,
+        camera: views.camera,
+        nadir_crop_deg: views.nadir_crop_deg,
     };
     let record = stage_command(Context::beside(compute, &out), &stage, &out)?;
     let c = &record.counts;

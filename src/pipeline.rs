@@ -169,6 +169,10 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
                     crate::stages::fuse::VANILLA.to_string(),
                     crate::stages::fuse::ours_name(options.prism.n),
                 ],
+                // The same PRISM cloud trained on its panoramas: the cube
+                // faces against the ERP camera, scored on the same held-out
+                // panoramas.
+                erp_variants: vec![crate::stages::fuse::ours_name(options.prism.n)],
                 params: params.clone(),
             }));
         }

@@ -119,11 +119,55 @@ fn write_alignment(dir: &Path, a: &Alignment) {
     std::fs::write(dir.join(ALIGNMENT_FILE), serde_json::to_vec(a).unwrap()).unwrap();
 }
 
-/// The synthetic run: sfm (3 images, 2 points), colorize (60 LiDAR points
-/// in the world frame), prism at n = 5 with the sweep [2, 5] (subsets of
-/// the map), align with [`world_from_sfm`].
+/// The log's panoramas (32 x 16) of the three keyframes, frames 1 to 3.
+fn panorama_path(run: &Path, frame: u32) -> PathBuf {
+    run.join("log").join(format!("pano_{frame:06}.png"))
+}
+
+/// The synthetic run: ingest (a log of three 32 x 16 panoramas), sfm (3
+/// images, 2 points, and the rig poses of its keyframes in poses.json: the
+/// F faces' poses, since an F face looks along the panorama's z), colorize
+/// (60 LiDAR points in the world frame), prism at n = 5 with the sweep
+/// [2, 5] (subsets of the map), align with [`world_from_sfm`].
 fn synthetic_run(run: &Path, decision: Decision) {
     let model = sfm_model();
+    std::fs::create_dir_all(run.join("log")).unwrap();
+    let mut frames = (Vec::new(), Vec::new());
+    for frame in 1..=3u32 {
+        let pano = case_image(32, 16, "smooth", 10 + frame as u64).unwrap();
+        save_png(&panorama_path(run, frame), &pano).unwrap();
+        frames.0.push(panorama_path(run, frame));
+        frames.1.push(1_000_000_000 * frame as i64);
+    }
+    // Frame 0 is in the log but is no keyframe.
+    let log = omnisplat::log::Log::assemble(
+        &run.join("log"),
+        "manifest",
+        frames,
+        (Vec::new(), Vec::new()),
+        Se3::IDENTITY,
+        run.join("log/calibration.json"),
+    );
+    let log = omnisplat::log::Log {
+        frames: log
+            .frames
+            .into_iter()
+            .map(|f| omnisplat::log::Frame {
+                index: f.index + 1,
+                ..f
+            })
+            .collect(),
+        ..log
+    };
+    stage(run, "ingest", serde_json::json!({}), |dir| {
+        let ingested = serde_json::json!({
+            "log": log,
+            "pairing": omnisplat::log::pairing::Pairing::default(),
+            "scan_points": [],
+        });
+        std::fs::write(dir.join("log.json"), serde_json::to_vec(&ingested).unwrap()).unwrap();
+        vec!["log.json".into()]
+    });
     stage(run, "sfm", serde_json::json!({}), |dir| {
         colmap::write_binary(&dir.join("sparse/0"), &model).unwrap();
         std::fs::create_dir_all(dir.join("images")).unwrap();
@@ -133,6 +177,20 @@ fn synthetic_run(run: &Path, decision: Decision) {
             save_png(&dir.join("images").join(&image.name), &face).unwrap();
             outs.push(format!("images/{}", image.name));
         }
+        let poses: Vec<serde_json::Value> = model
+            .images
+            .values()
+            .map(|image| {
+                serde_json::json!({
+                    "keyframe": image.id - 1,
+                    "frame": format!("{:06}", image.id),
+                    "timestamp_ns": 1_000_000_000i64 * image.id as i64,
+                    "T_rig_sfm": image.cam_from_world,
+                })
+            })
+            .collect();
+        std::fs::write(dir.join("poses.json"), serde_json::to_vec(&poses).unwrap()).unwrap();
+        outs.push("poses.json".into());
         outs
     });
     let (sfm_points, rgb) = lidar_in_sfm();
@@ -287,8 +345,10 @@ fn each_variant_is_a_colmap_dataset_with_the_lidar_in_the_sfm_frame() {
     assert_eq!(record.counts["ours_n2_points_lidar"], 8);
     assert_eq!(record.counts["lidar_reinforcement"], true);
     assert_eq!(record.counts["gate_decision"], "icp");
-    // Hard links on one file system (a temp folder): 3 images x 4 datasets.
-    assert_eq!(record.counts["images_linked"], 12);
+    // Hard links on one file system (a temp folder): 3 faces and 3
+    // panoramas x 4 datasets.
+    assert_eq!(record.counts["images_linked"], 24);
+    assert_eq!(record.counts["panoramas"], 3);
     assert_eq!(record.counts["images_copied"], 0);
     let md = std::fs::read_to_string(dir.join("fusion.md")).unwrap();
     assert!(md.contains("| ours_n2 | 2 | 2 | 8 |"), "{md}");
@@ -425,6 +485,69 @@ print(len(r.cameras), len(r.images), len(ids), sum(1 for i in ids if r.points3D[
 }
 
 #[test]
+fn each_variant_is_also_a_panorama_dataset_posed_as_its_front_faces() {
+    use omnisplat::splat::erp_dataset::{self, Panoramas};
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    synthetic_run(&run, Decision::Icp);
+    let dir = run.join("fuse");
+    fuse_into(&Compute::Cpu, &run, &dir, FuseParams::default()).unwrap();
+    let sfm = sfm_model();
+    for r in fuse::read_table(&dir).unwrap() {
+        let data = dir.join(&r.dataset);
+        let set = Panoramas::read(&data).unwrap();
+        let names: Vec<&str> = set.frames.iter().map(|f| f.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["000001.png", "000002.png", "000003.png"],
+            "{}",
+            r.variant
+        );
+        for (f, image) in set.frames.iter().zip(sfm.images.values()) {
+            assert_eq!(f.frame, image.id as u64);
+            assert_eq!((f.width, f.height), (32, 16));
+            assert_eq!(f.timestamp_ns, Some(1_000_000_000 * image.id as i64));
+            // An F face looks along the panorama's z: its pose is the rig's.
+            let (a, b) = (f.cam_from_world, image.cam_from_world);
+            assert!(
+                a.rotation.dot(b.rotation).abs() > 1.0 - 1e-12,
+                "{a:?} {b:?}"
+            );
+            assert!((a.translation - b.translation).length() < 1e-12);
+            assert_eq!(
+                std::fs::read(data.join("panoramas").join(&f.name)).unwrap(),
+                std::fs::read(panorama_path(&run, f.frame as u32)).unwrap()
+            );
+        }
+        // What the trainer reads: ERP cameras of the panoramas' size and
+        // the listed poses, and the dataset's fused points.
+        let d = erp_dataset::load(&data, 1, 0.0).unwrap();
+        assert_eq!(d.views.len(), 3);
+        assert_eq!(d.points.len() as u64, r.points_sfm + r.points_lidar);
+        for (v, image) in d.views.iter().zip(sfm.images.values()) {
+            assert_eq!(v.camera.model, omnisplat::splat::CameraModel::Equirect);
+            assert_eq!((v.camera.width, v.camera.height), (32, 16));
+            let c = image.cam_from_world.inverse().translation;
+            let got = v.camera.centre();
+            assert!((DVec3::new(got[0] as f64, got[1] as f64, got[2] as f64) - c).length() < 1e-5);
+        }
+        // Halved, and cropped 45° above the nadir: 16 columns, 6 of 8 rows.
+        let d = erp_dataset::load(&data, 2, 45.0).unwrap();
+        assert!(d
+            .views
+            .iter()
+            .all(|v| (v.camera.width, v.camera.height) == (16, 6) && v.image.len() == 3 * 16 * 6));
+        // The same pixels as the uncropped rows.
+        let full = erp_dataset::load(&data, 2, 0.0).unwrap();
+        assert_eq!(d.views[1].image[..], full.views[1].image[..3 * 16 * 6]);
+        assert!(erp_dataset::load(&data, 3, 0.0)
+            .unwrap_err()
+            .to_string()
+            .contains("cannot be downscaled by 3"));
+    }
+}
+
+#[test]
 fn gpu_and_cpu_write_the_same_init_ply() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
@@ -471,7 +594,7 @@ fn gate_off_writes_only_vanilla_and_records_the_decision() {
 fn bad_input_names_the_file_and_leaves_no_folder() {
     let tmp = tempfile::tempdir().unwrap();
     type Spoil = fn(&Path);
-    let cases: [(&str, Spoil, &str); 5] = [
+    let cases: [(&str, Spoil, &str); 7] = [
         (
             "missing alignment",
             |run| std::fs::remove_file(run.join("align").join(ALIGNMENT_FILE)).unwrap(),
@@ -515,6 +638,23 @@ fn bad_input_names_the_file_and_leaves_no_folder() {
             "missing image",
             |run| std::fs::remove_file(run.join("sfm/images/frame_002_F.png")).unwrap(),
             "frame_002_F.png: image frame_002_F.png of the SfM model is missing",
+        ),
+        (
+            "panorama not 2:1",
+            |run| {
+                let bad = case_image(30, 16, "smooth", 3).unwrap();
+                save_png(&panorama_path(run, 2), &bad).unwrap()
+            },
+            "pano_000002.png: the panorama is 30x16: not a 2:1 equirectangular image",
+        ),
+        (
+            "keyframe not in the log",
+            |run| {
+                let path = run.join("sfm/poses.json");
+                let text = std::fs::read_to_string(&path).unwrap();
+                std::fs::write(&path, text.replace("\"000003\"", "\"000009\"")).unwrap()
+            },
+            "names frame '000009', which the ingested log does not have",
         ),
     ];
     for (k, (what, spoil, want)) in cases.into_iter().enumerate() {

@@ -876,8 +876,9 @@ fn erp_seam_and_poles_are_finite() {
     }
 }
 
-/// An equirectangular camera must be 2:1 (and its pose finite); its
-/// intrinsics are not used, so they are not checked.
+/// An equirectangular camera must be 2:1, or cropped above the nadir to
+/// fewer rows (and its pose finite); its intrinsics are not used, so they
+/// are not checked.
 #[test]
 fn erp_camera_must_be_two_to_one() {
     let cam = case_erp_camera();
@@ -885,7 +886,7 @@ fn erp_camera_must_be_two_to_one() {
     for compute in common::all_devices("erp bad input") {
         for bad in [
             Camera { width: 255, ..cam },
-            Camera { height: 127, ..cam },
+            Camera { height: 129, ..cam },
             Camera {
                 width: 0,
                 height: 0,

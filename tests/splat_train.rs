@@ -713,6 +713,7 @@ fn sweep_trains_each_variant_and_seed_and_tabulates_their_records() {
             split: Split::Llff8,
             checkpoints: Vec::new(),
             vram_budget: None,
+            ..Default::default()
         },
     };
     let t = omnisplat::stages::sweep::run(&Compute::Cpu, run, &params).unwrap();

@@ -273,7 +273,7 @@ impl CameraF64 {
         if px < 0.0 {
             px += self.width;
         }
-        [px, (0.5 - phi / PI) * self.height]
+        [px, (0.5 - phi / PI) * self.erp_rows()]
     }
 
     /// The exact Jacobian of [`Self::erp_pixel`]: with `r² = x² + z²`,
@@ -342,13 +342,20 @@ impl CameraF64 {
     /// `d = [cos φ sin θ, −sin φ, cos φ cos θ]`.
     pub fn erp_ray(&self, pixel: [f64; 2]) -> [f64; 3] {
         let theta = (pixel[0] / self.width - 0.5) * 2.0 * PI;
-        let phi = (0.5 - pixel[1] / self.height) * PI;
+        let phi = (0.5 - pixel[1] / self.erp_rows()) * PI;
         [phi.cos() * theta.sin(), -phi.sin(), phi.cos() * theta.cos()]
     }
 
     /// `(W/2π, −H/π)`: d px / dθ and d py / dφ.
     fn erp_scales(&self) -> (f64, f64) {
-        (self.width / (2.0 * PI), -self.height / PI)
+        (self.width / (2.0 * PI), -self.erp_rows() / PI)
+    }
+
+    /// `H = W / 2`, the rows of the whole sphere, which the latitude is
+    /// measured in. The image may hold only the first `height` of them (a
+    /// panorama cropped above the nadir: [`Camera::equirect_cropped`]).
+    pub fn erp_rows(&self) -> f64 {
+        0.5 * self.width
     }
 }
 
@@ -524,9 +531,10 @@ pub fn validate_camera(cam: &Camera) -> Result<()> {
     if cam.model == CameraModel::Equirect {
         // 360° across and 180° down at the same angle per pixel; the
         // intrinsics are unused (and not checked).
-        if cam.width as u64 != 2 * cam.height as u64 {
+        if !cam.width.is_multiple_of(2) || cam.height as u64 * 2 > cam.width as u64 {
             return Err(Error::InvalidArgument(format!(
-                "equirectangular camera is {}x{} pixels: the width must be twice the height (2:1)",
+                "equirectangular camera is {}x{} pixels: the width must be even and the height \
+                 at most half of it (2:1, or cropped above the nadir)",
                 cam.width, cam.height
             )));
         }

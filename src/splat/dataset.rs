@@ -65,6 +65,41 @@ impl std::str::FromStr for Split {
     }
 }
 
+/// Which images of a dataset folder the trainer reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ViewCamera {
+    /// The COLMAP model's PINHOLE images (`images/` + `sparse/0`): the cube
+    /// faces of a fused run, or any pinhole capture.
+    #[default]
+    Pinhole,
+    /// The panoramas (`panoramas/` + `panoramas.json`,
+    /// [`super::erp_dataset`]), through the equirectangular camera.
+    Erp,
+}
+
+impl std::str::FromStr for ViewCamera {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<ViewCamera, String> {
+        match s {
+            "pinhole" | "cube" => Ok(ViewCamera::Pinhole),
+            "erp" | "equirect" => Ok(ViewCamera::Erp),
+            other => Err(format!("unknown camera '{other}' (pinhole or erp)")),
+        }
+    }
+}
+
+impl Split {
+    /// Whether the view at `index` (name order) of camera-centre group
+    /// `group` is held out.
+    pub fn holds_out(self, index: usize, group: usize) -> bool {
+        match self {
+            Split::Llff8 => index.is_multiple_of(HOLDOUT_EVERY),
+            Split::Keyframe8 => group.is_multiple_of(HOLDOUT_EVERY),
+        }
+    }
+}
+
 /// Every 8th, from the first.
 pub const HOLDOUT_EVERY: usize = 8;
 
@@ -72,6 +107,24 @@ pub const HOLDOUT_EVERY: usize = 8;
 const SAME_CENTRE: f64 = 1e-6;
 
 impl Dataset {
+    /// The views of `dir` through `camera`: [`Dataset::load`] for pinhole
+    /// images, [`super::erp_dataset::load`] (with its nadir crop) for
+    /// panoramas.
+    pub fn open(
+        dir: &Path,
+        camera: ViewCamera,
+        downscale: u32,
+        nadir_crop_deg: f32,
+    ) -> Result<Dataset> {
+        match camera {
+            ViewCamera::Pinhole if nadir_crop_deg != 0.0 => Err(Error::InvalidArgument(
+                "a nadir crop applies to panoramas (--camera erp), not to pinhole images".into(),
+            )),
+            ViewCamera::Pinhole => Dataset::load(dir, downscale),
+            ViewCamera::Erp => super::erp_dataset::load(dir, downscale, nadir_crop_deg),
+        }
+    }
+
     /// Read `dir/sparse/0` and every image it names from `dir/images`,
     /// downscaled by `downscale` (≥ 1).
     pub fn load(dir: &Path, downscale: u32) -> Result<Dataset> {
@@ -135,10 +188,7 @@ impl Dataset {
 
     /// (train, test) view indices.
     pub fn split(&self, split: Split) -> Result<(Vec<usize>, Vec<usize>)> {
-        let held = |i: usize| match split {
-            Split::Llff8 => i.is_multiple_of(HOLDOUT_EVERY),
-            Split::Keyframe8 => self.views[i].group.is_multiple_of(HOLDOUT_EVERY),
-        };
+        let held = |i: usize| split.holds_out(i, self.views[i].group);
         let (test, train): (Vec<usize>, Vec<usize>) = (0..self.views.len()).partition(|&i| held(i));
         if train.is_empty() {
             return Err(Error::bad_file(
@@ -246,7 +296,7 @@ fn pinhole(cam: &colmap::Camera, im: &colmap::Image, sparse: &Path) -> Result<Ca
 }
 
 /// Load an image, check its size against the camera, downscale both.
-fn read_view_image(path: &Path, camera: Camera, r: u32) -> Result<(Camera, Vec<f32>)> {
+pub(super) fn read_view_image(path: &Path, camera: Camera, r: u32) -> Result<(Camera, Vec<f32>)> {
     let img = crate::io::image::load_image(path)?;
     if (img.width, img.height) != (camera.width, camera.height) {
         return Err(Error::bad_file(

@@ -1,7 +1,8 @@
 //! 3D Gaussian Splatting: the camera and parameter layouts every kernel
 //! shares ([`types`]) and their device-resident form ([`device`]), the
 //! shared f64 math of the references ([`math`]), the model file
-//! ([`model`]), the dataset the trainer reads ([`dataset`]), the device
+//! ([`model`]), the datasets the trainer reads (cube faces or any pinhole
+//! images: [`dataset`]; panoramas: [`erp_dataset`]), the device
 //! rasterizer chain ([`render`]), the learning rates ([`optim`]), the
 //! training loop ([`train`]) and evaluation ([`eval`], [`metrics`], and
 //! LPIPS: [`lpips`], its weights file [`lpips_weights`] and their
@@ -12,6 +13,7 @@
 pub mod dataset;
 pub mod densify;
 pub mod device;
+pub mod erp_dataset;
 pub mod eval;
 pub mod lpips;
 pub mod lpips_convert;

@@ -54,7 +54,10 @@ pub enum CameraModel {
     Pinhole,
     /// A full 360° x 180° equirectangular panorama (CONVENTIONS.md): the
     /// longitude `atan2(x, z)` across, the latitude down from the top row.
-    /// `width` must be `2 * height`; `fx`, `fy`, `cx`, `cy` are unused.
+    /// The sphere has `width / 2` rows; `height` is at most that, fewer when
+    /// the image is cropped above the nadir (the vehicle or mount a
+    /// roof-mounted rig sees below it: [`Camera::equirect_cropped`]).
+    /// `fx`, `fy`, `cx`, `cy` are unused.
     Equirect,
 }
 
@@ -98,6 +101,23 @@ impl Camera {
             rotation,
             translation,
             model: CameraModel::Equirect,
+        }
+    }
+
+    /// An equirectangular camera of `width` columns (even) that keeps the
+    /// first `rows` of the sphere's `width / 2`: a panorama cropped above
+    /// the nadir. The cropped rows are neither rendered nor trained on, so
+    /// a vehicle or mount there costs nothing and teaches nothing.
+    pub fn equirect_cropped(
+        width: u32,
+        rows: u32,
+        rotation: [[f32; 3]; 3],
+        translation: [f32; 3],
+    ) -> Camera {
+        Camera {
+            width,
+            height: rows,
+            ..Camera::equirect(width / 2, rotation, translation)
         }
     }
 

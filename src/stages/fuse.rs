@@ -20,8 +20,14 @@
 //! SfM cameras and images unchanged; points3D the fused cloud, LiDAR points
 //! with empty tracks and COLMAP's "no error" marker -1), and `init.ply`, the
 //! fused cloud as 3DGS Gaussians in the original layout
-//! ([`crate::io::gaussian_ply`]). `fusion.csv` / `fusion.md` tabulate each
-//! variant: points from SfM, points from LiDAR, init.ply bytes, folder.
+//! ([`crate::io::gaussian_ply`]). Beside the cube faces, each folder is
+//! also a panorama dataset ([`crate::splat::erp_dataset`]):
+//! `panoramas/<frame>.<ext>` (the registered keyframes' ERP images from the
+//! log, linked the same way) and `panoramas.json` (their SfM rig poses,
+//! `T_rig_sfm` of `sfm/poses.json`, in the model's frame), which
+//! `omnisplat train --camera erp` trains from. `fusion.csv` / `fusion.md`
+//! tabulate each variant: points from SfM, points from LiDAR, init.ply
+//! bytes, folder.
 //!
 //! The model is written in the binary format only: points3D.txt would be
 //! as large as init.ply again, and every reader (the original 3DGS, gsplat,
@@ -40,6 +46,8 @@ use crate::gpu::Compute;
 use crate::io::colmap::{self, Model, Point3D};
 use crate::io::gaussian_ply::{write_gaussian_ply, GaussianCloud, MAX_SH_DEGREE};
 use crate::io::pointcloud::read_scan;
+use crate::splat::erp_dataset::{Panorama, Panoramas, PANORAMAS_DIR, PANORAMAS_FILE};
+use crate::stages::sfm::PoseRow;
 use crate::stages::{Context, Stage};
 
 /// The SfM-only dataset.
@@ -105,7 +113,7 @@ impl Stage for FuseStage {
     }
 
     fn upstream(&self) -> Vec<&'static str> {
-        vec!["sfm", "colorize", "prism", "align"]
+        vec!["ingest", "sfm", "colorize", "prism", "align"]
     }
 
     fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
@@ -269,18 +277,74 @@ struct Placed {
     copied: u64,
 }
 
-/// `images/` of a dataset: each image hard-linked to the sfm stage's file
-/// (no bytes copied; the sfm stage replaces files by rename, never in
-/// place, so a link keeps the content this stage read), or copied where
-/// the file system refuses a link.
+/// The panoramas of the SfM model's keyframes: each registered keyframe of
+/// `sfm/poses.json` with its ERP image (`ingest/log.json`), as (source
+/// file, index entry).
+fn keyframe_panoramas(run: &Path) -> Result<Vec<(PathBuf, Panorama)>> {
+    let poses_path = run.join("sfm").join("poses.json");
+    let bytes = std::fs::read(&poses_path).map_err(|e| Error::io(&poses_path, e))?;
+    let rows: Vec<PoseRow> = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::bad_file(&poses_path, format!("not an SfM pose list: {e}")))?;
+    let log = crate::stages::ingest::load(&run.join("ingest"))?.log;
+    let mut out = Vec::with_capacity(rows.len());
+    for row in rows {
+        let frame = row
+            .frame
+            .parse::<u32>()
+            .ok()
+            .and_then(|i| log.frames.iter().find(|f| f.index == i))
+            .ok_or_else(|| {
+                Error::bad_file(
+                    &poses_path,
+                    format!(
+                        "keyframe {} names frame '{}', which the ingested log does not have",
+                        row.keyframe, row.frame
+                    ),
+                )
+            })?;
+        let (width, height) = image::image_dimensions(&frame.path).map_err(|e| {
+            Error::bad_file(&frame.path, format!("cannot read the panorama's size: {e}"))
+        })?;
+        if height == 0 || width as u64 != 2 * height as u64 {
+            return Err(Error::bad_file(
+                &frame.path,
+                format!("the panorama is {width}x{height}: not a 2:1 equirectangular image"),
+            ));
+        }
+        let ext = frame
+            .path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("png")
+            .to_ascii_lowercase();
+        out.push((
+            frame.path.clone(),
+            Panorama {
+                name: format!("{}.{ext}", row.frame),
+                frame: frame.index as u64,
+                timestamp_ns: Some(frame.timestamp_ns),
+                width,
+                height,
+                cam_from_world: row.pose,
+            },
+        ));
+    }
+    Ok(out)
+}
+
+/// `sub/` of a dataset (`images/` or `panoramas/`): each image hard-linked
+/// to its source (no bytes copied; the sfm stage replaces files by rename,
+/// never in place, so a link keeps the content this stage read, and a log
+/// is not rewritten), or copied where the file system refuses a link.
 fn place_images(
     writer: &mut StageWriter,
     variant: &str,
+    sub: &str,
     images: &[(PathBuf, PathBuf)],
     placed: &mut Placed,
 ) -> Result<()> {
     for (src, rel) in images {
-        let name = Path::new(variant).join("images").join(rel);
+        let name = Path::new(variant).join(sub).join(rel);
         let dst = writer.dir().join(&name);
         if let Some(parent) = dst.parent() {
             std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
@@ -296,17 +360,32 @@ fn place_images(
     Ok(())
 }
 
+/// The images every dataset folder gets: the model's (source, name under
+/// `images/`) and the keyframes' panoramas.
+struct DatasetImages {
+    faces: Vec<(PathBuf, PathBuf)>,
+    panoramas: Vec<(PathBuf, Panorama)>,
+}
+
 /// Everything one dataset folder gets; returns init.ply's size.
 fn write_dataset(
     compute: &Compute,
     writer: &mut StageWriter,
     variant: &str,
     model: &Model,
-    images: &[(PathBuf, PathBuf)],
+    images: &DatasetImages,
     sh_degree: u32,
     placed: &mut Placed,
 ) -> Result<u64> {
-    place_images(writer, variant, images, placed)?;
+    let panoramas = &images.panoramas;
+    place_images(writer, variant, "images", &images.faces, placed)?;
+    let files: Vec<(PathBuf, PathBuf)> = panoramas
+        .iter()
+        .map(|(src, p)| (src.clone(), PathBuf::from(&p.name)))
+        .collect();
+    place_images(writer, variant, PANORAMAS_DIR, &files, placed)?;
+    let index = Panoramas::new(panoramas.iter().map(|(_, p)| p.clone()).collect());
+    writer.write(&format!("{variant}/{PANORAMAS_FILE}"), &index.to_json())?;
     let sparse = writer.dir().join(variant).join("sparse").join("0");
     colmap::write_binary(&sparse, model)?;
     for name in ["cameras", "images", "points3D"] {
@@ -364,6 +443,10 @@ pub fn run_into(
         }
         images.push((src, rel));
     }
+    let images = DatasetImages {
+        faces: images,
+        panoramas: keyframe_panoramas(run)?,
+    };
     let variants = if alignment.lidar_reinforcement {
         lidar_variants(run, params)?
     } else {
@@ -427,7 +510,8 @@ pub fn run_into(
     write_tables(writer, &rows, &alignment)?;
     writer.count("variants", rows.len());
     writer.count("sfm_points", sfm_points);
-    writer.count("images", images.len());
+    writer.count("images", images.faces.len());
+    writer.count("panoramas", images.panoramas.len());
     writer.count("images_linked", placed.linked);
     writer.count("images_copied", placed.copied);
     writer.count("sh_degree", params.sh_degree);

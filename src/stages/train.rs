@@ -29,7 +29,7 @@ use serde::Serialize;
 use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
-use crate::splat::dataset::{Dataset, Split};
+use crate::splat::dataset::{Dataset, Split, ViewCamera};
 use crate::splat::eval::{self, ViewScore};
 use crate::splat::lpips::Lpips;
 use crate::splat::memory_plan::{self, Footprint, MemoryEstimate, MemoryPlan};
@@ -49,6 +49,12 @@ pub struct TrainStageParams {
     /// densification so the predicted peak holds it, and refuses an init
     /// that does not fit before training (see `crate::splat::memory_plan`).
     pub vram_budget: Option<u64>,
+    /// The views trained on: the dataset's pinhole images (cube faces) or
+    /// its panoramas (`--camera erp`).
+    pub camera: ViewCamera,
+    /// Degrees above the nadir cropped from every panorama (`--camera erp`
+    /// only): the vehicle or mount below a roof rig.
+    pub nadir_crop_deg: f32,
 }
 
 impl Default for TrainStageParams {
@@ -59,6 +65,8 @@ impl Default for TrainStageParams {
             split: Split::Keyframe8,
             checkpoints: vec![7000, 30_000],
             vram_budget: None,
+            camera: ViewCamera::Pinhole,
+            nadir_crop_deg: 0.0,
         }
     }
 }
@@ -118,6 +126,34 @@ pub struct TrainResult {
     pub nonfinite_gradients: [u64; 6],
     /// The device-memory plan and how it compared (on a GPU, or with a budget).
     pub memory: Option<MemoryCheck>,
+    /// The views it trained on.
+    pub camera: ViewCamera,
+    /// The held-out panoramas scored (the dataset's own held-out views when
+    /// it trained on panoramas; rendered as ERP from the cube faces'
+    /// model otherwise), when the dataset has them: one yardstick for
+    /// both cameras.
+    pub panorama: Option<PanoramaScore>,
+}
+
+/// Mean scores over the held-out panoramas.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PanoramaScore {
+    pub views: u64,
+    pub psnr: f64,
+    pub ssim: f64,
+    pub lpips: Option<f64>,
+}
+
+impl PanoramaScore {
+    fn of(scores: &[ViewScore]) -> PanoramaScore {
+        let (psnr, ssim) = eval::means(scores);
+        PanoramaScore {
+            views: scores.len() as u64,
+            psnr,
+            ssim,
+            lpips: eval::mean_lpips(scores),
+        }
+    }
 }
 
 /// The planner's prediction beside what the run measured.
@@ -179,7 +215,7 @@ pub fn train_into(
     prefix: &str,
     writer: &mut StageWriter,
 ) -> Result<TrainResult> {
-    let dataset = Dataset::load(dir, params.downscale)?;
+    let dataset = Dataset::open(dir, params.camera, params.downscale, params.nadir_crop_deg)?;
     let (train, test) = dataset.split(params.split)?;
     // Before training, so damaged weights fail the stage early.
     let lpips = lpips_or_warn(writer)?;
@@ -345,6 +381,12 @@ pub fn train_into(
     write_scores(writer, &format!("{prefix}eval.csv"), &scores)?;
     warn_unscored(writer, lpips.is_some(), &scores);
     let (test_psnr, test_ssim) = eval::means(&scores);
+    let panorama = match params.camera {
+        ViewCamera::Erp => Some(PanoramaScore::of(&scores)),
+        ViewCamera::Pinhole => {
+            score_panoramas(compute, &model, dir, params, lpips.as_ref(), prefix, writer)?
+        }
+    };
     Ok(TrainResult {
         variant: variant.to_string(),
         init_gaussians,
@@ -366,7 +408,51 @@ pub fn train_into(
         pruned: densified.iter().map(|d| d.1.pruned as u64).sum(),
         nonfinite_gradients,
         memory,
+        camera: params.camera,
+        panorama,
     })
+}
+
+/// A model trained on pinhole views (cube faces) scored on the held-out
+/// panoramas of its dataset folder, rendered as ERP into `{prefix}test_erp/`
+/// with `{prefix}eval_erp.csv`; None (and a stage warning where they exist
+/// but cannot be read at this downscale) without them.
+fn score_panoramas(
+    compute: &Compute,
+    model: &Model,
+    dir: &Path,
+    params: &TrainStageParams,
+    lpips: Option<&Lpips>,
+    prefix: &str,
+    writer: &mut StageWriter,
+) -> Result<Option<PanoramaScore>> {
+    use crate::splat::erp_dataset;
+    if !dir.join(erp_dataset::PANORAMAS_FILE).is_file() {
+        return Ok(None);
+    }
+    // A panorama is its own camera-centre group: both splits hold out
+    // every 8th, the keyframes the cube faces' split holds out.
+    let split = params.split;
+    let held = match erp_dataset::load_where(dir, params.downscale, 0.0, &|i| split.holds_out(i, i))
+    {
+        Ok(d) => d,
+        Err(e) => {
+            writer.warn(format!("held-out panoramas not scored: {e}"));
+            return Ok(None);
+        }
+    };
+    let views: Vec<_> = held.views.iter().collect();
+    let scores = eval::evaluate(
+        compute,
+        model,
+        &views,
+        params.train.background,
+        Some(&writer.dir().join(format!("{prefix}test_erp"))),
+        lpips,
+    )?;
+    record_renders(writer, &format!("{prefix}test_erp"), &scores)?;
+    write_scores(writer, &format!("{prefix}eval_erp.csv"), &scores)?;
+    Ok(Some(PanoramaScore::of(&scores)))
 }
 
 fn png_name(view: &str) -> String {
@@ -453,6 +539,18 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
     if let Some(l) = r.test_lpips {
         writer.count(&k("test_lpips"), (l * 1e5).round() / 1e5);
     }
+    writer.count(
+        &k("camera"),
+        serde_json::to_value(r.camera).expect("camera serialises"),
+    );
+    if let Some(p) = &r.panorama {
+        writer.count(&k("test_erp_views"), p.views);
+        writer.count(&k("test_erp_psnr"), (p.psnr * 1e4).round() / 1e4);
+        writer.count(&k("test_erp_ssim"), (p.ssim * 1e5).round() / 1e5);
+        if let Some(l) = p.lpips {
+            writer.count(&k("test_erp_lpips"), (l * 1e5).round() / 1e5);
+        }
+    }
     writer.count(&k("peak_device_bytes"), r.peak_device_bytes);
     writer.count(&k("state_bytes_per_gaussian"), r.state_bytes_per_gaussian);
     writer.count(&k("densifications"), r.densifications);
@@ -519,7 +617,7 @@ impl Stage for TrainDatasetStage {
     }
 
     fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
-        dataset_files(&self.dataset, &self.init)
+        dataset_files(&self.dataset, &self.init, self.params.camera)
     }
 
     fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
@@ -537,27 +635,42 @@ impl Stage for TrainDatasetStage {
     }
 }
 
-/// The model files and every image of a dataset, for the fingerprint.
-fn dataset_files(dir: &Path, init: &Init) -> Result<Vec<PathBuf>> {
+/// The model files and every image of a dataset that `camera` reads, for
+/// the fingerprint.
+fn dataset_files(dir: &Path, init: &Init, camera: ViewCamera) -> Result<Vec<PathBuf>> {
     let sparse = dir.join("sparse").join("0");
     let mut files: Vec<PathBuf> = ["cameras", "images", "points3D"]
         .iter()
         .flat_map(|n| ["bin", "txt"].map(|e| sparse.join(format!("{n}.{e}"))))
         .filter(|p| p.is_file())
         .collect();
-    if files.is_empty() {
-        return Err(Error::bad_file(
-            dir,
-            "not a COLMAP dataset: no sparse/0 model files",
-        ));
+    // The panoramas: what an ERP training reads, and what a pinhole one is
+    // also scored on when the folder has them.
+    let index = dir.join(crate::splat::erp_dataset::PANORAMAS_FILE);
+    if camera == ViewCamera::Erp || index.is_file() {
+        let set = crate::splat::erp_dataset::Panoramas::read(dir)?;
+        files.push(index);
+        files.extend(set.image_paths(dir));
     }
-    let model = crate::io::colmap::read(&sparse)?;
-    files.extend(
-        model
-            .images
-            .values()
-            .map(|im| dir.join("images").join(&im.name)),
-    );
+    match camera {
+        // The points3D of a model beside the panoramas are optional.
+        ViewCamera::Erp => {}
+        ViewCamera::Pinhole => {
+            if files.is_empty() {
+                return Err(Error::bad_file(
+                    dir,
+                    "not a COLMAP dataset: no sparse/0 model files",
+                ));
+            }
+            let model = crate::io::colmap::read(&sparse)?;
+            files.extend(
+                model
+                    .images
+                    .values()
+                    .map(|im| dir.join("images").join(&im.name)),
+            );
+        }
+    }
     match init {
         Init::Ply(p) => files.push(p.clone()),
         Init::Dataset => files.extend(Some(dir.join("init.ply")).filter(|p| p.is_file())),
@@ -565,11 +678,20 @@ fn dataset_files(dir: &Path, init: &Init) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// The run's train stage: `vanilla` and `ours_n<N>` from `RUN/fuse`.
+/// The run's train stage: `vanilla` and `ours_n<N>` from `RUN/fuse` on
+/// their cube faces, and the `erp_variants` again on their panoramas
+/// (`<variant>_erp/`), every one scored on the held-out panoramas too.
 #[derive(Debug, Clone)]
 pub struct TrainStage {
     pub variants: Vec<String>,
+    /// Variants also trained on their panoramas (`--camera erp`).
+    pub erp_variants: Vec<String>,
     pub params: TrainStageParams,
+}
+
+/// The name a run gives a variant trained on its panoramas.
+pub fn erp_name(variant: &str) -> String {
+    format!("{variant}_erp")
 }
 
 impl Stage for TrainStage {
@@ -578,7 +700,11 @@ impl Stage for TrainStage {
     }
 
     fn parameters(&self) -> serde_json::Value {
-        serde_json::json!({ "variants": self.variants, "params": self.params })
+        serde_json::json!({
+            "variants": self.variants,
+            "erp_variants": self.erp_variants,
+            "params": self.params,
+        })
     }
 
     fn upstream(&self) -> Vec<&'static str> {
@@ -588,7 +714,16 @@ impl Stage for TrainStage {
     fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
         let fuse = ctx.run.join("fuse");
         let mut results = Vec::new();
-        for v in &self.variants {
+        let trainings = self
+            .variants
+            .iter()
+            .map(|v| (v, v.clone(), ViewCamera::Pinhole))
+            .chain(
+                self.erp_variants
+                    .iter()
+                    .map(|v| (v, erp_name(v), ViewCamera::Erp)),
+            );
+        for (v, name, camera) in trainings {
             let dir = fuse.join(v);
             if !dir.is_dir() {
                 writer.warn(format!(
@@ -596,16 +731,20 @@ impl Stage for TrainStage {
                 ));
                 continue;
             }
+            let params = TrainStageParams {
+                camera,
+                ..self.params.clone()
+            };
             let r = train_into(
                 ctx.compute,
                 &dir,
                 &Init::Dataset,
-                &self.params,
-                v,
-                &format!("{v}/"),
+                &params,
+                &name,
+                &format!("{name}/"),
                 writer,
             )?;
-            count_result(writer, v, &r);
+            count_result(writer, &name, &r);
             results.push(r);
         }
         if results.is_empty() {
@@ -623,25 +762,38 @@ fn write_results(writer: &mut StageWriter, results: &[TrainResult]) -> Result<()
         .find(|r| r.variant == crate::stages::fuse::VANILLA);
     let header = [
         "variant",
+        "camera",
         "init_gaussians",
         "iterations",
         "test_psnr",
         "test_ssim",
         "test_lpips",
         "delta_psnr",
+        "test_erp_psnr",
+        "test_erp_ssim",
+        "test_erp_lpips",
         "train_seconds",
         "gaussians",
         "peak_device_mb",
     ];
+    let opt = |v: Option<f64>, digits: usize| v.map_or(String::new(), |v| format!("{v:.digits$}"));
     let row = |r: &TrainResult| -> Vec<String> {
+        let camera = serde_json::to_value(r.camera).expect("camera serialises");
         vec![
             r.variant.clone(),
+            camera.as_str().unwrap_or_default().to_string(),
             r.init_gaussians.to_string(),
             r.iterations.to_string(),
             format!("{:.3}", r.test_psnr),
             format!("{:.4}", r.test_ssim),
-            r.test_lpips.map_or(String::new(), |v| format!("{v:.4}")),
-            vanilla.map_or("-".into(), |v| format!("{:+.3}", r.test_psnr - v.test_psnr)),
+            opt(r.test_lpips, 4),
+            // The held-out views of a camera: Δ only against the same camera.
+            vanilla
+                .filter(|v| v.camera == r.camera)
+                .map_or("-".into(), |v| format!("{:+.3}", r.test_psnr - v.test_psnr)),
+            opt(r.panorama.map(|p| p.psnr), 3),
+            opt(r.panorama.map(|p| p.ssim), 4),
+            opt(r.panorama.and_then(|p| p.lpips), 4),
             format!("{:.1}", r.train_seconds),
             r.gaussians.to_string(),
             format!("{:.1}", r.peak_device_bytes as f64 / 1e6),
@@ -670,6 +822,11 @@ pub struct EvalStage {
     pub background: [f32; 3],
     /// Every view, not only the held-out ones (`omnisplat render`).
     pub all_views: bool,
+    /// The views scored: pinhole images or panoramas (`--camera erp`),
+    /// whichever the model was trained on.
+    pub camera: ViewCamera,
+    /// Degrees above the nadir cropped from each panorama.
+    pub nadir_crop_deg: f32,
 }
 
 /// The PLY of a model argument: the file, or a folder's highest
@@ -707,11 +864,17 @@ impl Stage for EvalStage {
             "split": self.split,
             "background": self.background,
             "all_views": self.all_views,
+            "camera": self.camera,
+            "nadir_crop_deg": self.nadir_crop_deg,
         })
     }
 
     fn inputs(&self, _ctx: &Context) -> Result<Vec<PathBuf>> {
-        let mut files = dataset_files(&self.dataset, &Init::Ply(model_file(&self.model)?))?;
+        let mut files = dataset_files(
+            &self.dataset,
+            &Init::Ply(model_file(&self.model)?),
+            self.camera,
+        )?;
         // Installing (or replacing) the LPIPS weights changes the scores.
         files.extend(crate::splat::lpips_weights::default_path().filter(|p| p.is_file()));
         Ok(files)
@@ -719,7 +882,12 @@ impl Stage for EvalStage {
 
     fn run(&self, ctx: &Context, writer: &mut StageWriter) -> Result<()> {
         let model = Model::read(&model_file(&self.model)?)?;
-        let dataset = Dataset::load(&self.dataset, self.downscale)?;
+        let dataset = Dataset::open(
+            &self.dataset,
+            self.camera,
+            self.downscale,
+            self.nadir_crop_deg,
+        )?;
         let lpips = lpips_or_warn(writer)?;
         let views: Vec<_> = if self.all_views {
             dataset.views.iter().collect()
