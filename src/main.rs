@@ -310,6 +310,10 @@ enum Command {
         /// Also train no-prism (the whole coloured map; slow at scale).
         #[arg(long)]
         no_prism: bool,
+        /// The cameras each variant trains through: pinhole (the cube faces), erp (the
+        /// panoramas, as <variant>_erp); every training is also scored on the held-out panoramas.
+        #[arg(long, value_delimiter = ',', default_value = "pinhole")]
+        cameras: Vec<omnisplat::splat::dataset::ViewCamera>,
         #[arg(long, default_value_t = 30_000)]
         iterations: u32,
         #[arg(long, default_value_t = 3)]
@@ -962,6 +966,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             n,
             seeds,
             no_prism,
+            cameras,
             iterations,
             sh_degree,
             downscale,
@@ -973,6 +978,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ns: n,
                 no_prism,
                 seeds,
+                cameras,
                 train: stages::train::TrainStageParams {
                     train: omnisplat::splat::train::TrainParams {
                         iterations,

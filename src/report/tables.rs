@@ -97,11 +97,17 @@ pub fn result_rows(table: &Table) -> Result<Vec<ResultRow>> {
         .iter()
         .map(|r| {
             let variant = table.field(r, "variant").unwrap_or_default().to_string();
+            // The charts against n are the cube faces' (the seed paper's
+            // comparison): a training on the panoramas scores other
+            // held-out views, so it stays out of them (its row is still
+            // in the tables).
+            let on_panoramas = table.field(r, "camera") == Some("erp");
             let n = table
                 .number(r, "n")
                 .filter(|n| *n >= 0.0 && n.fract() == 0.0)
                 .map(|n| n as u32)
-                .or_else(|| ours_n(&variant));
+                .or_else(|| ours_n(&variant))
+                .filter(|_| !on_panoramas);
             let values = table
                 .header
                 .iter()
@@ -173,6 +179,14 @@ mod tests {
 
     #[test]
     fn n_comes_from_the_variant_name_without_an_n_column() {
+        let t = table("variant,camera,test_psnr\nours_n30_erp,erp,3\nours_n30,pinhole,4\n");
+        let rows = result_rows(&t).unwrap();
+        assert_eq!(
+            rows[0].n, None,
+            "a training on the panoramas is not charted against n"
+        );
+        assert_eq!(rows[1].n, Some(30));
+        assert_eq!(mean_by_n(&rows, "test_psnr"), vec![(30, 4.0)]);
         let t = table("variant,test_psnr\nours_n30,1\nno-prism,2\n");
         let rows = result_rows(&t).unwrap();
         assert_eq!((rows[0].n, rows[1].n), (Some(30), None));

@@ -97,6 +97,7 @@ pub fn demo_sweep() -> crate::stages::sweep::SweepParams {
         ns: vec![5, 10],
         no_prism: false,
         seeds: vec![0, 1, 2],
+        cameras: vec![crate::splat::dataset::ViewCamera::Pinhole],
         train: crate::stages::train::TrainStageParams::quick(),
     }
 }

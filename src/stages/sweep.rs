@@ -19,6 +19,13 @@
 //!
 //! The seed changes the order of the training views and the samples of
 //! split Gaussians; the datasets and their initial points are fixed.
+//!
+//! With `--cameras pinhole,erp` every variant is also trained on its
+//! panoramas (`<variant>_erp`, issue 16): same init, iterations and seeds,
+//! and every training, whichever camera it trained on, is also scored on
+//! the held-out panoramas rendered as ERP (`erp_psnr`, `erp_ssim`,
+//! `erp_lpips`), the yardstick both cameras share. Deltas compare a
+//! variant with vanilla on the same camera.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -29,8 +36,9 @@ use crate::artifacts::{csv_table, StageRecord};
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
 use crate::io::atomic::write_atomic;
+use crate::splat::dataset::ViewCamera;
 use crate::stages::fuse::{ours_name, NO_PRISM, VANILLA};
-use crate::stages::train::{Init, TrainDatasetStage, TrainStageParams};
+use crate::stages::train::{erp_name, Init, TrainDatasetStage, TrainStageParams};
 use crate::stages::{run_stage, Context, Reuse};
 
 /// What to sweep.
@@ -41,43 +49,64 @@ pub struct SweepParams {
     /// Also train `no-prism` (the whole map: slow at demo scale).
     pub no_prism: bool,
     pub seeds: Vec<u64>,
-    /// One budget for all (its `train.seed` is replaced by each seed).
+    /// The cameras every variant is trained through (pinhole: the cube
+    /// faces; erp: the panoramas).
+    pub cameras: Vec<ViewCamera>,
+    /// One budget for all (its `train.seed` and `camera` are replaced by
+    /// each seed and camera).
     pub train: TrainStageParams,
 }
 
-/// One variant of the sweep: its dataset folder name and PRISM's n.
+/// One variant of the sweep: its name, its dataset folder, PRISM's n and
+/// the camera it trains through.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Variant {
     pub name: String,
+    /// The folder under `RUN/fuse`.
+    pub dataset: String,
     pub n: Option<u32>,
+    pub camera: ViewCamera,
 }
 
 impl SweepParams {
-    /// Vanilla, then no-prism (when asked), then ours(n) by increasing n.
+    /// Vanilla, then no-prism (when asked), then ours(n) by increasing n,
+    /// each through every camera in turn (`<name>_erp` on the panoramas).
     pub fn variants(&self) -> Vec<Variant> {
-        let mut v = vec![Variant {
-            name: VANILLA.to_string(),
-            n: None,
-        }];
+        let mut datasets = vec![(VANILLA.to_string(), None)];
         if self.no_prism {
-            v.push(Variant {
-                name: NO_PRISM.to_string(),
-                n: None,
-            });
+            datasets.push((NO_PRISM.to_string(), None));
         }
         let mut ns = self.ns.clone();
         ns.sort_unstable();
-        v.extend(ns.into_iter().map(|n| Variant {
-            name: ours_name(n),
-            n: Some(n),
-        }));
-        v
+        datasets.extend(ns.into_iter().map(|n| (ours_name(n), Some(n))));
+        datasets
+            .into_iter()
+            .flat_map(|(dataset, n)| {
+                self.cameras.iter().map(move |&camera| Variant {
+                    name: match camera {
+                        ViewCamera::Pinhole => dataset.clone(),
+                        ViewCamera::Erp => erp_name(&dataset),
+                    },
+                    dataset: dataset.clone(),
+                    n,
+                    camera,
+                })
+            })
+            .collect()
     }
 
     fn check(&self) -> Result<()> {
         let ns: Vec<u64> = self.ns.iter().map(|&n| n as u64).collect();
         check_list("sweep n", &ns, true)?;
         check_list("sweep seeds", &self.seeds, false)?;
+        let mut cameras = self.cameras.clone();
+        cameras.dedup();
+        if self.cameras.is_empty() || cameras.len() != self.cameras.len() {
+            return Err(Error::InvalidArgument(format!(
+                "sweep cameras {:?}: give each of pinhole, erp at most once, and at least one",
+                self.cameras
+            )));
+        }
         if self.seeds.is_empty() {
             return Err(Error::InvalidArgument(
                 "sweep seeds: the list is empty".into(),
@@ -134,7 +163,7 @@ pub fn run(compute: &Compute, run: &Path, params: &SweepParams) -> Result<SweepT
     let fuse = run.join("fuse");
     let variants = params.variants();
     for v in &variants {
-        let dir = fuse.join(&v.name);
+        let dir = fuse.join(&v.dataset);
         if !dir.join("sparse").join("0").is_dir() {
             return Err(Error::bad_file(
                 &dir,
@@ -142,9 +171,12 @@ pub fn run(compute: &Compute, run: &Path, params: &SweepParams) -> Result<SweepT
                     "the sweep's variant {} is missing from the fusion folder (fuse writes \
                      ours_n<N> for the prism stage's n and sweep; run with --prism-sweep \
                      including it, or leave it out of --n)",
-                    v.name
+                    v.dataset
                 ),
             ));
+        }
+        if v.camera == ViewCamera::Erp {
+            crate::splat::erp_dataset::Panoramas::read(&dir)?;
         }
     }
     let sweep = run.join("sweep");
@@ -158,9 +190,10 @@ pub fn run(compute: &Compute, run: &Path, params: &SweepParams) -> Result<SweepT
     {
         let mut train = params.train.clone();
         train.train.seed = seed;
+        train.camera = v.camera;
         let stage = TrainDatasetStage {
-            dataset: std::fs::canonicalize(fuse.join(&v.name))
-                .map_err(|e| Error::io(fuse.join(&v.name), e))?,
+            dataset: std::fs::canonicalize(fuse.join(&v.dataset))
+                .map_err(|e| Error::io(fuse.join(&v.dataset), e))?,
             init: Init::Dataset,
             params: train,
         };
@@ -182,6 +215,7 @@ pub fn run(compute: &Compute, run: &Path, params: &SweepParams) -> Result<SweepT
 pub struct RunRow {
     pub variant: String,
     pub n: Option<u32>,
+    pub camera: ViewCamera,
     pub seed: u64,
     pub init_points: u64,
     pub iterations: u64,
@@ -195,6 +229,10 @@ pub struct RunRow {
     /// The memory planner's estimate for a GPU at the most Gaussians the
     /// run held (present on every device; the CPU path's peak is 0).
     pub predicted_device_mb: Option<f64>,
+    /// On the held-out panoramas (when the dataset has them).
+    pub erp_psnr: Option<f64>,
+    pub erp_ssim: Option<f64>,
+    pub erp_lpips: Option<f64>,
 }
 
 /// One variant over its seeds, with deltas against vanilla.
@@ -202,6 +240,7 @@ pub struct RunRow {
 pub struct VariantRow {
     pub variant: String,
     pub n: Option<u32>,
+    pub camera: ViewCamera,
     pub seeds: usize,
     pub init_points: u64,
     pub psnr: f64,
@@ -214,6 +253,10 @@ pub struct VariantRow {
     pub model_mb: f64,
     pub peak_device_mb: f64,
     pub predicted_device_mb: Option<f64>,
+    /// Means over the seeds on the held-out panoramas (when every seed has them).
+    pub erp_psnr: Option<f64>,
+    pub erp_ssim: Option<f64>,
+    pub erp_lpips: Option<f64>,
     pub delta_psnr: Option<f64>,
     pub delta_ssim: Option<f64>,
     pub delta_lpips: Option<f64>,
@@ -263,9 +306,11 @@ pub fn read_run(dir: &Path, variant: &Variant, seed: u64) -> Result<RunRow> {
         ));
     }
     let c = |k: &str| count_f64(&record, &file, k);
+    let maybe = |k: &str| record.counts.get(k).and_then(|v| v.as_f64());
     Ok(RunRow {
         variant: variant.name.clone(),
         n: variant.n,
+        camera: variant.camera,
         seed,
         init_points: c("init_gaussians")? as u64,
         iterations: c("iterations")? as u64,
@@ -281,6 +326,9 @@ pub fn read_run(dir: &Path, variant: &Variant, seed: u64) -> Result<RunRow> {
             .get("predicted_peak_bytes")
             .and_then(|v| v.as_f64())
             .map(|b| b / 1e6),
+        erp_psnr: maybe("test_erp_psnr"),
+        erp_ssim: maybe("test_erp_ssim"),
+        erp_lpips: maybe("test_erp_lpips"),
     })
 }
 
@@ -302,9 +350,14 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
         let rs: Vec<&RunRow> = runs.iter().filter(|r| r.variant == v.name).collect();
         let psnrs = rs.iter().map(|r| r.psnr);
         let lpips: Option<Vec<f64>> = rs.iter().map(|r| r.lpips).collect();
+        let mean_of = |f: fn(&RunRow) -> Option<f64>| -> Option<f64> {
+            let xs: Option<Vec<f64>> = rs.iter().map(|r| f(r)).collect();
+            xs.map(|x| mean(x.into_iter()))
+        };
         VariantRow {
             variant: v.name.clone(),
             n: v.n,
+            camera: v.camera,
             seeds: rs.len(),
             init_points: rs.first().map_or(0, |r| r.init_points),
             psnr: mean(psnrs.clone()),
@@ -321,6 +374,9 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
                 .map(|r| r.predicted_device_mb)
                 .collect::<Option<Vec<f64>>>()
                 .map(|v| v.into_iter().fold(0.0, f64::max)),
+            erp_psnr: mean_of(|r| r.erp_psnr),
+            erp_ssim: mean_of(|r| r.erp_ssim),
+            erp_lpips: mean_of(|r| r.erp_lpips),
             delta_psnr: None,
             delta_ssim: None,
             delta_lpips: None,
@@ -328,8 +384,19 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
         }
     };
     let mut rows: Vec<VariantRow> = variants.iter().map(aggregate).collect();
-    if let Some(base) = rows.iter().find(|r| r.variant == VANILLA).cloned() {
-        for r in rows.iter_mut().filter(|r| r.variant != VANILLA) {
+    // Each camera's rows against vanilla through the same camera (its
+    // held-out views are that camera's).
+    let bases: Vec<VariantRow> = variants
+        .iter()
+        .zip(&rows)
+        .filter(|(v, _)| v.dataset == VANILLA)
+        .map(|(_, r)| r.clone())
+        .collect();
+    for base in bases {
+        for r in rows
+            .iter_mut()
+            .filter(|r| r.camera == base.camera && r.variant != base.variant)
+        {
             let d = r.psnr - base.psnr;
             r.delta_psnr = Some(d);
             r.delta_ssim = Some(r.ssim - base.ssim);
@@ -343,6 +410,13 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
     })
 }
 
+fn camera_name(camera: ViewCamera) -> String {
+    serde_json::to_value(camera)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default()
+}
+
 fn opt(x: Option<f64>, digits: usize) -> String {
     x.map_or(String::new(), |x| format!("{x:.digits$}"))
 }
@@ -352,9 +426,10 @@ fn signed(x: Option<f64>, digits: usize) -> String {
 }
 
 impl SweepTables {
-    pub const VARIANT_HEADER: [&'static str; 18] = [
+    pub const VARIANT_HEADER: [&'static str; 22] = [
         "variant",
         "n",
+        "camera",
         "seeds",
         "init_points",
         "psnr",
@@ -366,6 +441,9 @@ impl SweepTables {
         "model_mb",
         "peak_device_mb",
         "predicted_device_mb",
+        "erp_psnr",
+        "erp_ssim",
+        "erp_lpips",
         "delta_psnr",
         "delta_ssim",
         "delta_lpips",
@@ -382,6 +460,7 @@ impl SweepTables {
         vec![
             r.variant.clone(),
             r.n.map_or(String::new(), |n| n.to_string()),
+            camera_name(r.camera),
             r.seeds.to_string(),
             r.init_points.to_string(),
             format!("{:.3}", r.psnr),
@@ -393,6 +472,9 @@ impl SweepTables {
             format!("{:.2}", r.model_mb),
             format!("{:.1}", r.peak_device_mb),
             opt(r.predicted_device_mb, 1),
+            opt(r.erp_psnr, 3),
+            opt(r.erp_ssim, 4),
+            opt(r.erp_lpips, 4),
             signed(r.delta_psnr, 3),
             signed(r.delta_ssim, 4),
             signed(r.delta_lpips, 4),
@@ -407,6 +489,7 @@ impl SweepTables {
         let runs_header = [
             "variant",
             "n",
+            "camera",
             "seed",
             "init_points",
             "iterations",
@@ -418,11 +501,15 @@ impl SweepTables {
             "model_mb",
             "peak_device_mb",
             "predicted_device_mb",
+            "erp_psnr",
+            "erp_ssim",
+            "erp_lpips",
         ];
         let run_rows = self.runs.iter().map(|r| {
             vec![
                 r.variant.clone(),
                 r.n.map_or(String::new(), |n| n.to_string()),
+                camera_name(r.camera),
                 r.seed.to_string(),
                 r.init_points.to_string(),
                 r.iterations.to_string(),
@@ -434,6 +521,9 @@ impl SweepTables {
                 format!("{:.3}", r.model_mb),
                 format!("{:.2}", r.peak_device_mb),
                 opt(r.predicted_device_mb, 2),
+                opt(r.erp_psnr, 4),
+                opt(r.erp_ssim, 5),
+                opt(r.erp_lpips, 5),
             ]
         });
         let table_err = |name: &str| {
@@ -494,8 +584,74 @@ mod tests {
             ns,
             no_prism: false,
             seeds,
+            cameras: vec![ViewCamera::Pinhole],
             train: TrainStageParams::quick(),
         }
+    }
+
+    /// A record with its held-out panoramas' PSNR added.
+    fn record_with_erp(dir: &Path, psnr: f64, erp_psnr: f64) {
+        record(dir, psnr, 0.7, None, 1_000_000);
+        let path = dir.join("stage.json");
+        let mut rec: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        rec["counts"]["test_erp_psnr"] = erp_psnr.into();
+        rec["counts"]["test_erp_ssim"] = 0.5.into();
+        std::fs::write(&path, serde_json::to_vec(&rec).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn each_camera_is_compared_with_vanilla_on_the_same_camera() {
+        let tmp = tempfile::tempdir().unwrap();
+        let sweep = tmp.path();
+        let p = SweepParams {
+            cameras: vec![ViewCamera::Pinhole, ViewCamera::Erp],
+            ..params(vec![10], vec![0])
+        };
+        let variants = p.variants();
+        let names: Vec<(&str, &str)> = variants
+            .iter()
+            .map(|v| (v.name.as_str(), v.dataset.as_str()))
+            .collect();
+        assert_eq!(
+            names,
+            [
+                ("vanilla", "vanilla"),
+                ("vanilla_erp", "vanilla"),
+                ("ours_n10", "ours_n10"),
+                ("ours_n10_erp", "ours_n10")
+            ]
+        );
+        // Faces' PSNR 20 / 21; on the panoramas 15 / 16 for the faces'
+        // models and 18 / 20 for the panoramas' own.
+        record_with_erp(&run_dir(sweep, "vanilla", 0), 20.0, 15.0);
+        record_with_erp(&run_dir(sweep, "vanilla_erp", 0), 18.0, 18.0);
+        record_with_erp(&run_dir(sweep, "ours_n10", 0), 21.0, 16.0);
+        record_with_erp(&run_dir(sweep, "ours_n10_erp", 0), 20.0, 20.0);
+        let t = tabulate(sweep, &variants, &p.seeds).unwrap();
+        let row = |name: &str| t.variants.iter().find(|r| r.variant == name).unwrap();
+        assert_eq!(row("vanilla_erp").delta_psnr, None, "a reference itself");
+        assert_eq!(row("ours_n10").delta_psnr, Some(1.0));
+        assert_eq!(
+            row("ours_n10_erp").delta_psnr,
+            Some(2.0),
+            "against vanilla_erp"
+        );
+        assert_eq!(row("ours_n10_erp").camera, ViewCamera::Erp);
+        assert_eq!(row("ours_n10").erp_psnr, Some(16.0));
+        assert_eq!(row("ours_n10_erp").erp_psnr, Some(20.0));
+        assert_eq!(row("ours_n10_erp").n, Some(10));
+        let md = t.markdown();
+        assert!(md.contains("| ours_n10_erp | 10 | erp |"), "{md}");
+        let bad = SweepParams {
+            cameras: vec![ViewCamera::Erp, ViewCamera::Erp],
+            ..params(vec![10], vec![0])
+        };
+        assert!(bad
+            .check()
+            .unwrap_err()
+            .to_string()
+            .contains("at most once"));
     }
 
     #[test]
@@ -563,7 +719,7 @@ mod tests {
         let lines: Vec<&str> = csv.lines().collect();
         assert_eq!(lines[0], SweepTables::VARIANT_HEADER.join(","));
         assert!(
-            lines[3].starts_with("ours_n10,10,3,1000,21.000,0.100,"),
+            lines[3].starts_with("ours_n10,10,pinhole,3,1000,21.000,0.100,"),
             "{}",
             lines[3]
         );
