@@ -252,8 +252,8 @@ fn camera_jacobian(erp: bool, pinhole: PinholeCamera, equirect: EquirectCamera, 
 // px = (θ/2π + 0.5) W, py = (0.5 - φ/π) H. px is put in [0, W) (θ = π, and
 // rounding just below it, give W: the column of 0); the shift is a
 // constant, so equirect_jacobian is the derivative everywhere. A splat
-// whose box crosses the ±180° seam is drawn on its mean's side only (the
-// binning and the rasterizer do not wrap): a known limitation.
+// whose box crosses the ±180° seam is drawn on both sides of it: the
+// binning and the rasterizer wrap (wrap_periodic below).
 fn equirect_pixel(cam: EquirectCamera, t: vec3<f32>) -> vec2<f32> {
     let theta = atan2(t.x, t.z);
     let phi = atan2(-t.y, sqrt(t.x * t.x + t.z * t.z));
@@ -379,4 +379,23 @@ fn sh_basis(degree: u32, d: vec3<f32>) -> array<f32, 16> {
         b[15] = -0.5900435899266435 * x * (xx - 3.0 * yy);
     }
     return b;
+}
+
+// The representative of d modulo `period` in [-period / 2, period / 2): the
+// offset of a pixel from the nearest periodic image of a splat's mean across
+// an equirectangular image (period W; splat_intersect and splat_raster_*).
+// Exact for |d| < 2^24 whatever the division's rounding (WGSL allows 2.5
+// ulp): the division only guesses the period count k, d - k period is then
+// exact (k period is an integer, d's ulp at most 1), and the two steps move
+// a guess one period off into the half-open range, so the device picks the
+// same image as the host's f64 `wrap_offset` for the same d.
+fn wrap_periodic(d: f32, period: f32) -> f32 {
+    var r = d - period * floor(d / period + 0.5);
+    if r >= 0.5 * period {
+        r = r - period;
+    }
+    if r < -0.5 * period {
+        r = r + period;
+    }
+    return r;
 }

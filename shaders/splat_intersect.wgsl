@@ -11,7 +11,8 @@
 //                 of 65,535 loop iterations per invocation.
 //   emit        : per depth-ranked Gaussian, one (tile id, intersection index)
 //                 pair per touched tile at its scanned offset, in row-major
-//                 order of its tile box (a workgroup scan per round of 64
+//                 order of its tile box (columns from x0 on, modulo tiles_x
+//                 where the box wraps; a workgroup scan per round of 64
 //                 tiles keeps that order, so intersection indices are
 //                 deterministic), and the Gaussian of each intersection.
 //   tile_ranges : over the intersections sorted by tile (stable, so by depth
@@ -26,6 +27,22 @@
 // least of its minima along the four edges; a small margin (relative to the
 // magnitude of q's terms) keeps f32 rounding from ever dropping a pair that
 // contributes. Only the tiles within mean ± extent are tested.
+//
+// The equirectangular camera (params.wrap = W, its width; 0 for the
+// pinhole, whose arithmetic is untouched by it) is periodic across: the
+// rasterizer measures each pixel from the mean's periodic image nearest to
+// it (dx wrapped into [-W/2, W/2)). So here the pixel columns
+// floor(mean - extent) ..= floor(mean + extent) are taken modulo W: one run
+// of tile columns, or two joined across the seam (the box's x0 + k may pass
+// tiles_x; its tile column is (x0 + k) mod tiles_x, so the row-major order
+// is x0 .. tiles_x - 1, then 0 .. on, the same on the host), or every
+// column when the runs meet or 2 extent >= W. touches() tests the tile's
+// pixel centres as the rasterizer will see them: their offsets from the
+// nearest image of the mean, one box, or two where the tile straddles the
+// mean's antipode (offsets near +W/2 and near -W/2). The poles need nothing
+// more: the projection's extent comes from the exact Jacobian, so a splat
+// near a pole is as wide as the columns it reaches (all of them close
+// enough to it).
 
 const TILE: u32 = 16u;
 const LANES: u32 = 64u;
@@ -43,7 +60,7 @@ struct Params {
     tiles_x: u32,
     tiles_y: u32,
     intersections: u32, // tile_ranges: the intersection count
-    _pad0: u32,
+    wrap: u32,          // the period across in pixels: W for ERP, 0 for pinhole
     _pad1: u32,
 }
 
@@ -78,6 +95,9 @@ fn tile_box(s: Splat2d) -> vec4<u32> {
     if is_culled(s) || !(s.opacity >= MIN_ALPHA) {
         return vec4<u32>(0u);
     }
+    if params.wrap != 0u {
+        return tile_box_wrapped(s);
+    }
     let lo = (vec2<f32>(s.mean_x, s.mean_y) - vec2<f32>(s.extent_x, s.extent_y)) * (1.0 / f32(TILE));
     let hi = (vec2<f32>(s.mean_x, s.mean_y) + vec2<f32>(s.extent_x, s.extent_y)) * (1.0 / f32(TILE));
     let last = vec2<f32>(f32(params.tiles_x - 1u), f32(params.tiles_y - 1u));
@@ -87,6 +107,44 @@ fn tile_box(s: Splat2d) -> vec4<u32> {
     let a = vec2<u32>(max(floor(lo), vec2<f32>(0.0)));
     let b = vec2<u32>(min(floor(hi), last));
     return vec4<u32>(a.x, a.y, b.x - a.x + 1u, b.y - a.y + 1u);
+}
+
+// tile_box for the equirectangular camera (see the header). Rows as the
+// pinhole's; columns from the integer pixel columns of mean ± extent modulo
+// W (clamped to ±2^24 first, where f32 has no fractions left, so the
+// conversion is defined; the host clamps alike).
+fn tile_box_wrapped(s: Splat2d) -> vec4<u32> {
+    let lo_y = (s.mean_y - s.extent_y) * (1.0 / f32(TILE));
+    let hi_y = (s.mean_y + s.extent_y) * (1.0 / f32(TILE));
+    let last_y = f32(params.tiles_y - 1u);
+    if hi_y < 0.0 || lo_y >= last_y + 1.0 {
+        return vec4<u32>(0u);
+    }
+    let y0 = u32(max(floor(lo_y), 0.0));
+    let rows = u32(min(floor(hi_y), last_y)) - y0 + 1u;
+    let all = vec4<u32>(0u, y0, params.tiles_x, rows);
+    let w = i32(params.wrap);
+    if !(2.0 * s.extent_x < f32(params.wrap)) {
+        return all;
+    }
+    let big = 16777216.0;
+    let pl = i32(clamp(floor(s.mean_x - s.extent_x), -big, big));
+    let ph = i32(clamp(floor(s.mean_x + s.extent_x), -big, big));
+    let n = ph - pl; // columns after the first
+    if n + 1 >= w {
+        return all;
+    }
+    let a = ((pl % w) + w) % w;
+    let b = a + n;
+    let ta = u32(a) / TILE;
+    if b < w {
+        return vec4<u32>(ta, y0, u32(b) / TILE - ta + 1u, rows);
+    }
+    let tb = u32(b - w) / TILE;
+    if tb >= ta {
+        return all;
+    }
+    return vec4<u32>(ta, y0, params.tiles_x - ta + tb + 1u, rows);
 }
 
 // q and the magnitude of its terms at the point of the segment
@@ -110,6 +168,23 @@ fn touches(s: Splat2d, tx: u32, ty: u32) -> bool {
     let x1 = f32(min(tx * TILE + TILE, params.width)) - 0.5 - s.mean_x;
     let y0 = f32(ty * TILE) + 0.5 - s.mean_y;
     let y1 = f32(min(ty * TILE + TILE, params.height)) - 0.5 - s.mean_y;
+    if params.wrap == 0u {
+        return box_touches(s, x0, x1, y0, y1);
+    }
+    // The offsets from the nearest image: u0 .. u0 + (columns - 1), less W
+    // past the antipode +W/2.
+    let w = f32(params.wrap);
+    let u0 = wrap_periodic(x0, w);
+    let u1 = u0 + f32(min(tx * TILE + TILE, params.width) - tx * TILE - 1u);
+    if u1 < 0.5 * w {
+        return box_touches(s, u0, u1, y0, y1);
+    }
+    return box_touches(s, u0, 0.5 * w, y0, y1) || box_touches(s, -0.5 * w, u1 - w, y0, y1);
+}
+
+// Whether some point of the box [x0, x1] x [y0, y1] of offsets from the
+// mean could get alpha >= MIN_ALPHA (see the header).
+fn box_touches(s: Splat2d, x0: f32, x1: f32, y0: f32, y1: f32) -> bool {
     let a = s.conic_a;
     let b = s.conic_b;
     let c = s.conic_c;
@@ -160,7 +235,7 @@ fn count_tiles(
     let total = box.z * box.w;
     var hits = 0u;
     for (var k = lid; k < total; k = k + LANES) {
-        if touches(s, box.x + k % box.z, box.y + k / box.z) {
+        if touches(s, (box.x + k % box.z) % params.tiles_x, box.y + k / box.z) {
             hits = hits + 1u;
         }
     }
@@ -198,7 +273,7 @@ fn emit(
         var hit = 0u;
         var tile = 0u;
         if k < total {
-            let tx = box.x + k % box.z;
+            let tx = (box.x + k % box.z) % params.tiles_x;
             let ty = box.y + k / box.z;
             tile = ty * params.tiles_x + tx;
             hit = select(0u, 1u, touches(s, tx, ty));

@@ -21,6 +21,13 @@
 //       offsets[r] + counts[r])), lane l taking slots l, l + 64, ..., then a
 //       fixed tree over the lanes; Gaussians without intersections get zeros.
 //
+// The equirectangular camera (params.wrap = W, its width; 0 for the pinhole,
+// which skips it) is periodic across: d.x is taken from the mean's periodic
+// image nearest to the pixel (wrapped into [-W/2, W/2), wrap_periodic in
+// common.wgsl), so a splat straddling the ±180° seam is drawn, and gets its
+// gradient, on both sides (splat_intersect bins it to the tiles of both).
+// The mean's gradient keeps its form: d(d.x)/d(mean.x) = -1 either way.
+//
 // Where alpha was clamped to MAX_ALPHA its derivative with respect to the
 // opacity and the Gaussian's falloff is zero, and the mean and conic get no
 // gradient from that pixel (the exact derivative of the clamp). The conic's
@@ -40,6 +47,10 @@ struct Params {
     tiles_x: u32,
     tiles: u32,         // rasterize_backward: tiles; sum_slots: Gaussians
     background: vec4<f32>, // rgb, w unused
+    wrap: u32,          // the period across in pixels: W for ERP, 0 for pinhole
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -167,7 +178,10 @@ fn rasterize_backward(
                 let mab = rec_mean_ab[j - 1u];
                 let crgb = rec_c_rgb[j - 1u];
                 let o = rec_opacity[j - 1u];
-                let d = centre - mab.xy;
+                var d = centre - mab.xy;
+                if params.wrap != 0u {
+                    d.x = wrap_periodic(d.x, f32(params.wrap));
+                }
                 let q = mab.z * d.x * d.x + 2.0 * mab.w * d.x * d.y + crgb.x * d.y * d.y;
                 let falloff = exp(-0.5 * q);
                 let raw = o * falloff;

@@ -12,6 +12,13 @@
 //               transmittance and one past the last composited position
 //               (relative to the tile's range start) per pixel.
 //
+// The equirectangular camera (params.wrap = W, its width; 0 for the pinhole,
+// which skips it) is periodic across: d.x is taken from the mean's periodic
+// image nearest to the pixel (wrapped into [-W/2, W/2), wrap_periodic in
+// common.wgsl), so a splat straddling the ±180° seam is drawn, and gets its
+// gradient, on both sides (splat_intersect bins it to the tiles of both).
+// The mean's gradient keeps its form: d(d.x)/d(mean.x) = -1 either way.
+//
 // Intersections reach a record through two indices: `isect_value[k]` is the
 // pre-sort emission index of sorted intersection k, `isect_gaussian[e]` the
 // Gaussian of emission e (the backward pass writes one gradient slot per
@@ -29,6 +36,10 @@ struct Params {
     tiles_x: u32,
     tiles: u32,
     background: vec4<f32>, // rgb, w unused
+    wrap: u32,          // the period across in pixels: W for ERP, 0 for pinhole
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -96,7 +107,10 @@ fn rasterize(
             for (var j = 0u; j < count; j = j + 1u) {
                 let mab = rec_mean_ab[j];
                 let crgb = rec_c_rgb[j];
-                let d = centre - mab.xy;
+                var d = centre - mab.xy;
+                if params.wrap != 0u {
+                    d.x = wrap_periodic(d.x, f32(params.wrap));
+                }
                 let q = mab.z * d.x * d.x + 2.0 * mab.w * d.x * d.y + crgb.x * d.y * d.y;
                 if q < 0.0 {
                     continue; // not positive definite here

@@ -12,6 +12,18 @@
 //! touch nothing. Within a tile the order is by depth, ties by Gaussian
 //! index.
 //!
+//! The equirectangular camera is periodic across ([`Camera::wrap`] = W;
+//! see [`crate::splat::types::CameraModel::Equirect`]): a splat's tile
+//! columns are those of its pixel columns `floor(mean - extent) ..=
+//! floor(mean + extent)` modulo W, one run or two joined across the seam
+//! (the box's `x0 + k` may pass `tiles_x`: its tile column is `(x0 + k) mod
+//! tiles_x`, so a Gaussian's tiles come row by row from `x0` on, around
+//! the seam), or every column when the runs meet or `2 extent >= W`; and
+//! the tile test measures the tile's pixel centres from the periodic image
+//! of the mean nearest to each ([`wrap_offset`]), as the rasterizer does,
+//! so it tests one box of offsets or two (a tile across the mean's
+//! antipode). The pinhole's arithmetic is not touched by any of it.
+//!
 //! Device plan, all in the caller's batches: depth keys and a stable radix
 //! sort of the N Gaussians by depth (32-bit keys, culled last); the tile
 //! count of each depth-ranked Gaussian; an exclusive scan of the counts; then
@@ -103,13 +115,43 @@ pub fn validate(splats: &[Splat2d], cam: &Camera) -> Result<()> {
     Ok(())
 }
 
+/// The representative of `d` modulo `period` in `[-period / 2, period /
+/// 2)`: a pixel's offset from the nearest periodic image of a splat's mean
+/// across an equirectangular image (`period` = W). Exact (the f64 offsets
+/// of f32 positions are far below 2^52): the division only guesses the
+/// period count, as `wrap_periodic` in `shaders/common.wgsl`.
+#[inline]
+pub fn wrap_offset(d: f64, period: f64) -> f64 {
+    let mut r = d - period * (d / period + 0.5).floor();
+    if r >= 0.5 * period {
+        r -= period;
+    }
+    if r < -0.5 * period {
+        r += period;
+    }
+    r
+}
+
+/// The tile column of column `k` of a tile box starting at `x0`: the box
+/// wraps around the seam of an equirectangular camera (for the pinhole
+/// `x0 + k < tiles_x`, so this is `x0 + k`).
+#[inline]
+pub fn box_column(x0: u32, k: u32, cam: &Camera) -> u32 {
+    (x0 + k) % cam.tiles_x()
+}
+
 /// The tiles within `mean ± extent` as (x0, y0, columns, rows), or None when
 /// the record touches nothing (culled, too faint to reach `MIN_ALPHA`
 /// anywhere, or off the image). In f32 exactly as the shader computes it
-/// (scaling by 1/16 is exact), so both paths test the same tiles.
+/// (scaling by 1/16 is exact), so both paths test the same tiles. For an
+/// equirectangular camera `x0 + columns` may pass `tiles_x`: column `k` of
+/// the box is tile column [`box_column`]`(x0, k)`.
 pub fn tile_box(s: &Splat2d, cam: &Camera) -> Option<[u32; 4]> {
     if is_culled(s) || s.opacity.is_nan() || s.opacity < MIN_ALPHA {
         return None;
+    }
+    if cam.wrap() != 0 {
+        return tile_box_wrapped(s, cam);
     }
     let inv = 1.0f32 / TILE as f32;
     let last = [(cam.tiles_x() - 1) as f32, (cam.tiles_y() - 1) as f32];
@@ -127,16 +169,76 @@ pub fn tile_box(s: &Splat2d, cam: &Camera) -> Option<[u32; 4]> {
     Some([a[0], a[1], b[0] - a[0] + 1, b[1] - a[1] + 1])
 }
 
+/// [`tile_box`] of an equirectangular camera, in f32 and i32 exactly as
+/// the shader's `tile_box_wrapped` (the module doc says what it is).
+fn tile_box_wrapped(s: &Splat2d, cam: &Camera) -> Option<[u32; 4]> {
+    let inv = 1.0f32 / TILE as f32;
+    let lo_y = (s.mean[1] - s.extent[1]) * inv;
+    let hi_y = (s.mean[1] + s.extent[1]) * inv;
+    let last_y = (cam.tiles_y() - 1) as f32;
+    if hi_y < 0.0 || lo_y >= last_y + 1.0 {
+        return None;
+    }
+    let y0 = lo_y.floor().max(0.0) as u32;
+    let rows = hi_y.floor().min(last_y) as u32 - y0 + 1;
+    let tiles_x = cam.tiles_x();
+    let all = Some([0, y0, tiles_x, rows]);
+    let w = cam.wrap() as i32;
+    if !(2.0 * s.extent[0] < cam.wrap() as f32) {
+        return all;
+    }
+    // Past 2^24 f32 has no fractions; the clamp keeps the conversion
+    // defined on the device (Rust's `as` saturates anyway).
+    let big = 16_777_216.0f32;
+    let pl = (s.mean[0] - s.extent[0]).floor().clamp(-big, big) as i32;
+    let ph = (s.mean[0] + s.extent[0]).floor().clamp(-big, big) as i32;
+    let n = ph - pl;
+    if n + 1 >= w {
+        return all;
+    }
+    let a = ((pl % w) + w) % w;
+    let b = a + n;
+    let ta = a as u32 / TILE;
+    if b < w {
+        return Some([ta, y0, b as u32 / TILE - ta + 1, rows]);
+    }
+    let tb = (b - w) as u32 / TILE;
+    if tb >= ta {
+        return all;
+    }
+    Some([ta, y0, tiles_x - ta + tb + 1, rows])
+}
+
 /// The tile test's terms in f64: (min of q over the tile's pixel centres
 /// minus the margin, q_max). The pair is binned when the first is at most
 /// the second. A conic that is not positive definite gives (-inf, q_max):
-/// such a pair is always kept (harmless; the rasterizer skips q < 0).
+/// such a pair is always kept (harmless; the rasterizer skips q < 0). For
+/// an equirectangular camera the centres are measured from the mean's
+/// nearest periodic image: one box of offsets, or two for a tile across
+/// the mean's antipode.
 pub fn tile_test(s: &Splat2d, cam: &Camera, tx: u32, ty: u32) -> (f64, f64) {
     let (mx, my) = (s.mean[0] as f64, s.mean[1] as f64);
     let x0 = (tx * TILE) as f64 + 0.5 - mx;
     let x1 = ((tx * TILE + TILE).min(cam.width)) as f64 - 0.5 - mx;
     let y0 = (ty * TILE) as f64 + 0.5 - my;
     let y1 = ((ty * TILE + TILE).min(cam.height)) as f64 - 0.5 - my;
+    if cam.wrap() == 0 {
+        return box_test(s, x0, x1, y0, y1);
+    }
+    let w = cam.wrap() as f64;
+    let u0 = wrap_offset(x0, w);
+    let u1 = u0 + ((tx * TILE + TILE).min(cam.width) - tx * TILE - 1) as f64;
+    if u1 < 0.5 * w {
+        return box_test(s, u0, u1, y0, y1);
+    }
+    let (near, q_max) = box_test(s, u0, 0.5 * w, y0, y1);
+    let (far, _) = box_test(s, -0.5 * w, u1 - w, y0, y1);
+    (near.min(far), q_max)
+}
+
+/// [`tile_test`] over the box `[x0, x1] x [y0, y1]` of offsets from the
+/// mean.
+fn box_test(s: &Splat2d, x0: f64, x1: f64, y0: f64, y1: f64) -> (f64, f64) {
     let (a, b, c) = (s.conic[0] as f64, s.conic[1] as f64, s.conic[2] as f64);
     let q_max = 2.0 * (s.opacity as f64 / MIN_ALPHA as f64).ln();
     if !(a > 0.0 && c > 0.0 && a * c - b * b > 0.0) {
@@ -165,14 +267,15 @@ pub fn touches(s: &Splat2d, cam: &Camera, tx: u32, ty: u32) -> bool {
     q_min <= q_max
 }
 
-/// The tiles one Gaussian touches, row-major within its tile box.
+/// The tiles one Gaussian touches, row-major within its tile box (from its
+/// `x0` on, around the seam where the box wraps).
 pub fn tiles_of(s: &Splat2d, cam: &Camera) -> Vec<u32> {
     let Some([x0, y0, w, h]) = tile_box(s, cam) else {
         return Vec::new();
     };
     let mut out = Vec::new();
     for ty in y0..y0 + h {
-        for tx in x0..x0 + w {
+        for tx in (0..w).map(|k| box_column(x0, k, cam)) {
             if touches(s, cam, tx, ty) {
                 out.push(ty * cam.tiles_x() + tx);
             }
@@ -363,7 +466,7 @@ fn params(n: u32, cam: &Camera, intersections: u32) -> Params {
         tiles_x: cam.tiles_x(),
         tiles_y: cam.tiles_y(),
         intersections,
-        _pad0: 0,
+        wrap: cam.wrap(),
         _pad1: 0,
     }
 }
@@ -574,15 +677,22 @@ pub mod cases {
     ///   one, opacity 0.999 (clamped to MAX_ALPHA), opacity 1.02 MIN_ALPHA,
     ///   a culled record, and a random one;
     /// - `stack`: large opaque (0.5..0.95) splats around the centre, deep
-    ///   enough that compositing stops early.
+    ///   enough that compositing stops early;
+    /// - `seam` (for an equirectangular camera, the ±180° seam at columns 0
+    ///   and `w`), in turn: a random splat straddling the seam (its mean
+    ///   within two standard deviations of it, either side), one exactly on
+    ///   it (mean 0, or the f32 just below `w`), a band an eighth to a half
+    ///   of the panorama wide (standard deviation; the widest reach all
+    ///   around: `2 extent >= w`), a wide one within two rows of a pole,
+    ///   and a random one (means in the margin too: outside `[0, w)`).
     pub fn splats(data: &str, n: u64, w: u32, h: u32, seed: u64) -> Result<Vec<Splat2d>> {
         let words = random_words(n * 10, seed);
         let unit = |i: usize, k: usize| (words[i * 10 + k] >> 8) as f32 / (1u32 << 24) as f32;
         let (wf, hf) = (w as f32, h as f32);
+        let top = (wf.min(hf) / 4.0).max(1.0);
+        let size = |u: f32| 0.3 * (top / 0.3).powf(u);
         let random = |i: usize| -> Splat2d {
             let mean = [(unit(i, 0) * 1.2 - 0.1) * wf, (unit(i, 1) * 1.2 - 0.1) * hf];
-            let top = (wf.min(hf) / 4.0).max(1.0);
-            let size = |u: f32| 0.3 * (top / 0.3).powf(u);
             let depth = 0.5 + (unit(i, 5) * 400.0).floor() / 8.0;
             let colour = [unit(i, 6), unit(i, 7), unit(i, 8)];
             let opacity = 0.05 + 0.9 * unit(i, 9);
@@ -634,6 +744,45 @@ pub mod cases {
                     }
                     s
                 }
+                "seam" => {
+                    let r = random(i);
+                    let rho = (unit(i, 4) - 0.5) * 1.8;
+                    let at = |s: &Splat2d, mean: [f32; 2], sigma: [f32; 2], rho: f32| {
+                        splat(mean, sigma, rho, s.depth, s.colour, s.opacity)
+                    };
+                    // Column x measured from the seam, put in [0, w).
+                    let on_image = |x: f32| if x < 0.0 { wf + x } else { x };
+                    match i % 5 {
+                        0 => {
+                            let sigma = [size(unit(i, 2)), size(unit(i, 3))];
+                            let x = on_image((unit(i, 0) - 0.5) * 4.0 * sigma[0]);
+                            at(&r, [x, unit(i, 1) * hf], sigma, rho)
+                        }
+                        1 => {
+                            let x = if words[i * 10] % 2 == 0 {
+                                0.0
+                            } else {
+                                f32::from_bits(wf.to_bits() - 1)
+                            };
+                            let sigma = [size(unit(i, 2)), size(unit(i, 3))];
+                            at(&r, [x, unit(i, 1) * hf], sigma, rho)
+                        }
+                        2 => {
+                            let sigma = [wf * (0.125 + 0.375 * unit(i, 2)), size(unit(i, 3))];
+                            at(&r, [unit(i, 0) * wf, unit(i, 1) * hf], sigma, rho)
+                        }
+                        3 => {
+                            let y = if words[i * 10] % 2 == 0 {
+                                2.0 * unit(i, 1)
+                            } else {
+                                hf - 2.0 * unit(i, 1)
+                            };
+                            let sigma = [wf * (0.0625 + 0.4375 * unit(i, 2)), size(unit(i, 3))];
+                            at(&r, [unit(i, 0) * wf, y], sigma, 0.2 * rho)
+                        }
+                        _ => r,
+                    }
+                }
                 "stack" => {
                     let mean = [
                         wf / 2.0 + (unit(i, 0) - 0.5) * 4.0,
@@ -672,11 +821,72 @@ pub mod cases {
     }
 
     /// Case inputs: (splats, camera, background) from `n`, `data`, `seed`
-    /// and the `width` / `height` keys.
+    /// and the `camera` / `width` / `height` keys ([`case_camera`]).
     pub fn inputs(case: &CaseSpec) -> Result<(Vec<Splat2d>, Camera, [f32; 3])> {
-        let cam = camera(case.u32_or("width", 37)?, case.u32_or("height", 23)?);
+        let cam = case_camera(case)?;
         let s = splats(&case.data, case.n, cam.width, cam.height, case.seed)?;
         Ok((s, cam, [0.2, 0.5, 0.8]))
+    }
+
+    /// The case's camera: `camera = "pinhole"` (the default) of `width x
+    /// height` (37 x 23 unless given), or `camera = "erp"`, an
+    /// equirectangular one of `height` rows (32 unless given) and `2 height`
+    /// columns (a `width` must be that), whose image wraps across.
+    pub fn case_camera(case: &CaseSpec) -> Result<Camera> {
+        match case.str_or("camera", "pinhole")? {
+            "pinhole" => Ok(camera(
+                case.u32_or("width", 37)?,
+                case.u32_or("height", 23)?,
+            )),
+            "erp" => {
+                let h = case.u32_or("height", 32)?;
+                let w = case.u32_or("width", 2 * h)?;
+                if w != 2 * h {
+                    return Err(Error::InvalidArgument(format!(
+                        "case '{}': an equirectangular camera is 2:1, not {w}x{h}",
+                        case.name
+                    )));
+                }
+                let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+                Ok(Camera::equirect(h, identity, [0.0; 3]))
+            }
+            other => Err(Error::InvalidArgument(format!(
+                "case '{}': unknown camera '{other}' (pinhole or erp)",
+                case.name
+            ))),
+        }
+    }
+
+    /// How many live splats are binned to some tile only through the
+    /// wrap of an equirectangular camera: a tile column their unwrapped
+    /// pixel columns `floor(mean ± extent)` do not reach (0 for a pinhole).
+    pub fn seam_crossings(splats: &[Splat2d], cam: &Camera) -> usize {
+        if cam.wrap() == 0 {
+            return 0;
+        }
+        splats
+            .iter()
+            .filter(|s| {
+                let lo = (s.mean[0] - s.extent[0]).floor() as f64;
+                let hi = (s.mean[0] + s.extent[0]).floor() as f64;
+                tiles_of(s, cam).iter().any(|&t| {
+                    let tx = t % cam.tiles_x();
+                    let first = (tx * TILE) as f64;
+                    let last = ((tx * TILE + TILE).min(cam.width) - 1) as f64;
+                    last < lo || first > hi
+                })
+            })
+            .count()
+    }
+
+    /// `["seams"]` when some splat is binned across the seam (a case's
+    /// `seams` claim), else none.
+    pub fn seams_verified(splats: &[Splat2d], cam: &Camera) -> Vec<&'static str> {
+        if seam_crossings(splats, cam) > 0 {
+            vec!["seams"]
+        } else {
+            Vec::new()
+        }
     }
 
     /// Whether pair (g, t) is on the tile test's boundary, where f32 and
@@ -735,7 +945,7 @@ pub mod cases {
     }
 
     pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-        case.allow(&["width", "height"])?;
+        case.allow(&["width", "height", "camera"])?;
         let (splats, cam, _) = inputs(case)?;
         let gpu = Compute::Gpu(ctx.clone());
         let got = bin(&gpu, &splats, &cam)?;
@@ -749,6 +959,7 @@ pub mod cases {
             compared: want.intersections() as u64 + want.tile_ranges.len() as u64,
             extreme_share: extreme_share(&splats, &cam),
             mismatch,
+            verified: seams_verified(&splats, &cam),
             ..Default::default()
         })
     }

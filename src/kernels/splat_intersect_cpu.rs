@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::splat_intersect::{is_culled, tile_box, touches, TileBins};
+use super::splat_intersect::{box_column, is_culled, tile_box, touches, TileBins};
 use crate::splat::types::{Camera, Splat2d};
 
 /// Depth-ranked Gaussians per rayon chunk of the tile pass: a chunk's
@@ -52,7 +52,7 @@ pub fn bin_cpu(splats: &[Splat2d], cam: &Camera) -> TileBins {
                 let before = tiles.len();
                 if let Some([x0, y0, w, h]) = tile_box(s, cam) {
                     for ty in y0..y0 + h {
-                        for tx in x0..x0 + w {
+                        for tx in (0..w).map(|k| box_column(x0, k, cam)) {
                             if touches(s, cam, tx, ty) {
                                 tiles.push(ty * tiles_x + tx);
                             }

@@ -21,8 +21,8 @@
 //! for lying outside a frustum, and Gaussians within the polar cap
 //! `sqrt(x² + z²) < ERP_POLE_CAP ρ` are culled (see [`ERP_POLE_CAP`]). The
 //! projected mean's x is in `[0, W)`; a splat whose box crosses the ±180°
-//! seam is drawn on the mean's side only (the binning and the rasterizer do
-//! not wrap): a known limitation, see [`CameraF64::erp_pixel`].
+//! seam is drawn on both sides of it (the binning and the rasterizer wrap
+//! the columns, see [`CameraModel::Equirect`]).
 //!
 //! The determinant of `Σ2d` is formed by Cauchy-Binet (the sum of the
 //! squared 2x2 minors of `J W M` plus the blur terms), a sum of
@@ -257,10 +257,9 @@ impl CameraF64 {
     ///
     /// The ±180° seam: `px` is put in `[0, W)` (θ = π, and f32 rounding
     /// just below it, give `W`, the same column as 0). A splat whose box
-    /// crosses the seam is drawn on the mean's side only, because the
-    /// binning and the rasterizer measure plain (not wrapped) distances to
-    /// the mean: a known limitation (the part beyond the seam is missing,
-    /// nothing is NaN). The shift is a constant, so the derivative is
+    /// crosses the seam is drawn on both sides: the binning and the
+    /// rasterizer measure each pixel from the mean's periodic image nearest
+    /// to it. The shift is a constant, so the derivative is
     /// [`Self::erp_jacobian`] everywhere.
     pub fn erp_pixel(&self, t: [f64; 3]) -> [f64; 2] {
         let [x, y, z] = t;

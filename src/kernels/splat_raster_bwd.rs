@@ -13,7 +13,11 @@
 //! `MIN_TRANSMITTANCE`, each division loses about one ulp). Then
 //! `∂α/∂opacity = G`, `∂α/∂q = -opacity G / 2` (both 0 where α was clamped
 //! to `MAX_ALPHA`), `∂q/∂conic = (dx², 2 dx dy, dy²)` (the stored `b`
-//! appears twice in q) and `∂q/∂mean = -2 conic d`.
+//! appears twice in q) and `∂q/∂mean = -2 conic d`. For the
+//! equirectangular camera `d.x` is the offset from the mean's periodic
+//! image nearest to the pixel (as the forward's), which leaves `∂d/∂mean =
+//! -1` and so this form unchanged: a splat straddling the ±180° seam gets
+//! its gradient from both sides.
 //!
 //! Deterministic without float atomics: the device sums each splat's 256
 //! per-pixel terms inside the tile's workgroup in a fixed order (16 pixels
@@ -25,7 +29,7 @@
 //! in f64.
 
 use super::splat_intersect::{self, DeviceBins, TileBins};
-use super::splat_raster_fwd::{alpha_at, validate_background};
+use super::splat_raster_fwd::{alpha_at_wrapped, offset_from, validate_background};
 use super::wgsl::splat_raster_bwd::{Params, SOURCE};
 use crate::error::{Error, Result};
 use crate::gpu::{fold_workgroups, Batch, Compute, TrackedBuffer, Vec4f};
@@ -48,6 +52,7 @@ fn pixel_terms(
     final_t: f32,
     last: u32,
     v: [f64; 3],
+    wrap: f64,
     mut add: impl FnMut(usize, [f64; 9]),
 ) {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
@@ -57,11 +62,11 @@ fn pixel_terms(
     let mut behind = [0.0f64; 3];
     for k in (0..(last as usize).min(ids.len())).rev() {
         let s = &splats[ids[k] as usize];
-        let alpha = alpha_at(s, x, y);
+        let alpha = alpha_at_wrapped(s, x, y, wrap);
         if alpha < MIN_ALPHA as f64 {
             continue;
         }
-        let (dx, dy) = (x - s.mean[0] as f64, y - s.mean[1] as f64);
+        let (dx, dy) = offset_from(s, x, y, wrap);
         let (a, b, c) = (s.conic[0] as f64, s.conic[1] as f64, s.conic[2] as f64);
         let one_minus = 1.0 - alpha;
         t /= one_minus;
@@ -135,6 +140,7 @@ pub fn rasterize_backward_reference_f64(
                         out.final_transmittance[p],
                         out.last_contributor[p],
                         v,
+                        cam.wrap() as f64,
                         |k, g| {
                             for f in 0..9 {
                                 acc[k][f] += g[f];
@@ -276,6 +282,10 @@ pub fn record(
         tiles_x: cam.tiles_x(),
         tiles,
         background: Vec4f([background[0], background[1], background[2], 0.0]),
+        wrap: cam.wrap(),
+        _pad0: 0,
+        _pad1: 0,
+        _pad2: 0,
     };
     batch.dispatch(
         &*ctx.kernel(SHADER, SOURCE, "rasterize_backward")?,
@@ -316,7 +326,7 @@ pub mod cases {
 
     use crate::gpu::GpuContext;
     use crate::kernels::conformance::{random_words, CaseReport, CaseSpec};
-    use crate::kernels::splat_intersect::cases::{extreme_share, inputs};
+    use crate::kernels::splat_intersect::cases::{extreme_share, inputs, seams_verified};
 
     /// A deterministic dL/dimage in [-1, 1].
     pub fn v_image(cam: &Camera, seed: u64) -> Vec<f32> {
@@ -360,7 +370,7 @@ pub mod cases {
     }
 
     pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-        case.allow(&["width", "height"])?;
+        case.allow(&["width", "height", "camera"])?;
         let (splats, cam, bg) = inputs(case)?;
         let v = v_image(&cam, case.seed ^ 0x5EED);
         let gpu = Compute::Gpu(ctx.clone());
@@ -382,6 +392,7 @@ pub mod cases {
             compared: 9 * splats.len() as u64,
             extreme_share: extreme_share(&splats, &cam),
             mismatch,
+            verified: seams_verified(&splats, &cam),
             ..Default::default()
         })
     }

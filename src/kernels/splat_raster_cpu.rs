@@ -34,10 +34,16 @@
 //! widened by a fraction of a pixel. A conic too close to singular for the
 //! interval to be trusted (`b² > BAND_RHO2 a c`, or not positive definite)
 //! tests every pixel of the row, as the reference does.
+//!
+//! An equirectangular camera's offsets wrap (`d.x` from the mean's nearest
+//! periodic image, [`wrap_offset`], as the references): each pixel's `dx`
+//! is the reference's own expression, and a tile's columns are split into
+//! the runs measured from one image each, whose row intervals are solved
+//! around that image.
 
 use rayon::prelude::*;
 
-use super::splat_intersect::TileBins;
+use super::splat_intersect::{wrap_offset, TileBins};
 use crate::splat::types::{
     Camera, RasterOutput, Splat2d, Splat2dGrad, MAX_ALPHA, MIN_ALPHA, MIN_TRANSMITTANCE, TILE,
 };
@@ -111,9 +117,10 @@ impl Rec {
 
     /// The columns `[lo, hi)` within `[x0, x1)` of the row at offset `dy`
     /// from the mean where `q` may be at most `cut` (the whole range when
-    /// the splat is not banded).
+    /// the splat is not banded), measuring from the mean's image at `mx`
+    /// (the mean itself, or for a wrapping camera a periodic image of it).
     #[inline]
-    fn columns(&self, dy: f64, x0: u32, x1: u32) -> (u32, u32) {
+    fn columns(&self, mx: f64, dy: f64, x0: u32, x1: u32) -> (u32, u32) {
         if !self.banded {
             return (x0, x1);
         }
@@ -125,7 +132,7 @@ impl Rec {
         }
         let half = disc.sqrt() * self.inv_a;
         // Pixel px's centre is px + 0.5.
-        let centre = self.mx - self.b * dy * self.inv_a - 0.5;
+        let centre = mx - self.b * dy * self.inv_a - 0.5;
         let slack = BAND_PIXEL_ABS + BAND_PIXEL_REL * (centre.abs() + half);
         let lo = (centre - half - slack).ceil().max(x0 as f64);
         let hi = (centre + half + slack).floor() + 1.0;
@@ -135,6 +142,50 @@ impl Rec {
             return (x0, x0);
         }
         (lo as u32, hi as u32)
+    }
+
+    /// The offset of column `px`'s centre from the mean, as the reference
+    /// forms it: for a wrapping camera (`wrap` > 0) from the mean's nearest
+    /// periodic image.
+    #[inline(always)]
+    fn dx(&self, px: u32, wrap: f64) -> f64 {
+        let dx = (px as f64 + 0.5) - self.mx;
+        if wrap > 0.0 {
+            wrap_offset(dx, wrap)
+        } else {
+            dx
+        }
+    }
+
+    /// The columns `[x0, x1)` of a tile by the periodic image of the mean
+    /// their offsets are measured from, as `(image x, first, end)`: one run
+    /// for a camera that does not wrap (`wrap` 0: the mean itself) or a
+    /// tile on one side of the mean's antipode, two for a tile across it
+    /// (the offsets grow by one a column and drop by `wrap` there). The
+    /// split is found on the reference's own offsets, so each pixel is in
+    /// the run of the image it is measured from; the images only place the
+    /// row intervals, whose slack covers their rounding.
+    #[inline]
+    fn runs(&self, wrap: f64, x0: u32, x1: u32) -> ([(f64, u32, u32); 2], usize) {
+        if !(wrap > 0.0) || x1 <= x0 {
+            return ([(self.mx, x0, x1); 2], 1);
+        }
+        let first = self.dx(x0, wrap);
+        let image = (x0 as f64 + 0.5) - first;
+        let jumped = |px: u32| self.dx(px, wrap) < first;
+        // The antipode is at image + wrap / 2; then settle on the offsets.
+        let guess = (image + 0.5 * wrap - 0.5).ceil();
+        let mut split = guess.clamp(x0 as f64 + 1.0, x1 as f64) as u32;
+        while split > x0 + 1 && jumped(split - 1) {
+            split -= 1;
+        }
+        while split < x1 && !jumped(split) {
+            split += 1;
+        }
+        if split >= x1 {
+            return ([(image, x0, x1); 2], 1);
+        }
+        ([(image, x0, split), (image + wrap, split, x1)], 2)
     }
 
     /// `q` at (dx, dy), `cdd` being `c dy dy`, as the reference forms it.
@@ -158,6 +209,8 @@ struct TileRect {
     x1: u32,
     y0: u32,
     y1: u32,
+    /// The camera's period across ([`Camera::wrap`]; 0: none).
+    wrap: f64,
 }
 
 impl TileRect {
@@ -168,6 +221,7 @@ impl TileRect {
             x1: ((tx + 1) * TILE).min(cam.width),
             y0: ty * TILE,
             y1: ((ty + 1) * TILE).min(cam.height),
+            wrap: cam.wrap() as f64,
         }
     }
 
@@ -295,40 +349,43 @@ fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRec
         if remaining == 0 {
             break;
         }
+        let (runs, n_runs) = s.runs(rect.wrap, rect.x0, rect.x1);
         for (r, alive_r) in alive.iter_mut().enumerate().take(rows) {
             if *alive_r == 0 {
                 continue;
             }
             let y = (rect.y0 + r as u32) as f64 + 0.5;
             let dy = y - s.my;
-            let (lo, hi) = s.columns(dy, rect.x0, rect.x1);
             let cdd = s.c * dy * dy;
-            for px in lo..hi {
-                let i = r * SIDE + (px - rect.x0) as usize;
-                if done[i] {
-                    continue;
+            for &(mx, x0, x1) in &runs[..n_runs] {
+                let (lo, hi) = s.columns(mx, dy, x0, x1);
+                for px in lo..hi {
+                    let i = r * SIDE + (px - rect.x0) as usize;
+                    if done[i] {
+                        continue;
+                    }
+                    let dx = s.dx(px, rect.wrap);
+                    let q = s.q(dx, dy, cdd);
+                    if s.skips(q) {
+                        continue;
+                    }
+                    let alpha = (s.opacity * (-0.5 * q).exp()).min(MAX_ALPHA as f64);
+                    if alpha < MIN_ALPHA as f64 {
+                        continue;
+                    }
+                    let t_next = t[i] * (1.0 - alpha);
+                    if t_next < MIN_TRANSMITTANCE as f64 {
+                        done[i] = true;
+                        *alive_r -= 1;
+                        remaining -= 1;
+                        continue;
+                    }
+                    for (acc, &colour) in rgb[i].iter_mut().zip(&s.colour) {
+                        *acc += colour * alpha * t[i];
+                    }
+                    t[i] = t_next;
+                    last[i] = k as u32 + 1;
                 }
-                let dx = (px as f64 + 0.5) - s.mx;
-                let q = s.q(dx, dy, cdd);
-                if s.skips(q) {
-                    continue;
-                }
-                let alpha = (s.opacity * (-0.5 * q).exp()).min(MAX_ALPHA as f64);
-                if alpha < MIN_ALPHA as f64 {
-                    continue;
-                }
-                let t_next = t[i] * (1.0 - alpha);
-                if t_next < MIN_TRANSMITTANCE as f64 {
-                    done[i] = true;
-                    *alive_r -= 1;
-                    remaining -= 1;
-                    continue;
-                }
-                for (acc, &colour) in rgb[i].iter_mut().zip(&s.colour) {
-                    *acc += colour * alpha * t[i];
-                }
-                t[i] = t_next;
-                last[i] = k as u32 + 1;
             }
         }
     }
@@ -456,20 +513,26 @@ fn backward_tile(
     for k in (0..tile_last).rev() {
         let s = &recs[k];
         let mut sum = [0.0f64; 9];
+        let (runs, n_runs) = s.runs(rect.wrap, rect.x0, rect.x1);
         for (r, &row_last_r) in row_last.iter().enumerate().take(rows) {
             if k >= row_last_r {
                 continue;
             }
             let y = (rect.y0 + r as u32) as f64 + 0.5;
             let dy = y - s.my;
-            let (lo, hi) = s.columns(dy, rect.x0, rect.x1);
             let cdd = s.c * dy * dy;
-            for px in lo..hi {
+            // The row's pixels in ascending order (the reference's summing
+            // order), run by run.
+            let pixels = runs[..n_runs].iter().flat_map(|&(mx, x0, x1)| {
+                let (lo, hi) = s.columns(mx, dy, x0, x1);
+                lo..hi
+            });
+            for px in pixels {
                 let i = r * SIDE + (px - rect.x0) as usize;
                 if k >= last[i] as usize {
                     continue;
                 }
-                let dx = (px as f64 + 0.5) - s.mx;
+                let dx = s.dx(px, rect.wrap);
                 let q = s.q(dx, dy, cdd);
                 if s.skips(q) {
                     continue;

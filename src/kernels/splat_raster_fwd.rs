@@ -11,6 +11,11 @@
 //! needs the final `T` and the last composited position (one past it,
 //! relative to the tile's range start: 0 when nothing was composited).
 //!
+//! For the equirectangular camera `d.x` is the offset from the mean's
+//! periodic image nearest to the pixel ([`wrap_offset`] into `[-W/2,
+//! W/2)`, W = [`Camera::wrap`]), so a splat straddling the ±180° seam is
+//! drawn on both sides; the pinhole's `d` is untouched.
+//!
 //! The device runs one 16 x 16 workgroup per tile (folded past 65,535
 //! tiles), loading the tile's records into workgroup memory 256 at a time;
 //! the workgroup stops loading when all its pixels are done. A pixel loops
@@ -18,7 +23,7 @@
 //! per invocation) a tile may hold at most about 65 k intersections; real
 //! GPUs have no such limit.
 
-use super::splat_intersect::{self, DeviceBins, TileBins};
+use super::splat_intersect::{self, wrap_offset, DeviceBins, TileBins};
 use super::wgsl::splat_raster_fwd::{Params, SOURCE};
 use crate::error::{Error, Result};
 use crate::gpu::{fold_workgroups, Batch, Compute, TrackedBuffer, Vec4f};
@@ -37,9 +42,28 @@ pub struct RasterF64 {
 }
 
 /// Alpha of splat `s` at pixel centre (x, y) before the `MIN_ALPHA` skip:
-/// `min(MAX_ALPHA, opacity exp(-q / 2))`, or 0 where `q < 0`.
+/// `min(MAX_ALPHA, opacity exp(-q / 2))`, or 0 where `q < 0` (a pinhole
+/// camera's: [`alpha_at_wrapped`] with no wrap).
 pub fn alpha_at(s: &Splat2d, x: f64, y: f64) -> f64 {
-    let (dx, dy) = (x - s.mean[0] as f64, y - s.mean[1] as f64);
+    alpha_at_wrapped(s, x, y, 0.0)
+}
+
+/// The offset of pixel centre (x, y) from the mean of `s`: for `wrap > 0`
+/// (an equirectangular camera's W) from the periodic image of the mean
+/// nearest to it.
+#[inline]
+pub fn offset_from(s: &Splat2d, x: f64, y: f64, wrap: f64) -> (f64, f64) {
+    let mut dx = x - s.mean[0] as f64;
+    if wrap > 0.0 {
+        dx = wrap_offset(dx, wrap);
+    }
+    (dx, y - s.mean[1] as f64)
+}
+
+/// [`alpha_at`] for a camera whose image wraps across every `wrap` pixels
+/// (0: none).
+pub fn alpha_at_wrapped(s: &Splat2d, x: f64, y: f64, wrap: f64) -> f64 {
+    let (dx, dy) = offset_from(s, x, y, wrap);
     let (a, b, c) = (s.conic[0] as f64, s.conic[1] as f64, s.conic[2] as f64);
     let q = a * dx * dx + 2.0 * b * dx * dy + c * dy * dy;
     if q < 0.0 {
@@ -50,7 +74,7 @@ pub fn alpha_at(s: &Splat2d, x: f64, y: f64) -> f64 {
 
 /// Composite `ids` (front to back) at pixel (px, py): (colour with the
 /// background, final transmittance, one past the last composited position
-/// in `ids`).
+/// in `ids`). A pinhole camera's: [`composite_pixel_wrapped`] with no wrap.
 pub fn composite_pixel(
     splats: &[Splat2d],
     ids: &[u32],
@@ -58,13 +82,26 @@ pub fn composite_pixel(
     py: u32,
     background: [f32; 3],
 ) -> ([f64; 3], f64, u32) {
+    composite_pixel_wrapped(splats, ids, px, py, background, 0.0)
+}
+
+/// [`composite_pixel`] for a camera whose image wraps across every `wrap`
+/// pixels ([`Camera::wrap`]; 0: none).
+pub fn composite_pixel_wrapped(
+    splats: &[Splat2d],
+    ids: &[u32],
+    px: u32,
+    py: u32,
+    background: [f32; 3],
+    wrap: f64,
+) -> ([f64; 3], f64, u32) {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let mut t = 1.0f64;
     let mut c = [0.0f64; 3];
     let mut last = 0u32;
     for (k, &g) in ids.iter().enumerate() {
         let s = &splats[g as usize];
-        let alpha = alpha_at(s, x, y);
+        let alpha = alpha_at_wrapped(s, x, y, wrap);
         if alpha < MIN_ALPHA as f64 {
             continue;
         }
@@ -93,6 +130,7 @@ pub fn rasterize_reference_f64(
 ) -> RasterF64 {
     use rayon::prelude::*;
     let (w, h) = (cam.width, cam.height);
+    let wrap = cam.wrap() as f64;
     let rows: Vec<(Vec<f64>, Vec<f64>, Vec<u32>)> = (0..h)
         .into_par_iter()
         .map(|py| {
@@ -103,8 +141,14 @@ pub fn rasterize_reference_f64(
             );
             for px in 0..w {
                 let tile = (py / TILE) * cam.tiles_x() + px / TILE;
-                let (c, t, last) =
-                    composite_pixel(splats, bins.tile(tile as usize), px, py, background);
+                let (c, t, last) = composite_pixel_wrapped(
+                    splats,
+                    bins.tile(tile as usize),
+                    px,
+                    py,
+                    background,
+                    wrap,
+                );
                 row.0.extend_from_slice(&c);
                 row.1.push(t);
                 row.2.push(last);
@@ -202,6 +246,10 @@ pub fn record(
             tiles_x: cam.tiles_x(),
             tiles: bins.tiles,
             background: Vec4f([background[0], background[1], background[2], 0.0]),
+            wrap: cam.wrap(),
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
         },
         &[
             splats.as_entire_binding(),
@@ -226,7 +274,7 @@ pub mod cases {
 
     use crate::gpu::GpuContext;
     use crate::kernels::conformance::{CaseReport, CaseSpec};
-    use crate::kernels::splat_intersect::cases::{extreme_share, inputs};
+    use crate::kernels::splat_intersect::cases::{extreme_share, inputs, seams_verified};
 
     /// Image channels within this of the reference (f32 against f64 over a
     /// few hundred composited splats).
@@ -239,10 +287,22 @@ pub mod cases {
     /// (relative) of MIN_ALPHA, or a transmittance within 1e-4 of
     /// MIN_TRANSMITTANCE.
     pub fn borderline_pixel(splats: &[Splat2d], ids: &[u32], px: u32, py: u32) -> bool {
+        borderline_pixel_wrapped(splats, ids, px, py, 0.0)
+    }
+
+    /// [`borderline_pixel`] for a camera whose image wraps every `wrap`
+    /// pixels (0: none).
+    pub fn borderline_pixel_wrapped(
+        splats: &[Splat2d],
+        ids: &[u32],
+        px: u32,
+        py: u32,
+        wrap: f64,
+    ) -> bool {
         let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
         let mut t = 1.0f64;
         for &g in ids {
-            let alpha = alpha_at(&splats[g as usize], x, y);
+            let alpha = alpha_at_wrapped(&splats[g as usize], x, y, wrap);
             if (alpha - MIN_ALPHA as f64).abs() <= 1e-5 * MIN_ALPHA as f64 {
                 return true;
             }
@@ -299,7 +359,8 @@ pub mod cases {
             }
             let (px, py) = (i as u32 % cam.width, i as u32 / cam.width);
             let tile = (py / TILE) * cam.tiles_x() + px / TILE;
-            if borderline_pixel(splats, bins.tile(tile as usize), px, py) {
+            if borderline_pixel_wrapped(splats, bins.tile(tile as usize), px, py, cam.wrap() as f64)
+            {
                 skipped += 1;
                 continue;
             }
@@ -320,7 +381,7 @@ pub mod cases {
     }
 
     pub(crate) fn conformance_case(ctx: &Arc<GpuContext>, case: &CaseSpec) -> Result<CaseReport> {
-        case.allow(&["width", "height"])?;
+        case.allow(&["width", "height", "camera"])?;
         let (splats, cam, bg) = inputs(case)?;
         let gpu = Compute::Gpu(ctx.clone());
         // The reference composites the device's own bins (splat_intersect
@@ -343,6 +404,7 @@ pub mod cases {
             compared: 5 * cam.pixels() as u64,
             extreme_share: extreme_share(&splats, &cam),
             mismatch,
+            verified: seams_verified(&splats, &cam),
             ..Default::default()
         })
     }

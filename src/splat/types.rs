@@ -55,6 +55,18 @@ pub enum CameraModel {
     /// A full 360° x 180° equirectangular panorama (CONVENTIONS.md): the
     /// longitude `atan2(x, z)` across, the latitude down from the top row.
     /// `width` must be `2 * height`; `fx`, `fy`, `cx`, `cy` are unused.
+    ///
+    /// The image is periodic across: column `W` is column 0 (the ±180°
+    /// seam). The projection keeps a splat's mean in `[0, W)`; binning and
+    /// rasterization measure every pixel from the periodic image of the mean
+    /// nearest to it (`dx` wrapped into `[-W/2, W/2)`, [`Camera::wrap`]), so
+    /// a splat straddling the seam is drawn on both sides and its gradient
+    /// flows from both. A splat's tile columns are `mean ± extent` taken
+    /// modulo `W` (up to two runs, or every column once `2 extent >= W`).
+    /// Near the poles nothing special is needed: the projection's extent
+    /// comes from the exact Jacobian, whose longitude row grows as
+    /// `1 / cos(latitude)`, so polar splats are wide and cover the columns
+    /// (all of them, close enough to a pole) they reach.
     Equirect,
 }
 
@@ -119,6 +131,17 @@ impl Camera {
             *qi = r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + t[i];
         }
         q
+    }
+
+    /// The period of the image across, in pixels: `width` for the
+    /// equirectangular camera (the ±180° seam joins its columns `W - 1` and
+    /// 0), 0 for the pinhole (no wrap). The binning and rasterization
+    /// kernels take it in their uniforms as `wrap`.
+    pub fn wrap(&self) -> u32 {
+        match self.model {
+            CameraModel::Pinhole => 0,
+            CameraModel::Equirect => self.width,
+        }
     }
 
     pub fn tiles_x(&self) -> u32 {
