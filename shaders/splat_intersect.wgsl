@@ -124,7 +124,7 @@ fn tile_box_wrapped(s: Splat2d) -> vec4<u32> {
     let rows = u32(min(floor(hi_y), last_y)) - y0 + 1u;
     let all = vec4<u32>(0u, y0, params.tiles_x, rows);
     let w = i32(params.wrap);
-    if !(2.0 * s.extent_x < f32(params.wrap)) {
+    if 2.0 * s.extent_x >= f32(params.wrap) {
         return all;
     }
     let big = 16777216.0;

@@ -20,6 +20,8 @@
 //! (the `ERP` cases of splat_intersect, splat_raster_fwd and
 //! splat_raster_bwd).
 
+#![allow(clippy::needless_range_loop)] // per-axis checks read best indexed
+
 mod common;
 
 use omnisplat::gpu::Compute;

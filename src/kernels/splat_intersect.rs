@@ -184,7 +184,7 @@ fn tile_box_wrapped(s: &Splat2d, cam: &Camera) -> Option<[u32; 4]> {
     let tiles_x = cam.tiles_x();
     let all = Some([0, y0, tiles_x, rows]);
     let w = cam.wrap() as i32;
-    if !(2.0 * s.extent[0] < cam.wrap() as f32) {
+    if 2.0 * s.extent[0] >= cam.wrap() as f32 {
         return all;
     }
     // Past 2^24 f32 has no fractions; the clamp keeps the conversion
@@ -759,7 +759,7 @@ pub mod cases {
                             at(&r, [x, unit(i, 1) * hf], sigma, rho)
                         }
                         1 => {
-                            let x = if words[i * 10] % 2 == 0 {
+                            let x = if words[i * 10].is_multiple_of(2) {
                                 0.0
                             } else {
                                 f32::from_bits(wf.to_bits() - 1)
@@ -772,7 +772,7 @@ pub mod cases {
                             at(&r, [unit(i, 0) * wf, unit(i, 1) * hf], sigma, rho)
                         }
                         3 => {
-                            let y = if words[i * 10] % 2 == 0 {
+                            let y = if words[i * 10].is_multiple_of(2) {
                                 2.0 * unit(i, 1)
                             } else {
                                 hf - 2.0 * unit(i, 1)

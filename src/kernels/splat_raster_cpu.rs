@@ -167,7 +167,7 @@ impl Rec {
     /// row intervals, whose slack covers their rounding.
     #[inline]
     fn runs(&self, wrap: f64, x0: u32, x1: u32) -> ([(f64, u32, u32); 2], usize) {
-        if !(wrap > 0.0) || x1 <= x0 {
+        if wrap <= 0.0 || x1 <= x0 {
             return ([(self.mx, x0, x1); 2], 1);
         }
         let first = self.dx(x0, wrap);
