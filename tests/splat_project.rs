@@ -917,8 +917,9 @@ fn erp_camera_must_be_two_to_one() {
     }
 }
 
-/// An equirectangular view renders through the unchanged binning and
-/// rasterizer (they work in pixels): a red Gaussian straight ahead lights
+/// An equirectangular view renders through the binning and rasterizer
+/// (they work in pixels, wrapping across the seam: `tests/splat_seam.rs`
+/// checks that side of it): a red Gaussian straight ahead lights
 /// the centre of the image, a green one at θ = 90° the pixel three
 /// quarters across, a blue one behind-left (θ = -170°) the pixels near the
 /// left edge, and the image is finite everywhere. On every device.
