@@ -384,11 +384,15 @@ fn sh_basis(degree: u32, d: vec3<f32>) -> array<f32, 16> {
 // The representative of d modulo `period` in [-period / 2, period / 2): the
 // offset of a pixel from the nearest periodic image of a splat's mean across
 // an equirectangular image (period W; splat_intersect and splat_raster_*).
-// Exact for |d| < 2^24 whatever the division's rounding (WGSL allows 2.5
-// ulp): the division only guesses the period count k, d - k period is then
-// exact (k period is an integer, d's ulp at most 1), and the two steps move
-// a guess one period off into the half-open range, so the device picks the
-// same image as the host's f64 `wrap_offset` for the same d.
+// The division (WGSL allows it 2.5 ulp) only guesses the period count k;
+// for |d| < 2^24, d - k period is exact (k period is an integer, d's ulp at
+// most 1) and the two steps bring a guess one period off into the half-open
+// range, so the result is d's exact representative, as the host's f64
+// `wrap_offset` finds it. The one exception is within an ulp of the
+// antipode (|result| next to period / 2, just below a power of two), where
+// a wrong guess rounds and may land on the other image: there the nearest
+// image changes anyway (a splat that reaches that far is discontinuous at
+// its antipode whichever image a pixel takes).
 fn wrap_periodic(d: f32, period: f32) -> f32 {
     var r = d - period * floor(d / period + 0.5);
     if r >= 0.5 * period {
