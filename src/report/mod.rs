@@ -617,7 +617,8 @@ impl Builder<'_> {
             };
             return vec![self.missing("The render grid", why)];
         }
-        match renders::copy_renders(columns, self.dir, RENDER_VIEWS) {
+        let mut blocks = match renders::copy_renders(columns, self.dir, RENDER_VIEWS, renders::DIR)
+        {
             Ok(grid) => {
                 for row in &grid.rows {
                     self.figures.extend(row.cells.iter().flatten().cloned());
@@ -634,6 +635,63 @@ impl Builder<'_> {
                 ]
             }
             Err(e) => vec![self.missing("The render grid", e)],
+        };
+        blocks.extend(self.panorama_renders());
+        blocks
+    }
+
+    /// The held-out panoramas as each training renders them (on the cube
+    /// faces or on the panoramas), and crops at the F | R face boundary,
+    /// where a training on faces shows its seam.
+    fn panorama_renders(&mut self) -> Vec<Block> {
+        let old = self.dir.join(renders::PANORAMA_DIR);
+        let columns = if self.info.done("train").is_some() {
+            renders::panorama_columns(&self.stage_dir("train"))
+        } else {
+            Vec::new()
+        };
+        if columns.is_empty() {
+            // No copies from an earlier report shown as this run's.
+            if old.is_dir() {
+                if let Err(e) = std::fs::remove_dir_all(&old) {
+                    return vec![self.missing("The panorama grid", Error::io(&old, e))];
+                }
+            }
+            return Vec::new();
+        }
+        let grid = renders::copy_renders(columns, self.dir, RENDER_VIEWS, renders::PANORAMA_DIR)
+            .and_then(|g| {
+                let crops = renders::boundary_crops(&g, self.dir, renders::PANORAMA_DIR)?;
+                Ok((g, crops))
+            });
+        match grid {
+            Ok((grid, crops)) => {
+                for g in [&grid, &crops] {
+                    for row in &g.rows {
+                        self.figures.extend(row.cells.iter().flatten().cloned());
+                    }
+                }
+                vec![
+                    Block::Note {
+                        text: format!(
+                            "{} held-out panoramas rendered as ERP by each training, on the cube faces \
+                             or on the panoramas themselves, beside the ground truth.",
+                            grid.rows.len()
+                        ),
+                        problem: false,
+                    },
+                    Block::Renders(grid),
+                    Block::Note {
+                        text: "The same panoramas around longitude 45°, where the F and R cube faces \
+                               meet (an eighth of the width, the middle half of the rows, ×3): a \
+                               training on faces shows its face boundary here, one on panoramas has none."
+                            .into(),
+                        problem: false,
+                    },
+                    Block::Renders(crops),
+                ]
+            }
+            Err(e) => vec![self.missing("The panorama grid", e)],
         }
     }
 

@@ -25,6 +25,8 @@ pub struct RenderRow {
 
 /// The folder under the report folder that the copies go to.
 pub const DIR: &str = "renders";
+/// The same for the held-out panoramas (and their face-boundary crops).
+pub const PANORAMA_DIR: &str = "renders_erp";
 
 /// A file name that is one plain path component (letters, digits, `-_.`,
 /// not starting with a dot): what a run's own names become on disk here.
@@ -94,13 +96,88 @@ fn subfolders(dir: &Path) -> Vec<(String, PathBuf)> {
     v
 }
 
-/// The held-out render folders of the run's train stage: `<variant>/test`.
+/// The held-out render folders of the run's train stage: `<variant>/test`
+/// of the trainings on cube faces (a `<variant>_erp` training's held-out
+/// views are panoramas: [`panorama_columns`]).
 pub fn train_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
     subfolders(train_dir)
         .into_iter()
+        .filter(|(v, _)| !v.ends_with("_erp"))
         .map(|(v, p)| (v, p.join("test")))
         .filter(|(_, t)| t.is_dir())
         .collect()
+}
+
+/// The held-out panoramas of the run's train stage, rendered as ERP by
+/// every training: `<variant>/test_erp` of those on the cube faces,
+/// `<variant>_erp/test` of those on the panoramas.
+pub fn panorama_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
+    subfolders(train_dir)
+        .into_iter()
+        .filter_map(|(v, p)| {
+            if v.ends_with("_erp") {
+                Some((format!("{v} (on panoramas)"), p.join("test")))
+            } else {
+                Some((format!("{v} (on faces)"), p.join("test_erp")))
+            }
+        })
+        .filter(|(_, t)| t.is_dir())
+        .collect()
+}
+
+/// The longitude where the F and R cube faces meet, 45°: a seam of a
+/// training on faces shows there.
+const BOUNDARY_LONGITUDE_DEG: f64 = 45.0;
+
+/// Crops of every cell of `grid` (panoramas) around the F | R face
+/// boundary: an eighth of the width centred on longitude 45°, the middle
+/// half of the rows (where the boundary is a vertical line), scaled ×3
+/// (nearest), written under `report_dir/<sub>/crops/`.
+pub fn boundary_crops(grid: &RenderGrid, report_dir: &Path, sub: &str) -> Result<RenderGrid> {
+    let crop = |rel: &str| -> Result<String> {
+        let from = report_dir.join(rel);
+        let img = crate::io::image::load_image(&from)?;
+        let (w, h) = (img.width, img.height);
+        let centre = ((BOUNDARY_LONGITUDE_DEG / 360.0 + 0.5) * w as f64).round() as i64;
+        let half = (w as i64 / 16).max(1);
+        let (y0, y1) = (h / 4, (3 * h / 4).max(h / 4 + 1).min(h));
+        const SCALE: u32 = 3;
+        let cw = 2 * half as u32;
+        let ch = y1 - y0;
+        let mut pixels = Vec::with_capacity((cw * ch * SCALE * SCALE) as usize);
+        for y in 0..ch * SCALE {
+            for x in 0..cw * SCALE {
+                // Columns wrap (a panorama is periodic across).
+                let sx = (centre - half + (x / SCALE) as i64).rem_euclid(w as i64) as u32;
+                pixels.push(img.pixels[((y0 + y / SCALE) * w + sx) as usize]);
+            }
+        }
+        let out = crate::io::image::PackedImage::new(cw * SCALE, ch * SCALE, pixels);
+        let rel_out = rel.replacen(&format!("{sub}/"), &format!("{sub}/crops/"), 1);
+        let to = report_dir.join(&rel_out);
+        let parent = to.parent().expect("a file in a folder");
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        crate::io::image::save_png(&to, &out)?;
+        Ok(rel_out)
+    };
+    let rows = grid
+        .rows
+        .iter()
+        .map(|r| {
+            Ok(RenderRow {
+                view: r.view.clone(),
+                cells: r
+                    .cells
+                    .iter()
+                    .map(|c| c.as_deref().map(crop).transpose())
+                    .collect::<Result<_>>()?,
+            })
+        })
+        .collect::<Result<_>>()?;
+    Ok(RenderGrid {
+        columns: grid.columns.clone(),
+        rows,
+    })
 }
 
 /// The held-out render folders of a sweep: `<variant>/seed_<s>/test` of
@@ -125,11 +202,13 @@ pub fn sweep_columns(sweep_dir: &Path) -> Vec<(String, PathBuf)> {
 
 /// Copy up to `max_views` views (evenly spread over the held-out ones) of
 /// every variant's render folder in `columns` (variant, `.../test`), and
-/// their ground truth (`test/gt` of the first), into `report_dir/renders/`.
+/// their ground truth (`test/gt` of the first), into `report_dir/<sub>/`
+/// ([`DIR`] or [`PANORAMA_DIR`]).
 pub fn copy_renders(
     mut columns: Vec<(String, PathBuf)>,
     report_dir: &Path,
     max_views: usize,
+    sub: &str,
 ) -> Result<RenderGrid> {
     columns.sort_by_key(|(v, _)| variant_rank(v));
     let Some((_, first)) = columns.first() else {
@@ -152,7 +231,7 @@ pub fn copy_renders(
     let take = all.len().min(max_views.max(1));
     let views: Vec<&String> = (0..take).map(|i| &all[i * all.len() / take]).collect();
 
-    let out = report_dir.join(DIR);
+    let out = report_dir.join(sub);
     // The copies of an earlier report go: the grid is this run's views only.
     if out.is_dir() {
         std::fs::remove_dir_all(&out).map_err(|e| Error::io(&out, e))?;
@@ -161,7 +240,7 @@ pub fn copy_renders(
         if !is_png(from) {
             return Ok(None);
         }
-        let rel = format!("{DIR}/{}/{}", safe_name(column), safe_name(view));
+        let rel = format!("{sub}/{}/{}", safe_name(column), safe_name(view));
         let to = report_dir.join(&rel);
         let parent = to.parent().expect("a file in a folder");
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
@@ -201,6 +280,59 @@ mod tests {
         assert!(!safe_name("..").starts_with('.'));
         assert_eq!(safe_name(""), "_");
         assert_eq!(safe_name("a<b>.png"), "a_b_.png");
+    }
+
+    #[test]
+    fn panoramas_of_both_cameras_are_gridded_and_cropped_at_the_face_boundary() {
+        use crate::io::image::{load_image, save_png, PackedImage};
+        let tmp = tempfile::tempdir().unwrap();
+        let train = tmp.path().join("train");
+        // A 64 x 32 panorama whose pixel (x, y) encodes x and y.
+        let pano = PackedImage::new(
+            64,
+            32,
+            (0..64 * 32).map(|i| (i % 64) | (i / 64) << 8).collect(),
+        );
+        let face = PackedImage::new(8, 8, vec![7; 64]);
+        for (dir, img) in [
+            ("ours_n5/test", &face),
+            ("ours_n5/test/gt", &face),
+            ("ours_n5/test_erp", &pano),
+            ("ours_n5/test_erp/gt", &pano),
+            ("ours_n5_erp/test", &pano),
+            ("ours_n5_erp/test/gt", &pano),
+        ] {
+            std::fs::create_dir_all(train.join(dir)).unwrap();
+            let name = if img.width == 64 {
+                "000000.png"
+            } else {
+                "000000_F.png"
+            };
+            save_png(&train.join(dir).join(name), img).unwrap();
+        }
+        let faces: Vec<String> = train_columns(&train).into_iter().map(|c| c.0).collect();
+        assert_eq!(
+            faces,
+            ["ours_n5"],
+            "a training on panoramas has no face renders"
+        );
+        let columns = panorama_columns(&train);
+        let names: Vec<&str> = columns.iter().map(|c| c.0.as_str()).collect();
+        assert_eq!(names, ["ours_n5 (on faces)", "ours_n5_erp (on panoramas)"]);
+        let report = tmp.path().join("report");
+        let grid = copy_renders(columns, &report, 4, PANORAMA_DIR).unwrap();
+        assert_eq!(grid.rows.len(), 1);
+        assert!(grid.rows[0].cells.iter().all(|c| c.is_some()));
+        let crops = boundary_crops(&grid, &report, PANORAMA_DIR).unwrap();
+        for cell in crops.rows[0].cells.iter().flatten() {
+            assert!(cell.starts_with("renders_erp/crops/"), "{cell}");
+            let c = load_image(&report.join(cell)).unwrap();
+            // 2 * 64/16 columns and 16 rows, x3.
+            assert_eq!((c.width, c.height), (24, 48));
+            // Centred on longitude 45°: column 40 of 64, rows from 8.
+            assert_eq!(c.pixels[0] & 0xffff, 36 | 8 << 8);
+            assert_eq!(c.pixels[(c.width - 1) as usize] & 0xffff, 43 | 8 << 8);
+        }
     }
 
     #[test]

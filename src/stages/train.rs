@@ -1,7 +1,8 @@
 //! `omnisplat train` / `eval` / `render`, and the train stage of a run.
 //!
 //! A dataset folder (COLMAP PINHOLE: `images/` + `sparse/0`, what `fuse`
-//! writes and any 3DGS trainer reads) is loaded, split into training and
+//! writes and any 3DGS trainer reads; or, with `camera: Erp`, its
+//! panoramas: [`crate::splat::erp_dataset`]) is loaded, split into training and
 //! held-out views ([`crate::splat::dataset`]), initialised from its
 //! points3D (or `init.ply` beside it, or a PLY given), trained
 //! ([`crate::splat::train`]) and evaluated on the held-out views
@@ -13,13 +14,17 @@
 //! - `train_log.csv` (iteration, loss, L1, SSIM, training-view PSNR, seconds);
 //! - `eval.csv` (held-out PSNR / SSIM / LPIPS per view) and the renders of the
 //!   held-out views as `test/<view>.png`, their images as `test/gt/<view>.png`;
+//!   for a training on the faces of a folder with panoramas, the held-out
+//!   panoramas rendered as ERP too (`eval_erp.csv`, `test_erp/`), the
+//!   yardstick both cameras share;
 //! - `stage.json` counts: views, Gaussians, seconds, mean held-out PSNR,
 //!   SSIM and LPIPS (when its weights are installed), final loss, peak
 //!   device bytes and the bytes per Gaussian of the trainer's state.
 //!
 //! In a run the stage trains the `fuse` stage's `vanilla/` dataset and the
-//! `ours_n<N>` one of the run's PRISM n (when fuse wrote it), each in a
-//! subfolder, with a small iteration budget, and tabulates both in
+//! `ours_n<N>` one of the run's PRISM n (when fuse wrote it) on their cube
+//! faces, and `ours_n<N>` again on its panoramas (`ours_n<N>_erp/`), each
+//! in a subfolder, with a small iteration budget, and tabulates them in
 //! `results.csv` / `results.md`.
 
 use std::path::{Path, PathBuf};
