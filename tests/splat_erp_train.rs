@@ -21,7 +21,7 @@ use omnisplat::io::colmap::{self, CameraModel as ColmapModel};
 use omnisplat::io::image::save_png;
 use omnisplat::splat::erp_dataset::{self, Panorama, Panoramas};
 use omnisplat::splat::eval::{render, to_packed};
-use omnisplat::splat::train::{TrainParams, Trainer};
+use omnisplat::splat::train::TrainParams;
 use omnisplat::splat::types::SH_REST;
 use omnisplat::splat::{Camera, CameraModel, Dataset, Gaussians, Model, Split, View};
 
@@ -169,22 +169,8 @@ fn write_dataset(dir: &Path) {
         Panoramas::new(frames).to_json(),
     )
     .unwrap();
-    for (i, m) in truth.gaussians.means.iter().enumerate() {
-        let jitter = |j: usize| 0.08 * (((i * 7 + j * 3) % 5) as f64 / 4.0 - 0.5);
-        colmap_model.points.insert(
-            i as u64 + 1,
-            colmap::Point3D {
-                id: i as u64 + 1,
-                xyz: DVec3::new(
-                    m[0] as f64 + jitter(0),
-                    m[1] as f64 + jitter(1),
-                    m[2] as f64 + jitter(2),
-                ),
-                rgb: [128, 128, 128],
-                error: -1.0,
-                track: Vec::new(),
-            },
-        );
+    for p in common::jittered_points(&truth.gaussians.means) {
+        colmap_model.points.insert(p.id, p);
     }
     let sparse = dir.join("sparse").join("0");
     std::fs::create_dir_all(&sparse).unwrap();
@@ -228,7 +214,7 @@ fn start(data: &Dataset) -> Model {
 fn train(compute: &Compute, data: &Dataset, iterations: u32) -> (f64, f64, Model) {
     let (train, _) = data.split(Split::Keyframe8).unwrap();
     let init = start(data);
-    let mut t = Trainer::new(
+    common::train_steps(
         compute,
         &data.views,
         train,
@@ -236,14 +222,6 @@ fn train(compute: &Compute, data: &Dataset, iterations: u32) -> (f64, f64, Model
         params(iterations),
         data.spatial_scale(),
     )
-    .unwrap();
-    let mut losses = Vec::new();
-    for _ in 0..iterations {
-        if let Some(row) = t.step().unwrap() {
-            losses.push(row.loss);
-        }
-    }
-    (losses[0], *losses.last().unwrap(), t.model().unwrap())
 }
 
 fn held_out_psnr(data: &Dataset, model: &Model) -> f64 {

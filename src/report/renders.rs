@@ -114,11 +114,11 @@ pub fn train_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
 pub fn panorama_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
     subfolders(train_dir)
         .into_iter()
-        .filter_map(|(v, p)| {
+        .map(|(v, p)| {
             if v.ends_with("_erp") {
-                Some((format!("{v} (on panoramas)"), p.join("test")))
+                (format!("{v} (on panoramas)"), p.join("test"))
             } else {
-                Some((format!("{v} (on faces)"), p.join("test_erp")))
+                (format!("{v} (on faces)"), p.join("test_erp"))
             }
         })
         .filter(|(_, t)| t.is_dir())

@@ -123,3 +123,49 @@ pub fn real_lidar_pair(
     let pair = omnisplat::io::scan_pair::read_scan_pair(&dir).unwrap();
     Some((pair.source, pair.target, pair.target_from_source))
 }
+
+/// The points3D a training test starts from: each of `means` pushed off by
+/// up to 8 cm (a fixed pattern per point and axis), grey, ids from 1.
+pub fn jittered_points(means: &[[f32; 3]]) -> Vec<omnisplat::io::colmap::Point3D> {
+    means
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let jitter = |j: usize| 0.08 * (((i * 7 + j * 3) % 5) as f64 / 4.0 - 0.5);
+            omnisplat::io::colmap::Point3D {
+                id: i as u64 + 1,
+                xyz: glam::DVec3::new(
+                    m[0] as f64 + jitter(0),
+                    m[1] as f64 + jitter(1),
+                    m[2] as f64 + jitter(2),
+                ),
+                rgb: [128, 128, 128],
+                error: -1.0,
+                track: Vec::new(),
+            }
+        })
+        .collect()
+}
+
+/// `iterations` steps of a trainer over `train` of `views`: (first logged
+/// loss, last logged loss, the trained model).
+pub fn train_steps(
+    compute: &Compute,
+    views: &[omnisplat::splat::View],
+    train: Vec<usize>,
+    init: omnisplat::splat::Model,
+    params: omnisplat::splat::train::TrainParams,
+    spatial_scale: f32,
+) -> (f64, f64, omnisplat::splat::Model) {
+    let iterations = params.iterations;
+    let mut t =
+        omnisplat::splat::train::Trainer::new(compute, views, train, init, params, spatial_scale)
+            .unwrap();
+    let mut losses = Vec::new();
+    for _ in 0..iterations {
+        if let Some(row) = t.step().unwrap() {
+            losses.push(row.loss);
+        }
+    }
+    (losses[0], *losses.last().unwrap(), t.model().unwrap())
+}
