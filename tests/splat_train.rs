@@ -482,7 +482,8 @@ fn densification_runs_inside_the_loop() {
         p.densify = Some(DensifyParams {
             densify_from: 10,
             densify_every: 20,
-            densify_until: 70,
+            // Up to the last iteration, which must not densify.
+            densify_until: 90,
             opacity_reset_every: 50,
             grad_threshold: 2e-5,
             ..Default::default()
@@ -516,7 +517,7 @@ fn densification_runs_inside_the_loop() {
             "{}: same seed, different model",
             compute.device_name()
         );
-        // Densifications at 20, 40, 60 (after 10, before 70).
+        // Densifications at 20, 40, 60 (after 10; not at 80, the last).
         assert_eq!(
             reports.iter().map(|r| r.0).collect::<Vec<_>>(),
             vec![20, 40, 60]

@@ -338,7 +338,14 @@ impl<'a> Trainer<'a> {
             || self.step == self.params.iterations;
         let mut lrs = self.lr.at(self.step);
         let (step, lambda, bg) = (self.step, self.params.lambda_dssim, self.params.background);
-        let plan = Plan::at(self.params.densify.as_ref(), step);
+        let mut plan = Plan::at(self.params.densify.as_ref(), step);
+        if step == self.params.iterations {
+            // Nothing would train what the last iteration densified or
+            // reset: the model would end on freshly split Gaussians (a
+            // 600-iteration run lost 15 dB that way) or on 0.01 opacities.
+            plan.densify = false;
+            plan.reset = false;
+        }
         if plan.reset {
             // The reset replaces the opacities: no Adam step for them.
             lrs[3] = 0.0;
