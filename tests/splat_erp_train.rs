@@ -13,7 +13,7 @@ mod common;
 
 use std::path::Path;
 
-use glam::{DMat3, DQuat, DVec3};
+use glam::{DQuat, DVec3};
 use omnisplat::geometry::cubemap::Face;
 use omnisplat::geometry::pose::Se3;
 use omnisplat::gpu::Compute;
@@ -22,7 +22,7 @@ use omnisplat::io::image::save_png;
 use omnisplat::splat::erp_dataset::{self, Panorama, Panoramas};
 use omnisplat::splat::eval::{render, to_packed};
 use omnisplat::splat::train::TrainParams;
-use omnisplat::splat::types::SH_REST;
+use omnisplat::splat::types::{pose_f32, SH_REST};
 use omnisplat::splat::{Camera, CameraModel, Dataset, Gaussians, Model, Split, View};
 
 /// Panorama height (width twice that) and cube-face size.
@@ -61,18 +61,9 @@ fn rig_pose(k: usize) -> Se3 {
     Se3::new(rotation, -(rotation * centre))
 }
 
-fn rows(r: DMat3) -> [[f32; 3]; 3] {
-    let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
-    [row(0), row(1), row(2)]
-}
-
 fn erp_camera(pose: &Se3, height: u32) -> Camera {
-    let t = pose.translation;
-    Camera::equirect(
-        height,
-        rows(DMat3::from_quat(pose.rotation)),
-        [t.x as f32, t.y as f32, t.z as f32],
-    )
+    let (rotation, translation) = pose_f32(pose);
+    Camera::equirect(height, rotation, translation)
 }
 
 fn model() -> Model {
@@ -132,7 +123,7 @@ fn write_dataset(dir: &Path) {
         for face in Face::ALL {
             let face_from_pano = Se3::from_mat3(face.rotation_pano_face().transpose(), DVec3::ZERO);
             let face_pose = face_from_pano * pose;
-            let t = face_pose.translation;
+            let (rotation, translation) = pose_f32(&face_pose);
             let camera = Camera {
                 width: FACE,
                 height: FACE,
@@ -140,8 +131,8 @@ fn write_dataset(dir: &Path) {
                 fy: half as f32,
                 cx: half as f32,
                 cy: half as f32,
-                rotation: rows(DMat3::from_quat(face_pose.rotation)),
-                translation: [t.x as f32, t.y as f32, t.z as f32],
+                rotation,
+                translation,
                 model: CameraModel::Pinhole,
             };
             let img = render(&Compute::Cpu, &truth, &view(camera), [0.0; 3]).unwrap();

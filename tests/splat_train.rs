@@ -17,7 +17,7 @@ use omnisplat::io::colmap::{self, CameraModel};
 use omnisplat::io::image::save_png;
 use omnisplat::splat::eval::to_packed;
 use omnisplat::splat::train::{TrainParams, Trainer};
-use omnisplat::splat::types::SH_REST;
+use omnisplat::splat::types::{pose_f32, SH_REST};
 use omnisplat::splat::{Camera, Dataset, Gaussians, Model, Split};
 
 const W: u32 = 40;
@@ -55,9 +55,7 @@ fn look_at(centre: DVec3) -> Se3 {
 }
 
 fn camera(pose: &Se3) -> Camera {
-    let r = DMat3::from_quat(pose.rotation);
-    let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
-    let t = pose.translation;
+    let (rotation, translation) = pose_f32(pose);
     Camera {
         width: W,
         height: H,
@@ -65,8 +63,8 @@ fn camera(pose: &Se3) -> Camera {
         fy: 36.0,
         cx: W as f32 / 2.0,
         cy: H as f32 / 2.0,
-        rotation: [row(0), row(1), row(2)],
-        translation: [t.x as f32, t.y as f32, t.z as f32],
+        rotation,
+        translation,
         model: omnisplat::splat::types::CameraModel::Pinhole,
     }
 }

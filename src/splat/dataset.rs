@@ -281,7 +281,7 @@ fn pinhole(cam: &colmap::Camera, im: &colmap::Image, sparse: &Path) -> Result<Ca
             format!("image {}: pose is not finite", im.name),
         ));
     }
-    let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
+    let (rotation, translation) = super::types::pose_f32(&im.cam_from_world);
     Ok(Camera {
         width: cam.width as u32,
         height: cam.height as u32,
@@ -289,8 +289,8 @@ fn pinhole(cam: &colmap::Camera, im: &colmap::Image, sparse: &Path) -> Result<Ca
         fy: fy as f32,
         cx: cx as f32,
         cy: cy as f32,
-        rotation: [row(0), row(1), row(2)],
-        translation: [t.x as f32, t.y as f32, t.z as f32],
+        rotation,
+        translation,
         model: super::types::CameraModel::Pinhole,
     })
 }

@@ -37,7 +37,7 @@ use crate::geometry::pose::Se3;
 use crate::io::colmap;
 
 use super::dataset::{read_view_image, Dataset, View};
-use super::types::Camera;
+use super::types::{pose_f32, Camera};
 
 /// The index file of a panorama dataset.
 pub const PANORAMAS_FILE: &str = "panoramas.json";
@@ -219,14 +219,8 @@ pub fn load_where(
                     ),
                 ));
             }
-            let r = glam::DMat3::from_quat(f.cam_from_world.rotation);
-            let t = f.cam_from_world.translation;
-            let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
-            let full = Camera::equirect(
-                f.height,
-                [row(0), row(1), row(2)],
-                [t.x as f32, t.y as f32, t.z as f32],
-            );
+            let (rotation, translation) = pose_f32(&f.cam_from_world);
+            let full = Camera::equirect(f.height, rotation, translation);
             let (full, mut image) = read_view_image(path, full, downscale)?;
             let rows = rows_above_nadir(full.height, nadir_crop_deg);
             if rows == 0 {

@@ -177,6 +177,18 @@ impl Camera {
     }
 }
 
+/// `cam_from_world` as a [`Camera`] stores it: the row-major f32 rotation
+/// and the translation.
+pub fn pose_f32(cam_from_world: &crate::geometry::pose::Se3) -> ([[f32; 3]; 3], [f32; 3]) {
+    let r = glam::DMat3::from_quat(cam_from_world.rotation);
+    let row = |i: usize| [r.col(0)[i] as f32, r.col(1)[i] as f32, r.col(2)[i] as f32];
+    let t = cam_from_world.translation;
+    (
+        [row(0), row(1), row(2)],
+        [t.x as f32, t.y as f32, t.z as f32],
+    )
+}
+
 /// The trainable parameters of `len()` Gaussians, one array per group, in
 /// the activations' input space (as the original trains them): log scales,
 /// opacity logits, unnormalised quaternions.
