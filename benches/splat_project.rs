@@ -28,6 +28,7 @@ fn bench(c: &mut Criterion) {
             conic: [1.0, 0.5, -1.0],
             colour: [0.3, 0.1, -0.2],
             opacity: 0.4,
+            depth: 0.05,
         };
         n as usize
     ];

@@ -45,21 +45,26 @@ fn bench(c: &mut Criterion) {
             b.iter(|| rasterize(&dev, &splats, &cam, BG).expect("forward"))
         });
         group.bench_function(format!("bin + forward + backward {name}"), |b| {
-            b.iter(|| rasterize_backward(&dev, &splats, &cam, BG, &v).expect("backward"))
+            b.iter(|| rasterize_backward(&dev, &splats, &cam, BG, &v, None).expect("backward"))
         });
         let Compute::Gpu(ctx) = &dev else { continue };
         let buf = splat_intersect::upload_splats(ctx, &splats).expect("upload");
         let vb = ctx
             .upload_bytes("dL/dimage", bytemuck::cast_slice(&v))
             .expect("upload");
-        let grads = ctx.storage_buffer("grads", 36 * n.max(1)).expect("grads");
+        let grads = ctx
+            .storage_buffer(
+                "grads",
+                4 * omnisplat::kernels::splat_raster_bwd::SLOT * n.max(1),
+            )
+            .expect("grads");
         let mut renderer = Renderer::new();
         let mut step = || {
             let (mut batch, _) = renderer
                 .forward(ctx.batch("bench step"), &buf, n as u32, &cam, BG)
                 .expect("forward");
             renderer
-                .backward(&mut batch, &buf, &vb, &grads)
+                .backward(&mut batch, &buf, &vb, None, &grads)
                 .expect("backward");
             // A finish, so each iteration's time includes the device work.
             batch.finish().expect("finish");

@@ -49,8 +49,9 @@ fn accumulate(
     if splats[s + 10u] == 0.0 && splats[s + 11u] == 0.0 {
         return;
     }
-    let gx = splat_grads[9u * i] * params.half_width;
-    let gy = splat_grads[9u * i + 1u] * params.half_height;
+    // A Splat2dGrad is 10 floats, the mean's gradient first.
+    let gx = splat_grads[10u * i] * params.half_width;
+    let gy = splat_grads[10u * i + 1u] * params.half_height;
     let a = splats[s + 2u];
     let b = splats[s + 3u];
     let c = splats[s + 4u];

@@ -217,11 +217,12 @@ fn project_backward(
     let shifted = sh + vec3<f32>(0.5);
 
     // ---- the backward pass ----
-    let go = i * 9u;
+    let go = i * 10u; // a Splat2dGrad's 10 floats
     let d_mean2d = vec2<f32>(splat_grads[go], splat_grads[go + 1u]);
     let d_conic = vec3<f32>(splat_grads[go + 2u], splat_grads[go + 3u], splat_grads[go + 4u]);
     let d_colour = vec3<f32>(splat_grads[go + 5u], splat_grads[go + 6u], splat_grads[go + 7u]);
     let d_opacity = splat_grads[go + 8u];
+    let d_depth = splat_grads[go + 9u];
 
     // Colour: no gradient in a channel clamped at zero.
     let d_sh = select(vec3<f32>(0.0), d_colour, shifted >= vec3<f32>(0.0));
@@ -309,6 +310,9 @@ fn project_backward(
     } else {
         d_t = pinhole_backward(cam, t, d_mean2d, Jacobian2x3(dj0, dj1));
     }
+    // The depth (the depth render's): along z, or along t / |t| for the
+    // distance.
+    d_t = d_t + d_depth * select(vec3<f32>(0.0, 0.0, 1.0), t / depth, erp);
     d_p = d_p + w_t * d_t;
     d_means[3u * i] = d_p.x;
     d_means[3u * i + 1u] = d_p.y;

@@ -1,6 +1,6 @@
 // Backward rasterization: the loss gradient with respect to every 2D splat's
-// mean, conic, colour and opacity, deterministic and without float atomics
-// (host: src/kernels/splat_raster_bwd.rs).
+// mean, conic, colour, opacity and depth, deterministic and without float
+// atomics (host: src/kernels/splat_raster_bwd.rs).
 //
 //   rasterize_backward : one 16 x 16 workgroup per tile, one pixel per
 //       invocation, walking the tile's intersections back to front from the
@@ -9,12 +9,16 @@
 //       by division, T_i = T_(i+1) / (1 - alpha_i), which is safe because
 //       alpha <= MAX_ALPHA = 0.99 divides by at least 0.01. It keeps the
 //       colour composited behind the splat (normalised by T_(i+1)) to form
-//       dC/dalpha, background term included. The 256 pixels' contributions
+//       dC/dalpha, background term included. With a depth loss
+//       (params.with_depth = 1) the pixel also has v_depth = (dL/dD,
+//       dL/dT_final) for the depth composited over a zero background, D =
+//       sum d alpha T: the depth is walked like a fourth colour and dL/dT_final
+//       joins the background's term. The 256 pixels' contributions
 //       to one splat are summed in workgroup memory in a fixed order (16
 //       pixels at a time per field, then the 16 partials: two barriers per
 //       splat), and the sum is written to the gradient slot of the
-//       intersection's emission index: one 9-float slot per intersection
-//       (36 bytes), every slot of the tile written (zeros where no pixel of
+//       intersection's emission index: one 10-float slot per intersection
+//       (40 bytes), every slot of the tile written (zeros where no pixel of
 //       the tile reached the splat).
 //   sum_slots : one 64-wide workgroup per depth-ranked Gaussian sums its
 //       slots, which are contiguous in emission order ([offsets[r],
@@ -39,7 +43,7 @@ const BATCH: u32 = 128u;
 const LANES: u32 = 64u;
 const MIN_ALPHA: f32 = 0.003921568627450980; // 1 / 255
 const MAX_ALPHA: f32 = 0.99;
-const SLOT: u32 = 9u; // floats per gradient (omnisplat::splat::Splat2dGrad)
+const SLOT: u32 = 10u; // floats per gradient (omnisplat::splat::Splat2dGrad)
 
 struct Params {
     width: u32,
@@ -48,7 +52,7 @@ struct Params {
     tiles: u32,         // rasterize_backward: tiles; sum_slots: Gaussians
     background: vec4<f32>, // rgb, w unused
     wrap: u32,          // the period across in pixels: W for ERP, 0 for pinhole
-    _pad0: u32,
+    with_depth: u32,    // 1: v_depth holds the depth loss's gradients; 0: none (unread)
     _pad1: u32,
     _pad2: u32,
 }
@@ -69,18 +73,23 @@ struct Params {
 @group(0) @binding(11) var<storage, read> counts: array<u32>;
 @group(0) @binding(12) var<storage, read> slots_in: array<f32>;
 @group(0) @binding(13) var<storage, read_write> grads: array<f32>;
+// rasterize_backward, read when params.with_depth = 1: per pixel
+// (dL/d depth render, dL/d final transmittance).
+@group(0) @binding(14) var<storage, read> v_depth: array<f32>;
 
 var<workgroup> rec_mean_ab: array<vec4<f32>, 128>; // mean.xy, conic a, b
 var<workgroup> rec_c_rgb: array<vec4<f32>, 128>;   // conic c, colour
-var<workgroup> rec_opacity: array<f32, 128>;
-// rasterize_backward: each invocation's 9 terms for the current splat,
+var<workgroup> rec_opacity_depth: array<vec2<f32>, 128>;
+// rasterize_backward: each invocation's 10 terms for the current splat,
 // field-major (terms[f * 256 + pixel]), then 16 partial sums per field.
-var<workgroup> terms: array<f32, 2304>;
-var<workgroup> partial: array<f32, 144>;
-// sum_slots: per-lane sums being folded, (mean.xy, conic a, b), (conic c, rgb), opacity.
+// (With the records: 16,012 of the 16,384 bytes WebGPU guarantees.)
+var<workgroup> terms: array<f32, 2560>;
+var<workgroup> partial: array<f32, 160>;
+// sum_slots: per-lane sums being folded, (mean.xy, conic a, b), (conic c,
+// rgb), (opacity, depth).
 var<workgroup> red0: array<vec4<f32>, 64>;
 var<workgroup> red1: array<vec4<f32>, 64>;
-var<workgroup> red2: array<f32, 64>;
+var<workgroup> red2: array<vec2<f32>, 64>;
 var<workgroup> max_last: atomic<u32>;
 var<workgroup> broadcast: u32;
 var<workgroup> tile_range: vec2<u32>;
@@ -135,12 +144,17 @@ fn rasterize_backward(
     var t_final = 1.0;
     var last = 0u;
     var v = vec3<f32>(0.0);
+    // dL/dD and dL/dT_final of the depth loss.
+    var v_d = vec2<f32>(0.0);
     if inside {
         let p = py * params.width + px;
         t = final_t[p];
         t_final = t;
         last = last_contributor[p];
         v = vec3<f32>(v_image[3u * p], v_image[3u * p + 1u], v_image[3u * p + 2u]);
+        if params.with_depth != 0u {
+            v_d = vec2<f32>(v_depth[2u * p], v_depth[2u * p + 1u]);
+        }
     }
     atomicMax(&max_last, last);
     workgroupBarrier();
@@ -155,9 +169,12 @@ fn rasterize_backward(
             slot_grads[SLOT * e + f] = 0.0;
         }
     }
-    let bg_v = dot(params.background.xyz, v);
-    // Colour behind the current splat, over the transmittance in front of it.
+    // dL/dT_final: the background's colour and the depth loss's term.
+    let bg_v = dot(params.background.xyz, v) + v_d.y;
+    // Colour and depth behind the current splat, over the transmittance in
+    // front of it.
     var behind = vec3<f32>(0.0);
+    var behind_d = 0.0;
     var hi = end;
     while hi > 0u {
         let lo = hi - min(hi, BATCH);
@@ -166,18 +183,19 @@ fn rasterize_backward(
             let s = splats[isect_gaussian[isect_value[range.x + lo + lid]]];
             rec_mean_ab[lid] = vec4<f32>(s.mean_x, s.mean_y, s.conic_a, s.conic_b);
             rec_c_rgb[lid] = vec4<f32>(s.conic_c, s.colour_r, s.colour_g, s.colour_b);
-            rec_opacity[lid] = s.opacity;
+            rec_opacity_depth[lid] = vec2<f32>(s.opacity, s.depth);
         }
         workgroupBarrier();
         for (var j = hi - lo; j > 0u; j = j - 1u) {
             let pos = lo + j - 1u;
             var g0 = vec4<f32>(0.0);
             var g1 = vec4<f32>(0.0);
-            var g2 = 0.0;
+            var g2 = vec2<f32>(0.0);
             if pos < last {
                 let mab = rec_mean_ab[j - 1u];
                 let crgb = rec_c_rgb[j - 1u];
-                let o = rec_opacity[j - 1u];
+                let od = rec_opacity_depth[j - 1u];
+                let o = od.x;
                 var d = centre - mab.xy;
                 if params.wrap != 0u {
                     d.x = wrap_periodic(d.x, f32(params.wrap));
@@ -190,11 +208,14 @@ fn rasterize_backward(
                     let one_minus = 1.0 - alpha;
                     t = t / one_minus;
                     let rgb = crgb.yzw;
-                    let v_alpha = t * dot(rgb - behind, v) - t_final * bg_v / one_minus;
+                    let v_alpha = t * (dot(rgb - behind, v) + (od.y - behind_d) * v_d.x)
+                        - t_final * bg_v / one_minus;
                     behind = alpha * rgb + one_minus * behind;
+                    behind_d = alpha * od.y + one_minus * behind_d;
                     g1 = vec4<f32>(0.0, alpha * t * v);
+                    g2.y = alpha * t * v_d.x;
                     if raw <= MAX_ALPHA {
-                        g2 = falloff * v_alpha;
+                        g2.x = falloff * v_alpha;
                         let v_q = -0.5 * raw * v_alpha;
                         g0 = vec4<f32>(
                             -2.0 * v_q * (mab.z * d.x + mab.w * d.y),
@@ -214,13 +235,14 @@ fn rasterize_backward(
             terms[1280u + lid] = g1.y;
             terms[1536u + lid] = g1.z;
             terms[1792u + lid] = g1.w;
-            terms[2048u + lid] = g2;
-            // A fixed two-level sum: 144 invocations add 16 pixels of one
-            // field each, then 9 add the 16 partials of their field. Two
+            terms[2048u + lid] = g2.x;
+            terms[2304u + lid] = g2.y;
+            // A fixed two-level sum: 160 invocations add 16 pixels of one
+            // field each, then 10 add the 16 partials of their field. Two
             // barriers per splat, and no loop (llvmpipe's budget of 65,535
             // loop iterations per invocation is one per splat here).
             workgroupBarrier();
-            if lid < 144u {
+            if lid < 160u {
                 partial[lid] = sum16((lid / 16u) * 256u + (lid % 16u) * 16u);
             }
             workgroupBarrier();
@@ -246,12 +268,12 @@ fn sum_slots(
     let count = counts[r];
     var a = vec4<f32>(0.0);
     var b = vec4<f32>(0.0);
-    var c = 0.0;
+    var c = vec2<f32>(0.0);
     for (var k = lid; k < count; k = k + LANES) {
         let at = SLOT * (first + k);
         a = a + vec4<f32>(slots_in[at], slots_in[at + 1u], slots_in[at + 2u], slots_in[at + 3u]);
         b = b + vec4<f32>(slots_in[at + 4u], slots_in[at + 5u], slots_in[at + 6u], slots_in[at + 7u]);
-        c = c + slots_in[at + 8u];
+        c = c + vec2<f32>(slots_in[at + 8u], slots_in[at + 9u]);
     }
     red0[lid] = a;
     red1[lid] = b;
@@ -275,6 +297,7 @@ fn sum_slots(
         grads[base + 5u] = b.y;
         grads[base + 6u] = b.z;
         grads[base + 7u] = b.w;
-        grads[base + 8u] = red2[0];
+        grads[base + 8u] = red2[0].x;
+        grads[base + 9u] = red2[0].y;
     }
 }

@@ -9,8 +9,11 @@
 //               workgroup memory 256 at a time, each invocation loading one,
 //               and the workgroup stops loading once all its pixels are done.
 //               Writes the image with the background composited, the final
-//               transmittance and one past the last composited position
-//               (relative to the tile's range start) per pixel.
+//               transmittance, the depth composited like a colour over a
+//               zero background (sum of d alpha T: the expected depth is
+//               that over 1 - T, which the depth loss forms) and one past
+//               the last composited position (relative to the tile's range
+//               start) per pixel.
 //
 // The equirectangular camera (params.wrap = W, its width; 0 for the pinhole,
 // which skips it) is periodic across: d.x is taken from the mean's periodic
@@ -50,10 +53,11 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> image: array<f32>;
 @group(0) @binding(6) var<storage, read_write> final_t: array<f32>;
 @group(0) @binding(7) var<storage, read_write> last_contributor: array<u32>;
+@group(0) @binding(8) var<storage, read_write> depth_out: array<f32>;
 
 var<workgroup> rec_mean_ab: array<vec4<f32>, 256>; // mean.xy, conic a, b
 var<workgroup> rec_c_rgb: array<vec4<f32>, 256>;   // conic c, colour
-var<workgroup> rec_opacity: array<f32, 256>;
+var<workgroup> rec_opacity_depth: array<vec2<f32>, 256>;
 var<workgroup> done_count: atomic<u32>;
 var<workgroup> broadcast: u32;
 var<workgroup> tile_range: vec2<u32>;
@@ -84,6 +88,7 @@ fn rasterize(
     }
     var t = 1.0;
     var colour = vec3<f32>(0.0);
+    var depth = 0.0;
     var last = 0u;
     for (var base = range.x; base < range.y; base = base + BATCH) {
         // Everyone is past the previous batch (and has counted itself done).
@@ -99,7 +104,7 @@ fn rasterize(
             let s = splats[isect_gaussian[isect_value[k]]];
             rec_mean_ab[lid] = vec4<f32>(s.mean_x, s.mean_y, s.conic_a, s.conic_b);
             rec_c_rgb[lid] = vec4<f32>(s.conic_c, s.colour_r, s.colour_g, s.colour_b);
-            rec_opacity[lid] = s.opacity;
+            rec_opacity_depth[lid] = vec2<f32>(s.opacity, s.depth);
         }
         workgroupBarrier();
         if !done {
@@ -115,7 +120,8 @@ fn rasterize(
                 if q < 0.0 {
                     continue; // not positive definite here
                 }
-                let alpha = min(MAX_ALPHA, rec_opacity[j] * exp(-0.5 * q));
+                let od = rec_opacity_depth[j];
+                let alpha = min(MAX_ALPHA, od.x * exp(-0.5 * q));
                 if alpha < MIN_ALPHA {
                     continue;
                 }
@@ -125,6 +131,7 @@ fn rasterize(
                     break;
                 }
                 colour = colour + crgb.yzw * (alpha * t);
+                depth = depth + od.y * (alpha * t);
                 t = t_next;
                 last = base - range.x + j + 1u;
             }
@@ -140,6 +147,7 @@ fn rasterize(
         image[3u * p + 1u] = c.y;
         image[3u * p + 2u] = c.z;
         final_t[p] = t;
+        depth_out[p] = depth;
         last_contributor[p] = last;
     }
 }

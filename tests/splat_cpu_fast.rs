@@ -19,7 +19,7 @@
 use omnisplat::kernels::conformance::random_words;
 use omnisplat::kernels::splat_intersect::{bin_reference, cases};
 use omnisplat::kernels::splat_intersect_cpu::bin_cpu;
-use omnisplat::kernels::splat_raster_bwd::rasterize_backward_reference;
+use omnisplat::kernels::splat_raster_bwd::{rasterize_backward_reference, SLOT};
 use omnisplat::kernels::splat_raster_cpu::{rasterize_backward_cpu, rasterize_cpu};
 use omnisplat::kernels::splat_raster_fwd::rasterize_reference;
 use omnisplat::splat::types::{Camera, Gaussians, RasterOutput, Splat2d, Splat2dGrad, SH_REST};
@@ -32,8 +32,17 @@ fn first_raster_difference(got: &RasterOutput, want: &RasterOutput) -> Option<St
     if got.image.len() != want.image.len()
         || got.final_transmittance.len() != want.final_transmittance.len()
         || got.last_contributor.len() != want.last_contributor.len()
+        || got.depth.len() != want.depth.len()
     {
         return Some("output sizes differ".into());
+    }
+    if let Some(p) =
+        (0..want.depth.len()).find(|&p| got.depth[p].to_bits() != want.depth[p].to_bits())
+    {
+        return Some(format!(
+            "pixel {p}: depth {} vs {}",
+            got.depth[p], want.depth[p]
+        ));
     }
     let (gi, wi) = (bits(&got.image), bits(&want.image));
     let (gt, wt) = (
@@ -78,18 +87,24 @@ fn assert_scene(what: &str, splats: &[Splat2d], cam: &Camera) -> usize {
         panic!("{what}: forward differs from the reference at {d}");
     }
     let v = cases_v_image(cam, splats.len() as u64);
-    let want_g = rasterize_backward_reference(splats, &bins, cam, BG, &want, &v);
-    let got_g = rasterize_backward_cpu(splats, &bins, cam, BG, &want, &v);
-    assert_eq!(got_g.len(), splats.len(), "{what}: gradient count");
-    let (gb, wb) = (grad_bits(&got_g), grad_bits(&want_g));
-    if let Some(i) = (0..gb.len()).find(|&i| gb[i] != wb[i]) {
-        panic!(
-            "{what}: backward differs at splat {} field {}: {:?} vs reference {:?}",
-            i / 9,
-            i % 9,
-            got_g[i / 9],
-            want_g[i / 9]
-        );
+    // Colour only, then with a depth loss's dL/dD and dL/dT.
+    let vd = omnisplat::kernels::splat_raster_bwd::cases::v_depth(cam, splats.len() as u64 ^ 0xD);
+    for v_depth in [None, Some(vd.as_slice())] {
+        let want_g = rasterize_backward_reference(splats, &bins, cam, BG, &want, &v, v_depth);
+        let got_g = rasterize_backward_cpu(splats, &bins, cam, BG, &want, &v, v_depth);
+        assert_eq!(got_g.len(), splats.len(), "{what}: gradient count");
+        let (gb, wb) = (grad_bits(&got_g), grad_bits(&want_g));
+        let n = SLOT as usize;
+        if let Some(i) = (0..gb.len()).find(|&i| gb[i] != wb[i]) {
+            panic!(
+                "{what} (depth loss: {}): backward differs at splat {} field {}: {:?} vs reference {:?}",
+                v_depth.is_some(),
+                i / n,
+                i % n,
+                got_g[i / n],
+                want_g[i / n]
+            );
+        }
     }
     want.last_contributor.iter().filter(|&&l| l > 0).count()
 }
@@ -288,7 +303,7 @@ fn projected_scenes_equal_the_reference() {
         let bins = bin_reference(&splats, &cam);
         let out = rasterize_reference(&splats, &bins, &cam, BG);
         let v = cases_v_image(&cam, 4);
-        let v_splats = rasterize_backward_reference(&splats, &bins, &cam, BG, &out, &v);
+        let v_splats = rasterize_backward_reference(&splats, &bins, &cam, BG, &out, &v, None);
         let want = project_backward_reference(&g, &cam, degree, &v_splats);
         let nonzero = want.means.iter().filter(|m| **m != [0.0; 3]).count();
         assert!(
@@ -325,7 +340,7 @@ fn the_same_bits_on_any_thread_count() {
         pool.install(|| {
             let bins = bin_cpu(&splats, &cam);
             let out = rasterize_cpu(&splats, &bins, &cam, BG);
-            let grads = rasterize_backward_cpu(&splats, &bins, &cam, BG, &out, &v);
+            let grads = rasterize_backward_cpu(&splats, &bins, &cam, BG, &out, &v, None);
             (bins, out, grad_bits(&grads))
         })
     };
@@ -487,6 +502,8 @@ fn timing_scene() -> (
                 .collect(),
             camera,
             group: 0,
+            depth: None,
+            truth_depth: None,
         })
         .collect();
     (
@@ -602,11 +619,11 @@ fn timing() {
         assert!(fast_loss.v_render == loss.v_render);
         let vr = &loss.v_render;
         let (t, grads) = best(3, || {
-            rasterize_backward_reference(&splats, &bins, cam, BG, &out, vr)
+            rasterize_backward_reference(&splats, &bins, cam, BG, &out, vr, None)
         });
         add(&mut reference[4], t);
         let (t, fast_grads) = best(3, || {
-            rasterize_backward_cpu(&splats, &bins, cam, BG, &out, vr)
+            rasterize_backward_cpu(&splats, &bins, cam, BG, &out, vr, None)
         });
         add(&mut fast[4], t);
         assert!(grad_bits(&fast_grads) == grad_bits(&grads));

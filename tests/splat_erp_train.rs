@@ -79,6 +79,8 @@ fn view(camera: Camera) -> View {
         camera,
         image: Vec::new(),
         group: 0,
+        depth: None,
+        truth_depth: None,
     }
 }
 

@@ -33,6 +33,7 @@ fn loss(g: &Gaussians, i: usize, cam: &CameraF64, deg: u32, grad: &Splat2dGrad) 
         + dot(&grad.conic, &p.conic)
         + dot(&grad.colour, &p.colour)
         + grad.opacity as f64 * p.opacity
+        + grad.depth as f64 * p.depth
 }
 
 /// Floats per Gaussian of each group, in GROUP_NAMES order.
@@ -66,6 +67,7 @@ fn grads_of(seed: u64, n: usize) -> Vec<Splat2dGrad> {
                 conic: [u() * 50.0, u() * 50.0, u() * 50.0],
                 colour: [u(), u(), u()],
                 opacity: u(),
+                depth: u(),
             }
         })
         .collect()

@@ -10,7 +10,7 @@ use omnisplat::gpu::Compute;
 use omnisplat::kernels::splat_intersect::cases::{camera, splat, splats};
 use omnisplat::kernels::splat_intersect::{self, bin, bin_reference, depth_order, TileBins};
 use omnisplat::kernels::splat_raster_bwd::{
-    rasterize_backward, rasterize_backward_reference, rasterize_backward_reference_f64,
+    rasterize_backward, rasterize_backward_reference, rasterize_backward_reference_f64, SLOT,
 };
 use omnisplat::kernels::splat_raster_fwd::{
     alpha_at, composite_pixel, rasterize, rasterize_reference, rasterize_reference_f64,
@@ -93,7 +93,8 @@ fn rendering_with_bins_equals_brute_force() {
         let all = depth_order(&s);
         for py in 0..cam.height {
             for px in 0..cam.width {
-                let (c, t, _) = composite_pixel(&s, &all, px, py, BG);
+                let px_out = composite_pixel(&s, &all, px, py, BG);
+                let (c, t) = (px_out.colour, px_out.transmittance);
                 let p = (py * cam.width + px) as usize;
                 assert_eq!(&r.image[3 * p..3 * p + 3], &c, "pixel ({px}, {py})");
                 assert_eq!(r.final_transmittance[p], t, "pixel ({px}, {py})");
@@ -239,7 +240,7 @@ fn backward_matches_central_finite_differences() {
     assert!(f.last_contributor.iter().all(|&l| l == 4));
     let w = weights(&cam);
     let out = rasterize_reference(&s, &bins, &cam, BG);
-    let analytic = rasterize_backward_reference_f64(&s, &bins, &cam, BG, &out, &w);
+    let analytic = rasterize_backward_reference_f64(&s, &bins, &cam, BG, &out, &w, None);
     // Field f of splat g as the f32 it is stored in.
     fn field(sp: &mut Splat2d, f: usize) -> &mut f32 {
         match f {
@@ -272,8 +273,118 @@ fn backward_matches_central_finite_differences() {
     }
     assert!(checked >= 30, "only {checked} gradients are non-trivial");
     // The f32 rounding of the reference agrees with its f64 sums.
-    let r32 = rasterize_backward_reference(&s, &bins, &cam, BG, &out, &w);
+    let r32 = rasterize_backward_reference(&s, &bins, &cam, BG, &out, &w, None);
     assert_eq!(r32[1].mean[0], analytic[1][0] as f32);
+}
+
+/// The depth render and the depth loss: L = Σ w · image + the LiDAR depth
+/// loss of the composited depth against a target on two thirds of the
+/// pixels (inside and past Huber's knee). Central differences of L over
+/// every field, depth included, against the backward pass given the depth
+/// loss's dL/dD and dL/dT.
+#[test]
+fn depth_loss_backward_matches_central_finite_differences() {
+    use omnisplat::kernels::splat_depth_loss::{
+        depth_loss_reference, pixel_reference, target_pixels, DepthLossParams,
+    };
+    let (mut s, cam) = smooth_scene();
+    // Distinct depths, so that no step of the differences reorders them.
+    s[2].depth = 2.6;
+    let bins = bin_reference(&s, &cam);
+    let f = rasterize_reference_f64(&s, &bins, &cam, BG);
+    // Targets around the expected depth: within 5 % (inside the knee) or
+    // 30 % off (past it), none on every third pixel.
+    let target: Vec<f32> = (0..cam.pixels())
+        .map(|i| {
+            let e = f.depth[i] / (1.0 - f.final_transmittance[i]);
+            match i % 3 {
+                0 => 0.0,
+                1 => (e * (1.0 + 0.05 * (i as f64).sin())) as f32,
+                _ => (e * 1.3) as f32,
+            }
+        })
+        .collect();
+    let count = target_pixels(&target);
+    let p = DepthLossParams {
+        weight: count as f32,
+        huber: 0.1,
+        min_opacity: 0.05,
+    };
+    let w = weights(&cam);
+    let total = |s: &[Splat2d]| -> f64 {
+        let bins = bin_reference(s, &cam);
+        let r = rasterize_reference_f64(s, &bins, &cam, BG);
+        let colour: f64 = r.image.iter().zip(&w).map(|(x, &w)| x * w as f64).sum();
+        let depth: f64 = (0..cam.pixels())
+            .filter_map(|i| {
+                pixel_reference(
+                    r.depth[i],
+                    r.final_transmittance[i],
+                    target[i] as f64,
+                    &p,
+                    1.0 / count as f64,
+                )
+            })
+            .map(|(rho, ..)| rho)
+            .sum();
+        colour + p.weight as f64 / count as f64 * depth
+    };
+    let out = rasterize_reference(&s, &bins, &cam, BG);
+    let loss = depth_loss_reference(&out.depth, &out.final_transmittance, &target, &p);
+    assert!(loss.totals.used == count && loss.totals.mean_abs_rel > 0.05);
+    let analytic =
+        rasterize_backward_reference_f64(&s, &bins, &cam, BG, &out, &w, Some(&loss.v_depth));
+    let colour_only = rasterize_backward_reference_f64(&s, &bins, &cam, BG, &out, &w, None);
+    fn field(sp: &mut Splat2d, f: usize) -> &mut f32 {
+        match f {
+            0 | 1 => &mut sp.mean[f],
+            2..=4 => &mut sp.conic[f - 2],
+            5..=7 => &mut sp.colour[f - 5],
+            8 => &mut sp.opacity,
+            _ => &mut sp.depth,
+        }
+    }
+    let steps = [1e-3, 1e-3, 1e-5, 1e-5, 1e-5, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3];
+    for g in 0..s.len() {
+        // The depth loss moves the depth and the opacity.
+        assert!(analytic[g][9].abs() > 1e-2 && colour_only[g][9] == 0.0);
+        assert!((analytic[g][8] - colour_only[g][8]).abs() > 1e-3);
+        for f in 0..10 {
+            let x = *field(&mut s.clone()[g], f);
+            let mut plus = s.clone();
+            let mut minus = s.clone();
+            *field(&mut plus[g], f) = x + steps[f];
+            *field(&mut minus[g], f) = x - steps[f];
+            let dx = *field(&mut plus[g], f) as f64 - *field(&mut minus[g], f) as f64;
+            let fd = (total(&plus) - total(&minus)) / dx;
+            let an = analytic[g][f];
+            assert!(
+                (fd - an).abs() <= 2e-4 * an.abs().max(1.0),
+                "splat {g} field {f}: finite difference {fd} vs backward {an}"
+            );
+        }
+    }
+}
+
+/// The depth render is the depths composited over a zero background on
+/// every device: a uniform depth over an opaque pixel reads back itself.
+#[test]
+fn the_depth_render_composites_depths_like_a_colour() {
+    let (mut s, cam) = smooth_scene();
+    for sp in &mut s {
+        sp.depth = 2.5;
+    }
+    for compute in common::all_devices("depth render") {
+        let out = rasterize(&compute, &s, &cam, BG).unwrap();
+        for i in 0..cam.pixels() {
+            let e = out.depth[i] as f64 / (1.0 - out.final_transmittance[i] as f64);
+            assert!(
+                (e - 2.5).abs() < 1e-5,
+                "{} pixel {i}: {e}",
+                compute.device_name()
+            );
+        }
+    }
 }
 
 #[test]
@@ -284,7 +395,7 @@ fn gradients_of_splats_that_touch_nothing_are_zero() {
     s[4].mean = [-500.0, -500.0];
     let w = weights(&cam);
     for compute in common::all_devices("untouched gradients") {
-        let g = rasterize_backward(&compute, &s, &cam, BG, &w).unwrap();
+        let g = rasterize_backward(&compute, &s, &cam, BG, &w, None).unwrap();
         assert_eq!(g.len(), s.len());
         assert_eq!(g[3], Default::default(), "{}", compute.device_name());
         assert_eq!(g[4], Default::default(), "{}", compute.device_name());
@@ -312,10 +423,10 @@ fn device_matches_reference_and_repeats_bit_for_bit() {
             .map(|(x, y)| (x - y).abs())
             .fold(0.0f32, f32::max);
         assert!(worst < 1e-4, "image differs by {worst}");
-        let ga = rasterize_backward(&gpu, &s, &cam, BG, &w).unwrap();
-        let gb = rasterize_backward(&gpu, &s, &cam, BG, &w).unwrap();
+        let ga = rasterize_backward(&gpu, &s, &cam, BG, &w, None).unwrap();
+        let gb = rasterize_backward(&gpu, &s, &cam, BG, &w, None).unwrap();
         assert_eq!(ga, gb);
-        let gr = rasterize_backward_reference(&s, &bins, &cam, BG, &a, &w);
+        let gr = rasterize_backward_reference(&s, &bins, &cam, BG, &a, &w, None);
         for (x, y) in ga.iter().zip(&gr) {
             assert!((x.opacity - y.opacity).abs() <= 1e-3 * y.opacity.abs() + 1e-3);
         }
@@ -336,13 +447,17 @@ fn renderer_reuses_its_buffers_across_frames() {
         let buf = splat_intersect::upload_splats(&ctx, &s).unwrap();
         let w = weights(&cam);
         let v = ctx.upload_bytes("v", bytemuck::cast_slice(&w)).unwrap();
-        let grads = ctx.storage_buffer("grads", 36 * s.len() as u64).unwrap();
+        let grads = ctx
+            .storage_buffer("grads", 4 * SLOT * s.len() as u64)
+            .unwrap();
         let (mut batch, _) = renderer
             .forward(ctx.batch("frame"), &buf, s.len() as u32, &cam, BG)
             .unwrap();
-        renderer.backward(&mut batch, &buf, &v, &grads).unwrap();
+        renderer
+            .backward(&mut batch, &buf, &v, None, &grads)
+            .unwrap();
         let out = renderer.read_output(&mut batch).unwrap();
-        let g = batch.read(&grads, 0, 36 * s.len() as u64);
+        let g = batch.read(&grads, 0, 4 * SLOT * s.len() as u64);
         let back = batch.finish().unwrap();
         let out = out.decode(&back);
         let bins = bin_reference(&s, &cam);
@@ -357,7 +472,7 @@ fn renderer_reuses_its_buffers_across_frames() {
         let grads = omnisplat::splat::device::decode_splat_grads(back.bytes(g), s.len());
         assert_eq!(
             grads,
-            rasterize_backward(&Compute::Gpu(ctx.clone()), &s, &cam, BG, &w).unwrap()
+            rasterize_backward(&Compute::Gpu(ctx.clone()), &s, &cam, BG, &w, None).unwrap()
         );
         // The image buffer is the same one every frame.
         let image = renderer.image().unwrap().buffer().clone();
@@ -395,7 +510,7 @@ fn bad_input_is_an_error() {
             Err(Error::InvalidArgument(_))
         ));
         assert!(matches!(
-            rasterize_backward(&compute, &good, &cam, BG, &w[1..]),
+            rasterize_backward(&compute, &good, &cam, BG, &w[1..], None),
             Err(Error::InvalidArgument(_))
         ));
     }

@@ -275,7 +275,7 @@ fn roll(v: &[f32], w: usize, k: usize) -> Vec<f32> {
     out
 }
 
-fn fields(g: &Splat2dGrad) -> [f32; 9] {
+fn fields(g: &Splat2dGrad) -> [f32; 10] {
     bytemuck::cast(*g)
 }
 
@@ -295,8 +295,8 @@ fn moving_splats_around_the_seam_rolls_image_and_gradients() {
         for compute in common::all_devices("seam move") {
             let name = compute.device_name();
             let out0 = rasterize(&compute, &base, &cam, BG).unwrap();
-            let g0 = rasterize_backward(&compute, &base, &cam, BG, &v).unwrap();
-            let mut scale = [0.0f32; 9];
+            let g0 = rasterize_backward(&compute, &base, &cam, BG, &v, None).unwrap();
+            let mut scale = [0.0f32; 10];
             for g in &g0 {
                 for (s, x) in scale.iter_mut().zip(fields(g)) {
                     *s = s.max(x.abs());
@@ -317,13 +317,13 @@ fn moving_splats_around_the_seam_rolls_image_and_gradients() {
                         "{name} h {h} k {k}: image"
                     );
                 }
-                let g = rasterize_backward(&compute, &s, &cam, BG, &roll(&v, w, k)).unwrap();
+                let g = rasterize_backward(&compute, &s, &cam, BG, &roll(&v, w, k), None).unwrap();
                 // The CPU sums in f64 in another order, then rounds: an
                 // ulp or two of f32; the GPU's f32 sums by another tree.
                 let (rel, abs) = if gpu { (1e-3, 1e-4) } else { (3e-7, 1e-9) };
                 for (i, (a, b)) in g0.iter().zip(&g).enumerate() {
                     let (a, b) = (fields(a), fields(b));
-                    for f in 0..9 {
+                    for f in 0..10 {
                         assert!(
                             (a[f] - b[f]).abs() <= rel * a[f].abs() + abs * scale[f],
                             "{name} h {h} k {k}: splat {i} field {f}: {} vs {}",
@@ -403,14 +403,14 @@ fn mean_gradient_through_the_seam_matches_central_differences() {
     };
     let bins = bin_reference(&splats, &cam);
     let out = rasterize_reference(&splats, &bins, &cam, BG);
-    let want = rasterize_backward_reference_f64(&splats, &bins, &cam, BG, &out, &v);
+    let want = rasterize_backward_reference_f64(&splats, &bins, &cam, BG, &out, &v, None);
     let devices = common::all_devices("seam gradient");
     let got: Vec<(String, Vec<Splat2dGrad>)> = devices
         .iter()
         .map(|c| {
             (
                 c.device_name(),
-                rasterize_backward(c, &splats, &cam, BG, &v).unwrap(),
+                rasterize_backward(c, &splats, &cam, BG, &v, None).unwrap(),
             )
         })
         .collect();
@@ -490,9 +490,9 @@ fn fast_cpu_paths_are_the_references_on_erp_scenes() {
         assert_eq!(got.last_contributor, want.last_contributor, "{what}");
         let v = v_image(&cam, seed);
         let want_g = omnisplat::kernels::splat_raster_bwd::rasterize_backward_reference(
-            &splats, &bins, &cam, BG, &want, &v,
+            &splats, &bins, &cam, BG, &want, &v, None,
         );
-        let got_g = rasterize_backward_cpu(&splats, &bins, &cam, BG, &want, &v);
+        let got_g = rasterize_backward_cpu(&splats, &bins, &cam, BG, &want, &v, None);
         let gb = |g: &[Splat2dGrad]| bits(bytemuck::cast_slice::<Splat2dGrad, f32>(g));
         assert!(gb(&got_g) == gb(&want_g), "{what}: gradients");
         let lit_px = want.last_contributor.iter().filter(|&&l| l > 0).count();

@@ -101,6 +101,8 @@ fn write_dataset(dir: &Path) {
             camera: camera(&pose),
             image: Vec::new(),
             group: k,
+            depth: None,
+            truth_depth: None,
         };
         let img = omnisplat::splat::eval::render(&Compute::Cpu, &truth, &view, [0.0; 3]).unwrap();
         save_png(&dir.join("images").join(&name), &to_packed(&img, W, H)).unwrap();
@@ -418,8 +420,9 @@ fn chain_gradient_matches_finite_differences() {
     let bins = splat_intersect::bin_reference(&splats, &cam);
     let out = splat_raster_fwd::rasterize_reference(&splats, &bins, &cam, bg);
     let v_image: Vec<f32> = weights.iter().map(|&w| w as f32).collect();
-    let v_splats =
-        splat_raster_bwd::rasterize_backward_reference(&splats, &bins, &cam, bg, &out, &v_image);
+    let v_splats = splat_raster_bwd::rasterize_backward_reference(
+        &splats, &bins, &cam, bg, &out, &v_image, None,
+    );
     let grad = splat_project_bwd::project_backward_reference(&g, &cam, degree, &v_splats);
 
     // Every parameter of every group, by a flat view of both.

@@ -430,6 +430,9 @@ pub const RUNNERS: &[(&str, Runner)] = &[
     ("splat_raster_bwd", |ctx, _, case| {
         splat_raster_bwd::cases::conformance_case(ctx, case)
     }),
+    ("splat_depth_loss", |ctx, _, case| {
+        super::splat_depth_loss::cases::conformance_case(ctx, case)
+    }),
     ("splat_loss", |ctx, _, case| {
         splat_loss::cases::conformance_case(ctx, case)
     }),

@@ -27,6 +27,7 @@ pub mod radix_sort;
 pub mod splat_adam;
 pub mod splat_densify;
 pub mod splat_densify_stats;
+pub mod splat_depth_loss;
 pub mod splat_intersect;
 pub mod splat_intersect_cpu;
 pub mod splat_loss;

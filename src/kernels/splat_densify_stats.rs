@@ -76,7 +76,7 @@ pub fn accumulate_reference(
 }
 
 /// Record one accumulation into `stats` (`3 * n` floats, in place) from
-/// `splats` (48-byte records) and `splat_grads` (36-byte records) of `n`
+/// `splats` (48-byte records) and `splat_grads` (40-byte records) of `n`
 /// Gaussians rendered by `camera`: one dispatch, nothing read back.
 pub fn record(
     batch: &mut Batch<'_>,
@@ -89,7 +89,7 @@ pub fn record(
     let n64 = n as u64;
     for (what, b, bytes) in [
         ("splats", splats, 48),
-        ("splat gradients", splat_grads, 36),
+        ("splat gradients", splat_grads, 40),
         ("statistics", stats, 12),
     ] {
         if b.size() < bytes * n64 {
@@ -200,6 +200,7 @@ pub mod cases {
                 conic: [signed(1), signed(2), signed(3)],
                 colour: [0.1; 3],
                 opacity: 0.5,
+                depth: 0.25,
             });
             stats.push(prior);
         }

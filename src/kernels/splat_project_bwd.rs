@@ -147,7 +147,12 @@ pub fn backward_one(
     let quat = normalize_quat_backward(f.qn, f.qnorm, d_qn);
 
     // The camera-frame mean: J and the projected mean, through the camera.
-    let d_tc = cam.backward(f.t, d_mean2d, d_j);
+    let mut d_tc = cam.backward(f.t, d_mean2d, d_j);
+    // The depth (the depth render's), when a depth loss gave it a gradient.
+    let through_depth = cam.depth_backward(f.t, grad.depth as f64);
+    for a in 0..3 {
+        d_tc[a] += through_depth[a];
+    }
     let through_t = mat_vec(&transpose(&cam.rotation), d_tc);
     for a in 0..3 {
         d_p[a] += through_t[a];
@@ -189,7 +194,7 @@ fn check_grads(g: &Gaussians, grads: &[Splat2dGrad]) -> Result<()> {
     if let Some(at) = floats.iter().position(|x| !x.is_finite()) {
         return Err(Error::InvalidArgument(format!(
             "splat gradient {} holds {}: gradients must be finite",
-            at / 9,
+            at / super::splat_raster_bwd::SLOT as usize,
             floats[at]
         )));
     }
@@ -254,7 +259,7 @@ pub fn project_backward(
 }
 
 /// Record the backward projection into `batch`: `grads` holds one
-/// [`Splat2dGrad`] (36 bytes) per Gaussian of `g`; every element of every
+/// [`Splat2dGrad`] (40 bytes) per Gaussian of `g`; every element of every
 /// group of `out` (shaped like `g`) is overwritten, culled Gaussians and
 /// coefficients above `sh_degree` with zeros. Nothing is read back.
 pub fn record(
@@ -360,6 +365,7 @@ pub mod cases {
                     conic: [u() * 50.0, u() * 50.0, u() * 50.0],
                     colour: [u(), u(), u()],
                     opacity: u(),
+                    depth: u(),
                 }
             })
             .collect()

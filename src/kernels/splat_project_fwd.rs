@@ -125,6 +125,19 @@ impl CameraF64 {
         }
     }
 
+    /// `d depth · d_depth` as a camera-frame vector: `z`'s is the z axis,
+    /// the distance's the unit vector `t / |t|` (the depth loss reaches the
+    /// mean this way).
+    pub fn depth_backward(&self, t: [f64; 3], d_depth: f64) -> [f64; 3] {
+        match self.model {
+            CameraModel::Pinhole => [0.0, 0.0, d_depth],
+            CameraModel::Equirect => {
+                let len = dot3(t, t).sqrt();
+                t.map(|x| d_depth * x / len)
+            }
+        }
+    }
+
     /// Whether the camera can project `t` at all: depth within
     /// `[NEAR, FAR]` (false for NaN), and for the equirectangular camera
     /// outside the polar cap ([`ERP_POLE_CAP`]). The frustum test is the

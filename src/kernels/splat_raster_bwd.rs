@@ -1,11 +1,17 @@
-//! Backward rasterization: `dL/d(mean, conic, colour, opacity)` of every 2D
-//! splat from `dL/dimage`. Host wrapper of `shaders/splat_raster_bwd.wgsl`
+//! Backward rasterization: `dL/d(mean, conic, colour, opacity, depth)` of
+//! every 2D splat from `dL/dimage` (and, with a depth loss, from `dL/dD`
+//! and `dL/dT_N` of the depth render `D = Σ_i d_i α_i T_i`). Host wrapper of `shaders/splat_raster_bwd.wgsl`
 //! and its CPU reference side by side.
 //!
 //! With `C = Σ_i c_i α_i T_i + T_N bg` over a pixel's composited splats,
 //! `∂C/∂c_i = α_i T_i` and `∂C/∂α_i = T_i (c_i - S_i) - T_N bg / (1 - α_i)`,
 //! where `S_i = Σ_(j>i) c_j α_j T_j / T_(i+1)` is the colour behind splat i
-//! (`S_i = α_(i+1) c_(i+1) + (1 - α_(i+1)) S_(i+1)`). Each pixel walks back
+//! (`S_i = α_(i+1) c_(i+1) + (1 - α_(i+1)) S_(i+1)`). The depth render is
+//! a fourth channel over a zero background: `∂D/∂d_i = α_i T_i`, `∂D/∂α_i =
+//! T_i (d_i - S^d_i)`, and a loss's `dL/dT_N` (the depth loss divides by
+//! the opacity `1 - T_N`) adds to the background's `bg · dL/dC` in the
+//! `T_N / (1 - α_i)` term. Without a depth loss both are zero and the
+//! gradients are the colour-only ones bit for bit. Each pixel walks back
 //! from its last contributor, recovering `T_i = T_(i+1) / (1 - α_i)` from
 //! the final transmittance by division as the original 3DGS does: safe
 //! because `α <= MAX_ALPHA = 0.99` divides by at least 0.01 (and at most
@@ -22,7 +28,7 @@
 //! Deterministic without float atomics: the device sums each splat's 256
 //! per-pixel terms inside the tile's workgroup in a fixed order (16 pixels
 //! per field, then the 16 partials: two barriers per splat) and writes
-//! one 9-float slot per intersection at its emission index (36 bytes per
+//! one 10-float slot per intersection at its emission index (40 bytes per
 //! intersection), so one Gaussian's slots are contiguous; a second kernel
 //! sums each Gaussian's slots in order (a fixed tree over 64 lanes). The
 //! reference sums per tile in pixel order, then per Gaussian in tile order,
@@ -37,11 +43,13 @@ use crate::splat::types::{Camera, RasterOutput, Splat2d, Splat2dGrad, MAX_ALPHA,
 
 pub const SHADER: &str = super::wgsl::splat_raster_bwd::NAME;
 /// Floats per gradient record and per intersection slot.
-pub const SLOT: u64 = 9;
+pub const SLOT: u64 = 10;
+const FIELDS: usize = SLOT as usize;
 
 /// One pixel's terms for the splats it composited, back to front: calls
 /// `add(position, terms)` for each, terms in `Splat2dGrad` order (mean xy,
-/// conic abc, colour rgb, opacity).
+/// conic abc, colour rgb, opacity, depth). `v_d` is (dL/dD, dL/dT_N) of
+/// the depth loss (zeros without one).
 #[allow(clippy::too_many_arguments)]
 fn pixel_terms(
     splats: &[Splat2d],
@@ -52,14 +60,16 @@ fn pixel_terms(
     final_t: f32,
     last: u32,
     v: [f64; 3],
+    v_d: [f64; 2],
     wrap: f64,
-    mut add: impl FnMut(usize, [f64; 9]),
+    mut add: impl FnMut(usize, [f64; FIELDS]),
 ) {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let t_final = final_t as f64;
-    let bg_v: f64 = (0..3).map(|c| background[c] as f64 * v[c]).sum();
+    let bg_v: f64 = (0..3).map(|c| background[c] as f64 * v[c]).sum::<f64>() + v_d[1];
     let mut t = t_final;
     let mut behind = [0.0f64; 3];
+    let mut behind_d = 0.0f64;
     for k in (0..(last as usize).min(ids.len())).rev() {
         let s = &splats[ids[k] as usize];
         let alpha = alpha_at_wrapped(s, x, y, wrap);
@@ -71,15 +81,20 @@ fn pixel_terms(
         let one_minus = 1.0 - alpha;
         t /= one_minus;
         let rgb = s.colour.map(|x| x as f64);
-        let v_alpha = t * (0..3).map(|ch| (rgb[ch] - behind[ch]) * v[ch]).sum::<f64>()
+        let d = s.depth as f64;
+        let v_alpha = t
+            * ((0..3).map(|ch| (rgb[ch] - behind[ch]) * v[ch]).sum::<f64>()
+                + (d - behind_d) * v_d[0])
             - t_final * bg_v / one_minus;
         for ch in 0..3 {
             behind[ch] = alpha * rgb[ch] + one_minus * behind[ch];
         }
-        let mut g = [0.0f64; 9];
+        behind_d = alpha * d + one_minus * behind_d;
+        let mut g = [0.0f64; FIELDS];
         for ch in 0..3 {
             g[5 + ch] = alpha * t * v[ch];
         }
+        g[9] = alpha * t * v_d[0];
         let q = a * dx * dx + 2.0 * b * dx * dy + c * dy * dy;
         let falloff = (-0.5 * q).exp();
         let raw = s.opacity as f64 * falloff;
@@ -96,18 +111,28 @@ fn pixel_terms(
     }
 }
 
-fn to_grad(g: &[f64; 9]) -> Splat2dGrad {
+/// A gradient record from its fields in order, rounded to f32.
+pub fn to_grad(g: &[f64; FIELDS]) -> Splat2dGrad {
     Splat2dGrad {
         mean: [g[0] as f32, g[1] as f32],
         conic: [g[2] as f32, g[3] as f32, g[4] as f32],
         colour: [g[5] as f32, g[6] as f32, g[7] as f32],
         opacity: g[8] as f32,
+        depth: g[9] as f32,
     }
+}
+
+/// The depth loss's per-pixel (dL/dD, dL/dT_N) at pixel `p`, zeros when
+/// there is none.
+#[inline]
+pub(crate) fn v_depth_at(v_depth: Option<&[f32]>, p: usize) -> [f64; 2] {
+    v_depth.map_or([0.0; 2], |v| [v[2 * p] as f64, v[2 * p + 1] as f64])
 }
 
 /// CPU reference in f64: tiles in parallel, each summing its pixels' terms
 /// per position in pixel order, then each Gaussian's positions in tile
-/// order. `out` is the forward's output for these bins.
+/// order. `out` is the forward's output for these bins; `v_depth` the depth
+/// loss's (dL/dD, dL/dT_N) per pixel, if there is one.
 pub fn rasterize_backward_reference_f64(
     splats: &[Splat2d],
     bins: &TileBins,
@@ -115,14 +140,15 @@ pub fn rasterize_backward_reference_f64(
     background: [f32; 3],
     out: &RasterOutput,
     v_image: &[f32],
-) -> Vec<[f64; 9]> {
+    v_depth: Option<&[f32]>,
+) -> Vec<[f64; FIELDS]> {
     use rayon::prelude::*;
     let tiles = (cam.tiles_x() * cam.tiles_y()) as usize;
-    let per_tile: Vec<Vec<[f64; 9]>> = (0..tiles)
+    let per_tile: Vec<Vec<[f64; FIELDS]>> = (0..tiles)
         .into_par_iter()
         .map(|t| {
             let ids = bins.tile(t);
-            let mut acc = vec![[0.0f64; 9]; ids.len()];
+            let mut acc = vec![[0.0f64; FIELDS]; ids.len()];
             if ids.is_empty() {
                 return acc;
             }
@@ -140,9 +166,10 @@ pub fn rasterize_backward_reference_f64(
                         out.final_transmittance[p],
                         out.last_contributor[p],
                         v,
+                        v_depth_at(v_depth, p),
                         cam.wrap() as f64,
                         |k, g| {
-                            for f in 0..9 {
+                            for f in 0..FIELDS {
                                 acc[k][f] += g[f];
                             }
                         },
@@ -152,10 +179,10 @@ pub fn rasterize_backward_reference_f64(
             acc
         })
         .collect();
-    let mut grads = vec![[0.0f64; 9]; splats.len()];
+    let mut grads = vec![[0.0f64; FIELDS]; splats.len()];
     for (t, acc) in per_tile.iter().enumerate() {
         for (&g, a) in bins.tile(t).iter().zip(acc) {
-            for f in 0..9 {
+            for f in 0..FIELDS {
                 grads[g as usize][f] += a[f];
             }
         }
@@ -171,8 +198,9 @@ pub fn rasterize_backward_reference(
     background: [f32; 3],
     out: &RasterOutput,
     v_image: &[f32],
+    v_depth: Option<&[f32]>,
 ) -> Vec<Splat2dGrad> {
-    rasterize_backward_reference_f64(splats, bins, cam, background, out, v_image)
+    rasterize_backward_reference_f64(splats, bins, cam, background, out, v_image, v_depth)
         .iter()
         .map(to_grad)
         .collect()
@@ -197,17 +225,42 @@ pub(crate) fn validate_v_image(v_image: &[f32], cam: &Camera) -> Result<()> {
     Ok(())
 }
 
-/// Forward (bins inside) and backward on whichever device `compute` holds.
+pub(crate) fn validate_v_depth(v_depth: Option<&[f32]>, cam: &Camera) -> Result<()> {
+    let Some(v) = v_depth else {
+        return Ok(());
+    };
+    if v.len() != 2 * cam.pixels() {
+        return Err(Error::InvalidArgument(format!(
+            "dL/d(depth, T) holds {} floats for a {}x{} image ({} expected)",
+            v.len(),
+            cam.width,
+            cam.height,
+            2 * cam.pixels()
+        )));
+    }
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(Error::InvalidArgument(format!(
+            "dL/d(depth, T)[{i}] = {} is not finite",
+            v[i]
+        )));
+    }
+    Ok(())
+}
+
+/// Forward (bins inside) and backward on whichever device `compute` holds;
+/// `v_depth` as [`rasterize_backward_reference_f64`] takes it.
 pub fn rasterize_backward(
     compute: &Compute,
     splats: &[Splat2d],
     cam: &Camera,
     background: [f32; 3],
     v_image: &[f32],
+    v_depth: Option<&[f32]>,
 ) -> Result<Vec<Splat2dGrad>> {
     splat_intersect::validate(splats, cam)?;
     validate_background(background)?;
     validate_v_image(v_image, cam)?;
+    validate_v_depth(v_depth, cam)?;
     match compute {
         // The fast paths: the references' numbers, bit for bit.
         Compute::Cpu => {
@@ -215,18 +268,21 @@ pub fn rasterize_backward(
             let bins = super::splat_intersect_cpu::bin_cpu(splats, cam);
             let out = rasterize_cpu(splats, &bins, cam, background);
             Ok(rasterize_backward_cpu(
-                splats, &bins, cam, background, &out, v_image,
+                splats, &bins, cam, background, &out, v_image, v_depth,
             ))
         }
         Compute::Gpu(ctx) => {
             let n = splats.len() as u64;
             let buf = splat_intersect::upload_splats(ctx, splats)?;
             let v = ctx.upload_bytes("dL/dimage", bytemuck::cast_slice(v_image))?;
+            let vd = v_depth
+                .map(|vd| ctx.upload_bytes("dL/d(depth, T)", bytemuck::cast_slice(vd)))
+                .transpose()?;
             let grads = ctx.storage_buffer("splat grads", (SLOT * 4 * n).max(4))?;
             let mut renderer = crate::splat::render::Renderer::new();
             let (mut batch, _) =
                 renderer.forward(ctx.batch("splat render"), &buf, n as u32, cam, background)?;
-            renderer.backward(&mut batch, &buf, &v, &grads)?;
+            renderer.backward(&mut batch, &buf, &v, vd.as_ref(), &grads)?;
             let slot = batch.read(&grads, 0, SLOT * 4 * n);
             let back = batch.finish()?;
             Ok(crate::splat::device::decode_splat_grads(
@@ -238,8 +294,9 @@ pub fn rasterize_backward(
 }
 
 /// Record the backward pass for `bins` (the forward's, with its `final_t`
-/// and `last`) into `grads` (9 f32 per Gaussian, every one written).
-/// Allocates the per-intersection slots as scratch of `batch`. No host wait.
+/// and `last`) into `grads` (10 f32 per Gaussian, every one written);
+/// `v_depth` (2 f32 per pixel) when a depth loss was formed. Allocates the
+/// per-intersection slots as scratch of `batch`. No host wait.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     batch: &mut Batch<'_>,
@@ -250,6 +307,7 @@ pub fn record(
     final_t: &TrackedBuffer,
     last: &TrackedBuffer,
     v_image: &TrackedBuffer,
+    v_depth: Option<&TrackedBuffer>,
     grads: &TrackedBuffer,
 ) -> Result<()> {
     let ctx = batch.ctx();
@@ -261,6 +319,16 @@ pub fn record(
             cam.width,
             cam.height
         )));
+    }
+    if let Some(vd) = v_depth {
+        if vd.size() < 8 * cam.pixels() as u64 {
+            return Err(Error::InvalidArgument(format!(
+                "dL/d(depth, T) buffer of {} bytes for a {}x{} image",
+                vd.size(),
+                cam.width,
+                cam.height
+            )));
+        }
     }
     if grads.size() < SLOT * 4 * bins.n as u64 {
         return Err(Error::InvalidArgument(format!(
@@ -283,7 +351,7 @@ pub fn record(
         tiles,
         background: Vec4f([background[0], background[1], background[2], 0.0]),
         wrap: cam.wrap(),
-        _pad0: 0,
+        with_depth: v_depth.is_some() as u32,
         _pad1: 0,
         _pad2: 0,
     };
@@ -299,6 +367,8 @@ pub fn record(
             last.as_entire_binding(),
             v_image.as_entire_binding(),
             slots.as_entire_binding(),
+            // Unread without a depth loss (with_depth = 0): any buffer binds.
+            v_depth.unwrap_or(v_image).as_entire_binding(),
         ],
         fold_workgroups(bins.tiles as u64, max_dim)?,
     )?;
@@ -336,7 +406,24 @@ pub mod cases {
             .collect()
     }
 
-    fn fields(g: &Splat2dGrad) -> [f32; 9] {
+    /// A deterministic (dL/dD, dL/dT_N) per pixel: dL/dD in [-1, 1] / 8,
+    /// dL/dT_N in [-1, 1].
+    pub fn v_depth(cam: &Camera, seed: u64) -> Vec<f32> {
+        random_words(2 * cam.pixels() as u64, seed)
+            .iter()
+            .enumerate()
+            .map(|(i, &w)| {
+                let x = (w >> 8) as f32 / (1u32 << 23) as f32 - 1.0;
+                if i % 2 == 0 {
+                    x / 8.0
+                } else {
+                    x
+                }
+            })
+            .collect()
+    }
+
+    fn fields(g: &Splat2dGrad) -> [f32; FIELDS] {
         bytemuck::cast(*g)
     }
 
@@ -347,7 +434,7 @@ pub mod cases {
         if got.len() != want.len() {
             return Some(format!("{} gradients for {} splats", got.len(), want.len()));
         }
-        let mut scale = [0.0f64; 9];
+        let mut scale = [0.0f64; FIELDS];
         for w in want {
             for (s, x) in scale.iter_mut().zip(fields(w)) {
                 *s = s.max((x as f64).abs());
@@ -355,7 +442,7 @@ pub mod cases {
         }
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
             let (g, w) = (fields(g), fields(w));
-            for f in 0..9 {
+            for f in 0..FIELDS {
                 let (a, b) = (g[f] as f64, w[f] as f64);
                 let err = (a - b).abs();
                 if err.is_nan() || err > 1e-3 * b.abs() + 1e-4 * scale[f] {
@@ -373,23 +460,44 @@ pub mod cases {
         case.allow(&["width", "height", "camera"])?;
         let (splats, cam, bg) = inputs(case)?;
         let v = v_image(&cam, case.seed ^ 0x5EED);
+        let vd = v_depth(&cam, case.seed ^ 0xDE97);
         let gpu = Compute::Gpu(ctx.clone());
         // The reference walks the device's bins and forward output (both
         // checked by their own kernels' cases).
         let bins = splat_intersect::bin(&gpu, &splats, &cam)?;
         let out = super::super::splat_raster_fwd::rasterize(&gpu, &splats, &cam, bg)?;
-        let got = rasterize_backward(&gpu, &splats, &cam, bg, &v)?;
-        let want = rasterize_backward_reference(&splats, &bins, &cam, bg, &out, &v);
-        let mut mismatch = compare_grads(&got, &want);
+        // Colour only (the depth field must come back zero), then with a
+        // depth loss.
+        let mut mismatch = None;
+        let mut first = None;
+        for v_depth in [None, Some(vd.as_slice())] {
+            let got = rasterize_backward(&gpu, &splats, &cam, bg, &v, v_depth)?;
+            let want = rasterize_backward_reference(&splats, &bins, &cam, bg, &out, &v, v_depth);
+            mismatch = compare_grads(&got, &want).map(|m| {
+                format!(
+                    "{}: {m}",
+                    ["colour only", "with depth"][v_depth.is_some() as usize]
+                )
+            });
+            if v_depth.is_none() && mismatch.is_none() {
+                if let Some(i) = got.iter().position(|g| g.depth != 0.0) {
+                    mismatch = Some(format!("colour only: splat {i} has a depth gradient"));
+                }
+            }
+            if mismatch.is_some() {
+                break;
+            }
+            first.get_or_insert(got);
+        }
         if mismatch.is_none()
             && cam.pixels() <= 1 << 20
-            && rasterize_backward(&gpu, &splats, &cam, bg, &v)? != got
+            && Some(rasterize_backward(&gpu, &splats, &cam, bg, &v, None)?) != first
         {
             mismatch = Some("two runs differ".into());
         }
         Ok(CaseReport {
             elements: case.n,
-            compared: 9 * splats.len() as u64,
+            compared: 2 * SLOT * splats.len() as u64,
             extreme_share: extreme_share(&splats, &cam),
             mismatch,
             verified: seams_verified(&splats, &cam),

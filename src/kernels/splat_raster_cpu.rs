@@ -44,11 +44,13 @@
 use rayon::prelude::*;
 
 use super::splat_intersect::{wrap_offset, TileBins};
+use super::splat_raster_bwd::{to_grad, v_depth_at, SLOT};
 use crate::splat::types::{
     Camera, RasterOutput, Splat2d, Splat2dGrad, MAX_ALPHA, MIN_ALPHA, MIN_TRANSMITTANCE, TILE,
 };
 
 const SIDE: usize = TILE as usize;
+const FIELDS: usize = SLOT as usize;
 const PIXELS: usize = SIDE * SIDE;
 /// Added to `q_max` for the exp-free skip: alpha at `q > q_max + CUT_SLACK`
 /// is at most `MIN_ALPHA exp(-CUT_SLACK / 2)`, a relative 5e-7 below the
@@ -81,6 +83,7 @@ struct Rec {
     c: f64,
     opacity: f64,
     colour: [f64; 3],
+    depth: f64,
     /// `q` above this cannot reach `MIN_ALPHA` (NaN for a nonsensical
     /// opacity: then nothing is skipped by it).
     cut: f64,
@@ -107,6 +110,7 @@ impl Rec {
             c,
             opacity,
             colour: s.colour.map(|x| x as f64),
+            depth: s.depth as f64,
             cut,
             banded,
             inv_a: 1.0 / a,
@@ -240,10 +244,14 @@ struct Scratch {
     recs: Vec<Rec>,
     t: [f64; PIXELS],
     rgb: [[f64; 3]; PIXELS],
+    /// The depth composited (forward), the depth behind (backward).
+    dep: [f64; PIXELS],
     last: [u32; PIXELS],
     done: [bool; PIXELS],
-    /// Backward: dL/dpixel, its dot with the background, final T.
+    /// Backward: dL/dpixel, dL/dD of the depth loss, the dot of dL/dpixel
+    /// with the background plus the depth loss's dL/dT_N, final T.
     v: [[f64; 3]; PIXELS],
+    v_d: [f64; PIXELS],
     bg_v: [f64; PIXELS],
     t_final: [f64; PIXELS],
 }
@@ -254,9 +262,11 @@ impl Scratch {
             recs: Vec::new(),
             t: [0.0; PIXELS],
             rgb: [[0.0; 3]; PIXELS],
+            dep: [0.0; PIXELS],
             last: [0; PIXELS],
             done: [false; PIXELS],
             v: [[0.0; 3]; PIXELS],
+            v_d: [0.0; PIXELS],
             bg_v: [0.0; PIXELS],
             t_final: [0.0; PIXELS],
         })
@@ -282,6 +292,7 @@ pub fn rasterize_cpu(
     let mut out = RasterOutput {
         image: vec![0.0; 3 * w * h],
         final_transmittance: vec![0.0; w * h],
+        depth: vec![0.0; w * h],
         last_contributor: vec![0; w * h],
     };
     if w == 0 || h == 0 {
@@ -291,34 +302,39 @@ pub fn rasterize_cpu(
     out.image
         .par_chunks_mut(3 * band)
         .zip(out.final_transmittance.par_chunks_mut(band))
+        .zip(out.depth.par_chunks_mut(band))
         .zip(out.last_contributor.par_chunks_mut(band))
         .enumerate()
         .with_max_len(1)
-        .for_each_init(Scratch::new, |sc, (ty, ((image, final_t), last))| {
-            for tx in 0..cam.tiles_x() {
-                let t = ty as u32 * cam.tiles_x() + tx;
-                let rect = TileRect::new(cam, t);
-                forward_tile(sc, splats, bins.tile(t as usize), rect);
-                // Rows of this band are image rows y0.., columns absolute.
-                for r in 0..rect.rows() {
-                    for col in 0..rect.cols() {
-                        let i = r * SIDE + col;
-                        let p = r * w + rect.x0 as usize + col;
-                        for ch in 0..3 {
-                            image[3 * p + ch] =
-                                (sc.rgb[i][ch] + sc.t[i] * background[ch] as f64) as f32;
+        .for_each_init(
+            Scratch::new,
+            |sc, (ty, (((image, final_t), depth), last))| {
+                for tx in 0..cam.tiles_x() {
+                    let t = ty as u32 * cam.tiles_x() + tx;
+                    let rect = TileRect::new(cam, t);
+                    forward_tile(sc, splats, bins.tile(t as usize), rect);
+                    // Rows of this band are image rows y0.., columns absolute.
+                    for r in 0..rect.rows() {
+                        for col in 0..rect.cols() {
+                            let i = r * SIDE + col;
+                            let p = r * w + rect.x0 as usize + col;
+                            for ch in 0..3 {
+                                image[3 * p + ch] =
+                                    (sc.rgb[i][ch] + sc.t[i] * background[ch] as f64) as f32;
+                            }
+                            final_t[p] = sc.t[i] as f32;
+                            depth[p] = sc.dep[i] as f32;
+                            last[p] = sc.last[i];
                         }
-                        final_t[p] = sc.t[i] as f32;
-                        last[p] = sc.last[i];
                     }
                 }
-            }
-        });
+            },
+        );
     out
 }
 
-/// Composite one tile into `sc.t`, `sc.rgb` (background not yet added)
-/// and `sc.last`.
+/// Composite one tile into `sc.t`, `sc.rgb` (background not yet added),
+/// `sc.dep` and `sc.last`.
 fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRect) {
     let (rows, cols) = (rect.rows(), rect.cols());
     for r in 0..rows {
@@ -326,6 +342,7 @@ fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRec
             let i = r * SIDE + col;
             sc.t[i] = 1.0;
             sc.rgb[i] = [0.0; 3];
+            sc.dep[i] = 0.0;
             sc.last[i] = 0;
             sc.done[i] = false;
         }
@@ -341,6 +358,7 @@ fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRec
         recs,
         t,
         rgb,
+        dep,
         last,
         done,
         ..
@@ -383,6 +401,7 @@ fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRec
                     for (acc, &colour) in rgb[i].iter_mut().zip(&s.colour) {
                         *acc += colour * alpha * t[i];
                     }
+                    dep[i] += s.depth * alpha * t[i];
                     t[i] = t_next;
                     last[i] = k as u32 + 1;
                 }
@@ -393,7 +412,8 @@ fn forward_tile(sc: &mut Scratch, splats: &[Splat2d], ids: &[u32], rect: TileRec
 
 /// The backward pass:
 /// [`super::splat_raster_bwd::rasterize_backward_reference`]'s gradients
-/// exactly. `out` is the forward's output for these bins. Tiles in
+/// exactly. `out` is the forward's output for these bins, `v_depth` the
+/// depth loss's (dL/dD, dL/dT_N) per pixel if there is one. Tiles in
 /// parallel, each into its own slots; then one ordered sum per Gaussian.
 pub fn rasterize_backward_cpu(
     splats: &[Splat2d],
@@ -402,12 +422,13 @@ pub fn rasterize_backward_cpu(
     background: [f32; 3],
     out: &RasterOutput,
     v_image: &[f32],
+    v_depth: Option<&[f32]>,
 ) -> Vec<Splat2dGrad> {
     let tiles = (cam.tiles_x() * cam.tiles_y()) as usize;
-    // One 9-f64 slot per tile position, tiles one after another (whatever
+    // One 10-f64 slot per tile position, tiles one after another (whatever
     // the bins' own layout).
-    let mut slots = vec![[0.0f64; 9]; bins.intersections()];
-    let mut pieces: Vec<(usize, &mut [[f64; 9]])> = Vec::with_capacity(tiles);
+    let mut slots = vec![[0.0f64; FIELDS]; bins.intersections()];
+    let mut pieces: Vec<(usize, &mut [[f64; FIELDS]])> = Vec::with_capacity(tiles);
     let mut rest = slots.as_mut_slice();
     for t in 0..tiles {
         let (head, tail) = std::mem::take(&mut rest).split_at_mut(bins.tile(t).len());
@@ -427,31 +448,24 @@ pub fn rasterize_backward_cpu(
                 background,
                 out,
                 v_image,
+                v_depth,
                 acc,
             )
         });
     // The reference's order: tiles ascending, positions ascending.
-    let mut grads = vec![[0.0f64; 9]; splats.len()];
+    let mut grads = vec![[0.0f64; FIELDS]; splats.len()];
     let mut at = 0;
     for t in 0..tiles {
         for &g in bins.tile(t) {
             let a = &slots[at];
             let gg = &mut grads[g as usize];
-            for f in 0..9 {
+            for f in 0..FIELDS {
                 gg[f] += a[f];
             }
             at += 1;
         }
     }
-    grads
-        .iter()
-        .map(|g| Splat2dGrad {
-            mean: [g[0] as f32, g[1] as f32],
-            conic: [g[2] as f32, g[3] as f32, g[4] as f32],
-            colour: [g[5] as f32, g[6] as f32, g[7] as f32],
-            opacity: g[8] as f32,
-        })
-        .collect()
+    grads.iter().map(to_grad).collect::<Vec<Splat2dGrad>>()
 }
 
 /// One tile's per-position sums of the pixels' terms, in pixel order, into
@@ -466,7 +480,8 @@ fn backward_tile(
     background: [f32; 3],
     out: &RasterOutput,
     v_image: &[f32],
-    acc: &mut [[f64; 9]],
+    v_depth: Option<&[f32]>,
+    acc: &mut [[f64; FIELDS]],
 ) {
     if ids.is_empty() {
         return;
@@ -480,11 +495,14 @@ fn backward_tile(
             let i = r * SIDE + col;
             let p = (rect.y0 as usize + r) * width + rect.x0 as usize + col;
             let v = [0, 1, 2].map(|c| v_image[3 * p + c] as f64);
+            let v_d = v_depth_at(v_depth, p);
             sc.v[i] = v;
-            sc.bg_v[i] = (0..3).map(|c| background[c] as f64 * v[c]).sum();
+            sc.v_d[i] = v_d[0];
+            sc.bg_v[i] = (0..3).map(|c| background[c] as f64 * v[c]).sum::<f64>() + v_d[1];
             sc.t_final[i] = out.final_transmittance[p] as f64;
             sc.t[i] = sc.t_final[i];
             sc.rgb[i] = [0.0; 3];
+            sc.dep[i] = 0.0;
             let l = (out.last_contributor[p] as usize).min(ids.len());
             sc.last[i] = l as u32;
             *row_last_r = (*row_last_r).max(l);
@@ -504,15 +522,17 @@ fn backward_tile(
         recs,
         t,
         rgb: behind,
+        dep: behind_d,
         last,
         v,
+        v_d,
         bg_v,
         t_final,
         ..
     } = sc;
     for k in (0..tile_last).rev() {
         let s = &recs[k];
-        let mut sum = [0.0f64; 9];
+        let mut sum = [0.0f64; FIELDS];
         let (runs, n_runs) = s.runs(rect.wrap, rect.x0, rect.x1);
         for (r, &row_last_r) in row_last.iter().enumerate().take(rows) {
             if k >= row_last_r {
@@ -551,15 +571,19 @@ fn backward_tile(
                 let rgb = s.colour;
                 let vi = v[i];
                 let bh = &mut behind[i];
-                let v_alpha = ti * (0..3).map(|ch| (rgb[ch] - bh[ch]) * vi[ch]).sum::<f64>()
+                let v_alpha = ti
+                    * ((0..3).map(|ch| (rgb[ch] - bh[ch]) * vi[ch]).sum::<f64>()
+                        + (s.depth - behind_d[i]) * v_d[i])
                     - t_final[i] * bg_v[i] / one_minus;
                 for ch in 0..3 {
                     bh[ch] = alpha * rgb[ch] + one_minus * bh[ch];
                 }
-                let mut g = [0.0f64; 9];
+                behind_d[i] = alpha * s.depth + one_minus * behind_d[i];
+                let mut g = [0.0f64; FIELDS];
                 for ch in 0..3 {
                     g[5 + ch] = alpha * ti * vi[ch];
                 }
+                g[9] = alpha * ti * v_d[i];
                 if raw <= MAX_ALPHA as f64 {
                     g[8] = falloff * v_alpha;
                     let v_q = -0.5 * raw * v_alpha;
@@ -569,7 +593,7 @@ fn backward_tile(
                     g[3] = 2.0 * v_q * dx * dy;
                     g[4] = v_q * dy * dy;
                 }
-                for f in 0..9 {
+                for f in 0..FIELDS {
                     sum[f] += g[f];
                 }
             }

@@ -10,6 +10,9 @@
 //! `T = T_next`. The image is `C + T background`; the backward pass also
 //! needs the final `T` and the last composited position (one past it,
 //! relative to the tile's range start: 0 when nothing was composited).
+//! The splats' depths are composited the same way over a zero background,
+//! `D = Σ_i d_i α_i T_i` (the expected-depth render: the depth loss of
+//! [`super::splat_depth_loss`] divides it by the opacity `1 - T`).
 //!
 //! For the equirectangular camera `d.x` is the offset from the mean's
 //! periodic image nearest to the pixel ([`wrap_offset`] into `[-W/2,
@@ -38,6 +41,7 @@ pub const SHADER: &str = super::wgsl::splat_raster_fwd::NAME;
 pub struct RasterF64 {
     pub image: Vec<f64>,
     pub final_transmittance: Vec<f64>,
+    pub depth: Vec<f64>,
     pub last_contributor: Vec<u32>,
 }
 
@@ -72,16 +76,25 @@ pub fn alpha_at_wrapped(s: &Splat2d, x: f64, y: f64, wrap: f64) -> f64 {
     (s.opacity as f64 * (-0.5 * q).exp()).min(MAX_ALPHA as f64)
 }
 
-/// Composite `ids` (front to back) at pixel (px, py): (colour with the
-/// background, final transmittance, one past the last composited position
-/// in `ids`). A pinhole camera's: [`composite_pixel_wrapped`] with no wrap.
+/// One pixel composited: colour with the background, final transmittance,
+/// depth over a zero background, one past the last composited position.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelComposite {
+    pub colour: [f64; 3],
+    pub transmittance: f64,
+    pub depth: f64,
+    pub last: u32,
+}
+
+/// Composite `ids` (front to back) at pixel (px, py). A pinhole camera's:
+/// [`composite_pixel_wrapped`] with no wrap.
 pub fn composite_pixel(
     splats: &[Splat2d],
     ids: &[u32],
     px: u32,
     py: u32,
     background: [f32; 3],
-) -> ([f64; 3], f64, u32) {
+) -> PixelComposite {
     composite_pixel_wrapped(splats, ids, px, py, background, 0.0)
 }
 
@@ -94,10 +107,11 @@ pub fn composite_pixel_wrapped(
     py: u32,
     background: [f32; 3],
     wrap: f64,
-) -> ([f64; 3], f64, u32) {
+) -> PixelComposite {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let mut t = 1.0f64;
     let mut c = [0.0f64; 3];
+    let mut depth = 0.0f64;
     let mut last = 0u32;
     for (k, &g) in ids.iter().enumerate() {
         let s = &splats[g as usize];
@@ -112,13 +126,19 @@ pub fn composite_pixel_wrapped(
         for (ch, cc) in c.iter_mut().enumerate() {
             *cc += s.colour[ch] as f64 * alpha * t;
         }
+        depth += s.depth as f64 * alpha * t;
         t = t_next;
         last = k as u32 + 1;
     }
     for (ch, cc) in c.iter_mut().enumerate() {
         *cc += t * background[ch] as f64;
     }
-    (c, t, last)
+    PixelComposite {
+        colour: c,
+        transmittance: t,
+        depth,
+        last,
+    }
 }
 
 /// CPU reference in f64, rows in parallel.
@@ -131,17 +151,13 @@ pub fn rasterize_reference_f64(
     use rayon::prelude::*;
     let (w, h) = (cam.width, cam.height);
     let wrap = cam.wrap() as f64;
-    let rows: Vec<(Vec<f64>, Vec<f64>, Vec<u32>)> = (0..h)
+    let rows: Vec<RasterF64> = (0..h)
         .into_par_iter()
         .map(|py| {
-            let mut row = (
-                Vec::with_capacity(3 * w as usize),
-                Vec::with_capacity(w as usize),
-                Vec::with_capacity(w as usize),
-            );
+            let mut row = RasterF64::default();
             for px in 0..w {
                 let tile = (py / TILE) * cam.tiles_x() + px / TILE;
-                let (c, t, last) = composite_pixel_wrapped(
+                let p = composite_pixel_wrapped(
                     splats,
                     bins.tile(tile as usize),
                     px,
@@ -149,18 +165,20 @@ pub fn rasterize_reference_f64(
                     background,
                     wrap,
                 );
-                row.0.extend_from_slice(&c);
-                row.1.push(t);
-                row.2.push(last);
+                row.image.extend_from_slice(&p.colour);
+                row.final_transmittance.push(p.transmittance);
+                row.depth.push(p.depth);
+                row.last_contributor.push(p.last);
             }
             row
         })
         .collect();
     let mut out = RasterF64::default();
-    for (c, t, l) in rows {
-        out.image.extend(c);
-        out.final_transmittance.extend(t);
-        out.last_contributor.extend(l);
+    for r in rows {
+        out.image.extend(r.image);
+        out.final_transmittance.extend(r.final_transmittance);
+        out.depth.extend(r.depth);
+        out.last_contributor.extend(r.last_contributor);
     }
     out
 }
@@ -176,6 +194,7 @@ pub fn rasterize_reference(
     RasterOutput {
         image: r.image.iter().map(|&x| x as f32).collect(),
         final_transmittance: r.final_transmittance.iter().map(|&x| x as f32).collect(),
+        depth: r.depth.iter().map(|&x| x as f32).collect(),
         last_contributor: r.last_contributor,
     }
 }
@@ -224,7 +243,8 @@ pub fn rasterize(
 }
 
 /// Record the forward rasterization of `bins` into `image` (3 w h f32),
-/// `final_t` (w h f32) and `last` (w h u32). No host wait.
+/// `final_t` (w h f32), `depth` (w h f32) and `last` (w h u32). No host
+/// wait.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     batch: &mut Batch<'_>,
@@ -234,6 +254,7 @@ pub fn record(
     background: [f32; 3],
     image: &TrackedBuffer,
     final_t: &TrackedBuffer,
+    depth: &TrackedBuffer,
     last: &TrackedBuffer,
 ) -> Result<()> {
     let ctx = batch.ctx();
@@ -259,6 +280,7 @@ pub fn record(
             image.as_entire_binding(),
             final_t.as_entire_binding(),
             last.as_entire_binding(),
+            depth.as_entire_binding(),
         ],
         fold_workgroups(bins.tiles as u64, max_dim)?,
     )
@@ -281,6 +303,9 @@ pub mod cases {
     pub const IMAGE_TOL: f64 = 1e-4;
     /// Final transmittance within this.
     pub const T_TOL: f64 = 1e-5;
+    /// The composited depth within this relative error (plus `T_TOL`): a
+    /// sum of positive terms, so f32 errs relative to the sum.
+    pub const DEPTH_TOL: f64 = 1e-4;
 
     /// Whether pixel (px, py) meets a compositing threshold so closely that
     /// f32 and f64 may decide differently: some splat's alpha within 1e-5
@@ -333,13 +358,15 @@ pub mod cases {
         let p = cam.pixels();
         if got.image.len() != 3 * p
             || got.final_transmittance.len() != p
+            || got.depth.len() != p
             || got.last_contributor.len() != p
         {
             return (
                 Some(format!(
-                    "output sizes {} / {} / {} for {p} pixels",
+                    "output sizes {} / {} / {} / {} for {p} pixels",
                     got.image.len(),
                     got.final_transmittance.len(),
+                    got.depth.len(),
                     got.last_contributor.len()
                 )),
                 0,
@@ -351,8 +378,10 @@ pub mod cases {
                 .map(|c| (got.image[3 * i + c] as f64 - want.image[3 * i + c] as f64).abs())
                 .fold(0.0, f64::max);
             let dt = (got.final_transmittance[i] as f64 - want.final_transmittance[i] as f64).abs();
+            let dd = (got.depth[i] as f64 - want.depth[i] as f64).abs();
             let ok = di <= IMAGE_TOL
                 && dt <= T_TOL
+                && dd <= DEPTH_TOL * (want.depth[i] as f64).abs() + T_TOL
                 && got.last_contributor[i] == want.last_contributor[i];
             if ok {
                 continue;
@@ -366,11 +395,13 @@ pub mod cases {
             }
             return (
                 Some(format!(
-                    "pixel ({px}, {py}): rgb {:?} vs {:?}, T {} vs {}, last {} vs {} (or the sentinel: an unwritten output)",
+                    "pixel ({px}, {py}): rgb {:?} vs {:?}, T {} vs {}, depth {} vs {}, last {} vs {} (or the sentinel: an unwritten output)",
                     &got.image[3 * i..3 * i + 3],
                     &want.image[3 * i..3 * i + 3],
                     got.final_transmittance[i],
                     want.final_transmittance[i],
+                    got.depth[i],
+                    want.depth[i],
                     got.last_contributor[i],
                     want.last_contributor[i]
                 )),
@@ -401,7 +432,7 @@ pub mod cases {
         }
         Ok(CaseReport {
             elements: case.n,
-            compared: 5 * cam.pixels() as u64,
+            compared: 6 * cam.pixels() as u64,
             extreme_share: extreme_share(&splats, &cam),
             mismatch,
             verified: seams_verified(&splats, &cam),

@@ -22,6 +22,9 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::io::colmap::{self, CameraModel};
 
+use super::depth::{
+    read_truth_png, sparse_depth, DepthIndex, DepthTarget, SparseDepthParams, DEPTH_FILE,
+};
 use super::types::Camera;
 
 /// One posed image.
@@ -33,6 +36,21 @@ pub struct View {
     pub image: Vec<f32>,
     /// Index of the view's camera-centre group (keyframe).
     pub group: usize,
+    /// The LiDAR's sparse depth here ([`Dataset::attach_lidar_depth`]).
+    pub depth: Option<DepthTarget>,
+    /// Ground-truth depth, model units, 0 where none (a synthetic log's
+    /// panoramas: [`Dataset::attach_truth_depth`]).
+    pub truth_depth: Option<Vec<f32>>,
+}
+
+/// What [`Dataset::attach_lidar_depth`] gave the views.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct LidarDepthSummary {
+    pub points: u64,
+    pub views: u64,
+    /// Target pixels over all pixels, mean over the views.
+    pub coverage: f64,
+    pub metres_per_unit: f64,
 }
 
 /// The images and the sparse points of a dataset folder.
@@ -170,6 +188,8 @@ impl Dataset {
                     camera,
                     image,
                     group,
+                    depth: None,
+                    truth_depth: None,
                 })
             })
             .collect::<Result<_>>()?;
@@ -184,6 +204,93 @@ impl Dataset {
             points,
             colours,
         })
+    }
+
+    /// The dataset's `depth.json`, or an error naming what is missing.
+    fn depth_index(&self, what: &str) -> Result<DepthIndex> {
+        DepthIndex::read(&self.root)?.ok_or_else(|| {
+            Error::bad_file(
+                self.root.join(DEPTH_FILE),
+                format!(
+                    "missing: {what} needs the dataset's depth index (fuse writes it when the \
+                     alignment kept the LiDAR)"
+                ),
+            )
+        })
+    }
+
+    /// Project the dataset's LiDAR points (`depth.json`'s `lidar`) into
+    /// every view as its sparse depth target.
+    pub fn attach_lidar_depth(&mut self, p: &SparseDepthParams) -> Result<LidarDepthSummary> {
+        let index = self.depth_index("LiDAR depth supervision")?;
+        let index_path = self.root.join(DEPTH_FILE);
+        let lidar = index.lidar.as_ref().ok_or_else(|| {
+            Error::bad_file(
+                &index_path,
+                "no lidar points: this dataset has no LiDAR depth",
+            )
+        })?;
+        let path = self.root.join(&lidar.points);
+        let scan = crate::io::pointcloud::read_scan(&path)?;
+        if scan.dropped_non_finite > 0 {
+            tracing::warn!(
+                file = %path.display(),
+                dropped = scan.dropped_non_finite,
+                "LiDAR depth points with a non-finite coordinate were skipped"
+            );
+        }
+        let points = scan.cloud.points;
+        if points.is_empty() {
+            return Err(Error::bad_file(
+                &path,
+                "no LiDAR points: nothing to supervise depth with",
+            ));
+        }
+        let spacing = lidar.point_spacing;
+        let mut coverage = 0.0;
+        for v in &mut self.views {
+            let t = sparse_depth(&points, &v.camera, spacing, p);
+            coverage += t.count as f64 / v.camera.pixels().max(1) as f64;
+            v.depth = Some(t);
+        }
+        Ok(LidarDepthSummary {
+            points: points.len() as u64,
+            views: self.views.len() as u64,
+            coverage: coverage / self.views.len().max(1) as f64,
+            metres_per_unit: index.metres_per_unit,
+        })
+    }
+
+    /// Ground-truth depth (`depth.json`'s `truth`, `depth_gt/<name>.png`)
+    /// for every equirectangular view, downscaled as the images were; None
+    /// when the dataset has no truth (any real log).
+    pub fn attach_truth_depth(&mut self, downscale: u32) -> Result<Option<f64>> {
+        let Some(index) = DepthIndex::read(&self.root)? else {
+            return Ok(None);
+        };
+        let Some(truth) = &index.truth else {
+            return Ok(None);
+        };
+        let dir = self.root.join(&truth.dir);
+        for v in &mut self.views {
+            if v.camera.model != crate::splat::types::CameraModel::Equirect {
+                continue;
+            }
+            let path = dir.join(Path::new(&v.name).with_extension("png"));
+            v.truth_depth = Some(read_truth_png(
+                &path,
+                v.camera.width,
+                v.camera.height,
+                downscale,
+                index.metres_per_unit,
+            )?);
+        }
+        Ok(Some(index.metres_per_unit))
+    }
+
+    /// A model unit in metres (`depth.json`), when the dataset says.
+    pub fn metres_per_unit(&self) -> Result<Option<f64>> {
+        Ok(DepthIndex::read(&self.root)?.map(|i| i.metres_per_unit))
     }
 
     /// (train, test) view indices.

@@ -237,6 +237,8 @@ pub fn load_where(
                 camera,
                 image,
                 group,
+                depth: None,
+                truth_depth: None,
             })
         })
         .collect::<Result<_>>()?;

@@ -7,21 +7,22 @@
 //! - **per Gaussian, resident** (exact sizes, unpooled:
 //!   `GpuContext::resident_buffer`): parameters, gradients and both Adam
 //!   moments (4 × 236 bytes at SH degree 3, fp32), the projected splats and
-//!   their gradients (48 + 36), the densification statistics (12):
-//!   1,040 bytes;
+//!   their gradients (48 + 40), the densification statistics (12):
+//!   1,044 bytes;
 //! - **per Gaussian, per step** (pooled scratch, rounded up to the pool's
 //!   size classes): the depth sort's keys, values and their alternates,
 //!   the tile counts and their scan (24 bytes), and the sort histograms;
 //! - **per intersection** (pooled): tile keys, values and Gaussian index,
 //!   the tile sort's alternates (20 bytes) and the backward's gradient
-//!   slots (36): 56 bytes. Intersections are not known before training:
+//!   slots (40): 60 bytes. Intersections are not known before training:
 //!   the planner counts them for the initial model over (a sample of) the
 //!   training views and assumes the count per Gaussian stays that of the
 //!   worst view as densification grows the model;
-//! - **per pixel** of the largest view (pooled): the render, transmittance
-//!   and last contributor (20 bytes), the target and dL/dimage (24), the
-//!   loss's eight SSIM maps (96): 140 bytes, excluded from the per-Gaussian
-//!   figure;
+//! - **per pixel** of the largest view (pooled): the render, transmittance,
+//!   depth render and last contributor (24 bytes), the target and dL/dimage
+//!   (24), the loss's eight SSIM maps (96): 144 bytes, and with LiDAR depth
+//!   supervision the depth target and dL/d(depth, T) (12) more; excluded
+//!   from the per-Gaussian figure;
 //! - **the model's readback** (a checkpoint, the end): the staging buffer
 //!   it goes through, 236 bytes a Gaussian up to the 64 MiB a round holds;
 //!   it stays allocated beside the step's buffers;
@@ -48,17 +49,19 @@ use super::device::BYTES_PER_GAUSSIAN;
 use super::types::{Camera, Gaussians, TILE};
 
 /// Resident bytes per Gaussian: parameters, gradients, two moments,
-/// splats (48), splat gradients (36), densification statistics (12).
-pub const RESIDENT_BYTES_PER_GAUSSIAN: u64 = 4 * BYTES_PER_GAUSSIAN + 48 + 36 + 12;
+/// splats (48), splat gradients (40), densification statistics (12).
+pub const RESIDENT_BYTES_PER_GAUSSIAN: u64 = 4 * BYTES_PER_GAUSSIAN + 48 + 40 + 12;
 /// Per-step scratch words per Gaussian: depth keys, values, their two
 /// alternates, tile counts, their scan.
 const STEP_WORDS_PER_GAUSSIAN: u64 = 6;
 /// Pooled words per intersection: tile keys, values, Gaussian index, two
 /// alternates.
 const WORDS_PER_INTERSECTION: u64 = 5;
-/// Pixel bytes: render 12, transmittance 4, last contributor 4, target 12,
-/// dL/dimage 12, and the loss's eight maps of 12.
-const BYTES_PER_PIXEL: u64 = 20 + 24 + 8 * 12;
+/// Pixel bytes: render 12, transmittance 4, depth 4, last contributor 4,
+/// target 12, dL/dimage 12, and the loss's eight maps of 12.
+const BYTES_PER_PIXEL: u64 = 24 + 24 + 8 * 12;
+/// With a depth loss: the depth target 4, dL/d(depth, T) 8.
+const DEPTH_BYTES_PER_PIXEL: u64 = 12;
 /// Two uniform chunks (a step's two batches).
 const FIXED_BYTES: u64 = 2 * (64 << 10);
 
@@ -70,6 +73,9 @@ pub struct Footprint {
     pub height: u32,
     /// Tile intersections per Gaussian of the worst view counted.
     pub intersections_per_gaussian: f64,
+    /// Whether the views carry LiDAR depth targets (the depth loss's
+    /// per-pixel buffers).
+    pub depth_supervised: bool,
 }
 
 /// Predicted device bytes of training `gaussians`, by part.
@@ -127,6 +133,7 @@ impl Footprint {
             width,
             height,
             intersections_per_gaussian: worst as f64 / init.len().max(1) as f64,
+            depth_supervised: views.iter().any(|v| v.depth.is_some()),
         })
     }
 
@@ -143,7 +150,8 @@ impl Footprint {
             + sort_hist(m)
             + size_class(8 * tiles);
         let pixels = self.width as u64 * self.height as u64;
-        let image = BYTES_PER_PIXEL * pixels;
+        let per_pixel = BYTES_PER_PIXEL + self.depth_supervised as u64 * DEPTH_BYTES_PER_PIXEL;
+        let image = per_pixel * pixels;
         let readback = size_class((BYTES_PER_GAUSSIAN * n).max(4)).min(STAGING_MAX);
         MemoryEstimate {
             gaussians: n,
@@ -314,6 +322,7 @@ mod tests {
             width: 1920,
             height: 1080,
             intersections_per_gaussian: 4.0,
+            depth_supervised: false,
         }
     }
 
@@ -336,12 +345,12 @@ mod tests {
         let a = f.estimate(100_000);
         let b = f.estimate(1_000_000);
         assert!(b.total_bytes > a.total_bytes);
-        assert_eq!(a.resident_bytes, 100_000 * 1040);
-        assert_eq!(a.image_bytes, 140 * 1920 * 1080);
+        assert_eq!(a.resident_bytes, 100_000 * 1044);
+        assert_eq!(a.image_bytes, 144 * 1920 * 1080);
         assert_eq!(a.intersections, 400_000);
-        // 56 bytes an intersection and 24 a Gaussian, up to the size classes.
+        // 60 bytes an intersection and 24 a Gaussian, up to the size classes.
         let per_isect = a.intersection_bytes as f64 / 400_000.0;
-        assert!((56.0..56.0 * 1.13).contains(&per_isect), "{per_isect}");
+        assert!((60.0..60.0 * 1.13).contains(&per_isect), "{per_isect}");
         let per_g = a.sort_bytes as f64 / 100_000.0;
         assert!((24.0..24.0 * 1.13 + 1.0).contains(&per_g), "{per_g}");
         assert_eq!(

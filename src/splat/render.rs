@@ -10,7 +10,7 @@
 //! // ... project the Gaussians into `splats` (n records) ...
 //! let (mut batch, back) = renderer.forward(batch, &splats, n, &cam, background)?;
 //! // ... loss kernel reads renderer.image()?, writes dL/dimage into `v_image` ...
-//! renderer.backward(&mut batch, &splats, &v_image, &splat_grads)?;
+//! renderer.backward(&mut batch, &splats, &v_image, None, &splat_grads)?;
 //! // ... projection backward, Adam ...
 //! batch.submit()?;
 //! ```
@@ -22,11 +22,11 @@
 //! submission). [`Renderer::backward`] only records. So a training step
 //! costs two submissions and one wait, plus whatever the caller reads.
 //!
-//! Memory: the image (12 bytes per pixel), final transmittance and last
-//! contributor (4 + 4) are the renderer's own buffers, kept across calls
+//! Memory: the image (12 bytes per pixel), final transmittance, depth and
+//! last contributor (4 + 4 + 4) are the renderer's own buffers, kept across calls
 //! and reallocated only when the image size changes. The bins (about 20
 //! bytes per intersection and 24 per Gaussian, see
-//! `kernels::splat_intersect`) and the backward's gradient slots (36 bytes
+//! `kernels::splat_intersect`) and the backward's gradient slots (40 bytes
 //! per intersection) come from the context's buffer pool each call: their
 //! lengths follow the intersection count, and the pool hands the same
 //! buffers back while the count stays within a size class (12.5 %) and
@@ -34,7 +34,7 @@
 //! holds.
 //!
 //! Limits: every per-intersection array must fit one storage binding (the
-//! gradient slots, 36 bytes each, are the largest: 3.7 M intersections at
+//! gradient slots, 40 bytes each, are the largest: 3.3 M intersections at
 //! lavapipe's 128 MiB); on llvmpipe a tile may hold at most about 65 k
 //! intersections (its loop limit per invocation; hardware has none).
 
@@ -64,6 +64,7 @@ pub struct Renderer {
     reserve: u32,
     image: Option<TrackedBuffer>,
     final_t: Option<TrackedBuffer>,
+    depth: Option<TrackedBuffer>,
     last: Option<TrackedBuffer>,
 }
 
@@ -71,6 +72,7 @@ pub struct Renderer {
 pub struct OutputRead {
     image: ReadSlot,
     final_t: ReadSlot,
+    depth: ReadSlot,
     last: ReadSlot,
 }
 
@@ -79,6 +81,7 @@ impl OutputRead {
         RasterOutput {
             image: back.floats(self.image),
             final_transmittance: back.floats(self.final_t),
+            depth: back.floats(self.depth),
             last_contributor: back.words(self.last),
         }
     }
@@ -152,6 +155,7 @@ impl Renderer {
             "splat final transmittance",
             4 * pixels,
         )?;
+        ensure(ctx, &mut self.depth, "splat depth", 4 * pixels)?;
         ensure(ctx, &mut self.last, "splat last contributor", 4 * pixels)?;
         splat_raster_fwd::record(
             &mut batch,
@@ -161,6 +165,7 @@ impl Renderer {
             background,
             self.image.as_ref().expect("allocated above"),
             self.final_t.as_ref().expect("allocated above"),
+            self.depth.as_ref().expect("allocated above"),
             self.last.as_ref().expect("allocated above"),
         )?;
         self.frame = Some(Frame {
@@ -172,15 +177,18 @@ impl Renderer {
     }
 
     /// Record the backward pass of the last [`Renderer::forward`] into
-    /// `batch`: `v_image` holds dL/dimage (interleaved RGB f32, 3 w h) and
-    /// `out_grads` receives one `Splat2dGrad` (9 f32) per splat record, every
-    /// one written (zeros for splats that touch no tile). `splats` must be
-    /// the buffer the forward pass read, unchanged. No submission, no wait.
+    /// `batch`: `v_image` holds dL/dimage (interleaved RGB f32, 3 w h),
+    /// `v_depth` (when a depth loss was formed) dL/d(depth render) and
+    /// dL/d(final transmittance) per pixel (2 w h f32), and `out_grads`
+    /// receives one `Splat2dGrad` (10 f32) per splat record, every one
+    /// written (zeros for splats that touch no tile). `splats` must be the
+    /// buffer the forward pass read, unchanged. No submission, no wait.
     pub fn backward(
         &mut self,
         batch: &mut Batch<'_>,
         splats: &TrackedBuffer,
         v_image: &TrackedBuffer,
+        v_depth: Option<&TrackedBuffer>,
         out_grads: &TrackedBuffer,
     ) -> Result<()> {
         let frame = self.frame.as_ref().ok_or_else(|| {
@@ -195,6 +203,7 @@ impl Renderer {
             self.final_t.as_ref().expect("set with the frame"),
             self.last.as_ref().expect("set with the frame"),
             v_image,
+            v_depth,
             out_grads,
         )
     }
@@ -216,6 +225,11 @@ impl Renderer {
     /// Transmittance left per pixel, `w h` f32.
     pub fn final_transmittance(&self) -> Result<&TrackedBuffer> {
         self.frame_buffer(&self.final_t)
+    }
+
+    /// The depth composited over a zero background per pixel, `w h` f32.
+    pub fn depth(&self) -> Result<&TrackedBuffer> {
+        self.frame_buffer(&self.depth)
     }
 
     /// One past the last composited position per pixel, `w h` u32.
@@ -240,23 +254,25 @@ impl Renderer {
     }
 
     /// Ask `batch` (the one [`Renderer::forward`] returned, or a later one)
-    /// for the image, final transmittance and last contributor.
+    /// for the image, final transmittance, depth and last contributor.
     pub fn read_output(&self, batch: &mut Batch<'_>) -> Result<OutputRead> {
-        let (image, final_t, last) = (
+        let (image, final_t, depth, last) = (
             self.image()?,
             self.final_transmittance()?,
+            self.depth()?,
             self.last_contributor()?,
         );
         Ok(OutputRead {
             image: batch.read(image, 0, image.size()),
             final_t: batch.read(final_t, 0, final_t.size()),
+            depth: batch.read(depth, 0, depth.size()),
             last: batch.read(last, 0, last.size()),
         })
     }
 
     /// Device bytes the renderer holds now (outputs and bins).
     pub fn device_bytes(&self) -> u64 {
-        let own: u64 = [&self.image, &self.final_t, &self.last]
+        let own: u64 = [&self.image, &self.final_t, &self.depth, &self.last]
             .iter()
             .filter_map(|b| b.as_ref().map(|b| b.size()))
             .sum();

@@ -23,6 +23,15 @@
 //! scalars and Adam's six non-finite-gradient counters every `log_every`
 //! iterations, nothing else; the model comes back once, at the end.
 //!
+//! LiDAR depth supervision ([`DepthParams`]; views with a
+//! [`super::depth::DepthTarget`]): the rasterizer also composites the
+//! splats' depths, and the robust depth loss of
+//! [`splat_depth_loss`] adds its gradient to the rasterizer's backward
+//! pass (through the depths into the means, and through the opacity), with
+//! a weight that decays log-linearly from `weight` to `final_weight`; on
+//! the GPU the view's target goes up with its image (4 more bytes a pixel)
+//! and the loss is two more dispatches in the same submission.
+//!
 //! A NaN or ±inf gradient is not stepped: Adam skips that float and counts
 //! it (per group), on both paths, and the count goes to `stage.json`.
 
@@ -35,6 +44,7 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{Compute, GpuContext, TrackedBuffer};
 use crate::kernels::splat_adam::{self, AdamConfig};
+use crate::kernels::splat_depth_loss::{self, DepthLossParams, DepthTotals};
 use crate::kernels::{splat_intersect_cpu, splat_loss_cpu, splat_project_cpu, splat_raster_cpu};
 use crate::kernels::{splat_loss, splat_project_bwd, splat_project_fwd};
 use crate::synth::rng::Stream;
@@ -63,6 +73,75 @@ pub struct TrainParams {
     pub log_every: u32,
     /// Adaptive density control; None keeps the initial Gaussians.
     pub densify: Option<DensifyParams>,
+    /// LiDAR depth supervision; None trains on the images alone.
+    pub depth: Option<DepthParams>,
+}
+
+/// The depth loss's weight schedule and robust kernel (see
+/// [`splat_depth_loss`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DepthParams {
+    /// The weight at the first iteration with the loss, ...
+    pub weight: f32,
+    /// ... and at the last, log-linear between: the LiDAR settles the
+    /// geometry early, the images have the last word on detail.
+    pub final_weight: f32,
+    /// The first iteration with the loss (counted from 1).
+    pub from: u32,
+    /// Huber's knee on the relative depth residual.
+    pub huber: f32,
+    /// Pixels covered less than this have no depth loss.
+    pub min_opacity: f32,
+}
+
+impl Default for DepthParams {
+    fn default() -> Self {
+        DepthParams {
+            weight: 0.5,
+            final_weight: 0.05,
+            from: 1,
+            huber: splat_depth_loss::HUBER,
+            min_opacity: splat_depth_loss::MIN_OPACITY,
+        }
+    }
+}
+
+impl DepthParams {
+    /// The loss of iteration `step` of `iterations`, None before `from`.
+    pub fn at(&self, step: u32, iterations: u32) -> Option<DepthLossParams> {
+        if step < self.from {
+            return None;
+        }
+        let span = iterations.saturating_sub(self.from).max(1) as f64;
+        let s = ((step - self.from) as f64 / span).min(1.0);
+        let (a, b) = (self.weight as f64, self.final_weight as f64);
+        let weight = if a > 0.0 && b > 0.0 {
+            (a.ln() * (1.0 - s) + b.ln() * s).exp()
+        } else {
+            a * (1.0 - s) + b * s
+        };
+        Some(DepthLossParams {
+            weight: weight as f32,
+            huber: self.huber,
+            min_opacity: self.min_opacity,
+        })
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let p = DepthLossParams {
+            weight: self.weight.min(self.final_weight),
+            huber: self.huber,
+            min_opacity: self.min_opacity,
+        };
+        splat_depth_loss::check(&p, 0, [0; 3])?;
+        if !(self.weight.is_finite() && self.final_weight.is_finite()) {
+            return Err(Error::InvalidArgument(format!(
+                "depth weights {} -> {} must be finite",
+                self.weight, self.final_weight
+            )));
+        }
+        Ok(())
+    }
 }
 
 impl Default for TrainParams {
@@ -76,6 +155,7 @@ impl Default for TrainParams {
             seed: 0,
             log_every: 10,
             densify: Some(DensifyParams::default()),
+            depth: None,
         }
     }
 }
@@ -89,6 +169,10 @@ pub struct LogRow {
     pub ssim: f64,
     /// PSNR of this iteration's training view (from the loss pass's MSE).
     pub psnr: f64,
+    /// The depth loss (included in `loss`; 0 without one) and the mean
+    /// relative depth residual against the view's LiDAR (NaN without one).
+    pub depth_loss: f64,
+    pub depth_rel: f64,
     pub seconds: f64,
 }
 
@@ -127,7 +211,7 @@ struct GpuState {
 
 struct StepBuffers {
     grads: DeviceGaussians,
-    /// Projected splats and their gradients (48 and 36 bytes a Gaussian).
+    /// Projected splats and their gradients (48 and 40 bytes a Gaussian).
     splats: TrackedBuffer,
     splat_grads: TrackedBuffer,
 }
@@ -140,7 +224,7 @@ impl StepBuffers {
             // context's sentinel out of any float a kernel skips.
             grads: DeviceGaussians::zeros(ctx, "grads", n)?,
             splats: records(ctx, "splats", n, 48)?,
-            splat_grads: records(ctx, "splat grads", n, 36)?,
+            splat_grads: records(ctx, "splat grads", n, 40)?,
         })
     }
 }
@@ -151,6 +235,15 @@ struct ImageBuffers {
     target: TrackedBuffer,
     v_image: TrackedBuffer,
     loss: splat_loss::LossBuffers,
+    /// With depth supervision: the view's depth target, dL/d(depth, T)
+    /// and the depth loss's sums.
+    depth: Option<DepthBuffers>,
+}
+
+struct DepthBuffers {
+    target: TrackedBuffer,
+    v_depth: TrackedBuffer,
+    loss: splat_depth_loss::DepthLossBuffers,
 }
 
 impl GpuState {
@@ -201,21 +294,34 @@ impl GpuState {
         Ok(report)
     }
 
-    /// The image buffers for `w × h`, made again only when the size changes.
-    fn images(&mut self, w: u32, h: u32) -> Result<&ImageBuffers> {
+    /// The image buffers for `w × h` (and the depth loss's, `with_depth`),
+    /// made again only when the size changes or depth is first needed.
+    fn images(&mut self, w: u32, h: u32, with_depth: bool) -> Result<&ImageBuffers> {
         if self
             .images
             .as_ref()
-            .is_none_or(|b| (b.width, b.height) != (w, h))
+            .is_none_or(|b| (b.width, b.height) != (w, h) || (with_depth && b.depth.is_none()))
         {
-            let bytes = 12 * w as u64 * h as u64;
+            let pixels = w as u64 * h as u64;
             self.images = None;
+            let depth = if with_depth {
+                Some(DepthBuffers {
+                    target: self.ctx.storage_buffer("train depth target", 4 * pixels)?,
+                    v_depth: self
+                        .ctx
+                        .storage_buffer("train dL/d(depth, T)", 8 * pixels)?,
+                    loss: splat_depth_loss::DepthLossBuffers::new(&self.ctx, pixels)?,
+                })
+            } else {
+                None
+            };
             self.images = Some(ImageBuffers {
                 width: w,
                 height: h,
-                target: self.ctx.storage_buffer("train target image", bytes)?,
-                v_image: self.ctx.storage_buffer("train dL/dimage", bytes)?,
+                target: self.ctx.storage_buffer("train target image", 12 * pixels)?,
+                v_image: self.ctx.storage_buffer("train dL/dimage", 12 * pixels)?,
                 loss: splat_loss::LossBuffers::new(&self.ctx, w, h)?,
+                depth,
             });
         }
         Ok(self.images.as_ref().expect("made above"))
@@ -279,6 +385,18 @@ impl<'a> Trainer<'a> {
             return Err(Error::InvalidArgument(
                 "the initial model has no Gaussians (no points to start from)".into(),
             ));
+        }
+        if let Some(d) = &params.depth {
+            d.validate()?;
+            if !train
+                .iter()
+                .any(|&i| views[i].depth.as_ref().is_some_and(|t| t.count > 0))
+            {
+                return Err(Error::InvalidArgument(
+                    "depth supervision asked for, but no training view has a LiDAR depth target"
+                        .into(),
+                ));
+            }
         }
         let lr = LearningRates::original(spatial_scale);
         let gaussians = init.gaussians;
@@ -352,6 +470,13 @@ impl<'a> Trainer<'a> {
         }
         let extent = self.extent;
         let densify = self.params.densify.as_ref();
+        // The depth loss of this view, if it has a target and the schedule
+        // has started.
+        let depth = self
+            .params
+            .depth
+            .and_then(|d| d.at(step, self.params.iterations))
+            .zip(view.depth.as_ref().filter(|t| t.count > 0));
         let (totals, report) = match &mut self.state {
             State::Cpu {
                 gaussians,
@@ -370,6 +495,14 @@ impl<'a> Trainer<'a> {
                     cam.height,
                     lambda,
                 );
+                let depth_loss = depth.map(|(p, target)| {
+                    splat_depth_loss::depth_loss_reference(
+                        &out.depth,
+                        &out.final_transmittance,
+                        &target.values,
+                        &p,
+                    )
+                });
                 let v_splats = splat_raster_cpu::rasterize_backward_cpu(
                     &splats,
                     &bins,
@@ -377,6 +510,7 @@ impl<'a> Trainer<'a> {
                     bg,
                     &out,
                     &loss.v_render,
+                    depth_loss.as_ref().map(|d| d.v_depth.as_slice()),
                 );
                 let mut report = None;
                 if plan.accumulate {
@@ -407,21 +541,25 @@ impl<'a> Trainer<'a> {
                 if let (true, Some(p)) = (plan.reset, densify) {
                     densify::reset_opacity_reference(p, gaussians, m, v)?;
                 }
-                let totals = logged.then_some(splat_loss::LossTotals {
-                    loss: loss.loss,
-                    l1: loss.l1,
-                    ssim: loss.ssim,
-                    mse: loss.mse,
-                });
+                let totals = logged.then_some((
+                    splat_loss::LossTotals {
+                        loss: loss.loss,
+                        l1: loss.l1,
+                        ssim: loss.ssim,
+                        mse: loss.mse,
+                    },
+                    depth_loss.map(|d| d.totals),
+                ));
                 (totals, report)
             }
             State::Gpu(gpu) => {
                 let read = gpu_step(
                     gpu, view, degree, lrs, step, lambda, bg, &self.adam, logged, plan, densify,
+                    depth,
                 )?;
-                let totals = read.map(|(totals, counters)| {
+                let totals = read.map(|(totals, depth_totals, counters)| {
                     self.nonfinite = counters;
-                    totals
+                    (totals, depth_totals)
                 });
                 let mut report = None;
                 if let (true, Some(p)) = (plan.densify, densify) {
@@ -440,12 +578,16 @@ impl<'a> Trainer<'a> {
             self.max_len = self.max_len.max(r.after);
             self.densified.push((step, r));
         }
-        Ok(totals.map(|t| LogRow {
+        Ok(totals.map(|(t, d)| LogRow {
             iteration: self.step,
-            loss: t.loss,
+            loss: t.loss + d.map_or(0.0, |d| d.loss),
             l1: t.l1,
             ssim: t.ssim,
             psnr: -10.0 * t.mse.log10(),
+            depth_loss: d.map_or(0.0, |d| d.loss),
+            depth_rel: d
+                .filter(|d| d.used > 0)
+                .map_or(f64::NAN, |d| d.mean_abs_rel),
             seconds: self.started.elapsed().as_secs_f64(),
         }))
     }
@@ -494,6 +636,14 @@ impl<'a> Trainer<'a> {
     }
 }
 
+/// What a logged GPU step reads back: the photometric and depth losses and
+/// Adam's counters.
+type StepTotals = (
+    splat_loss::LossTotals,
+    Option<DepthTotals>,
+    [u64; splat_adam::COUNTERS],
+);
+
 /// One device-resident iteration (see the module docs).
 #[allow(clippy::too_many_arguments)]
 fn gpu_step(
@@ -508,10 +658,11 @@ fn gpu_step(
     logged: bool,
     plan: Plan,
     densify: Option<&DensifyParams>,
-) -> Result<Option<(splat_loss::LossTotals, [u64; splat_adam::COUNTERS])>> {
+    depth: Option<(DepthLossParams, &super::depth::DepthTarget)>,
+) -> Result<Option<StepTotals>> {
     let cam = &view.camera;
     let (w, h) = (cam.width, cam.height);
-    gpu.images(w, h)?;
+    gpu.images(w, h, depth.is_some())?;
     gpu.step_buffers()?;
     let ctx = gpu.ctx.clone();
     let images = gpu.images.as_ref().expect("made above");
@@ -519,6 +670,13 @@ fn gpu_step(
     // Through the queue: lands before the batch below is submitted, after
     // the previous iteration's work, which is what the loss must read.
     ctx.write_bytes(&images.target, 0, bytemuck::cast_slice(&view.image));
+    let depth = match (depth, &images.depth) {
+        (Some((p, target)), Some(bufs)) => {
+            ctx.write_bytes(&bufs.target, 0, bytemuck::cast_slice(&target.values));
+            Some((p, target.count, bufs))
+        }
+        _ => None,
+    };
     let mut batch = ctx.batch("train step");
     splat_project_fwd::record(&mut batch, &gpu.params, cam, degree, &sb.splats)?;
     let (mut batch, _) =
@@ -534,8 +692,25 @@ fn gpu_step(
         lambda,
         &images.v_image,
     )?;
-    gpu.renderer
-        .backward(&mut batch, &sb.splats, &images.v_image, &sb.splat_grads)?;
+    if let Some((p, count, bufs)) = &depth {
+        splat_depth_loss::record(
+            &mut batch,
+            &bufs.loss,
+            gpu.renderer.depth()?,
+            gpu.renderer.final_transmittance()?,
+            &bufs.target,
+            *count,
+            p,
+            &bufs.v_depth,
+        )?;
+    }
+    gpu.renderer.backward(
+        &mut batch,
+        &sb.splats,
+        &images.v_image,
+        depth.as_ref().map(|(_, _, b)| &b.v_depth),
+        &sb.splat_grads,
+    )?;
     if plan.accumulate {
         gpu.stats
             .record_accumulate(&mut batch, &sb.splats, &sb.splat_grads, cam)?;
@@ -568,10 +743,14 @@ fn gpu_step(
     }
     if logged {
         let slot = images.loss.read_totals(&mut batch);
+        let depth_slot = depth
+            .as_ref()
+            .map(|(_, _, b)| b.loss.read_totals(&mut batch));
         let counters = batch.read(&gpu.nonfinite, 0, splat_adam::COUNTERS as u64 * 4);
         let back = batch.finish()?;
         Ok(Some((
             splat_loss::LossBuffers::decode_totals(&back, slot),
+            depth_slot.map(|s| splat_depth_loss::DepthLossBuffers::decode_totals(&back, s)),
             splat_adam::decode_counters(&back.words(counters)),
         )))
     } else {
@@ -585,7 +764,7 @@ fn gpu_step(
 pub struct DeviceMemory {
     /// Parameters, gradients and both Adam moments (4 × 236 bytes a Gaussian).
     pub state_bytes: u64,
-    /// Projected splats and their gradients (48 + 36 bytes a Gaussian).
+    /// Projected splats and their gradients (48 + 40 bytes a Gaussian).
     pub splat_bytes: u64,
     /// The rasterizer's bins, sort buffers and per-pixel outputs.
     pub raster_bytes: u64,

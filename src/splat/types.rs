@@ -256,7 +256,8 @@ pub struct Splat2d {
     pub extent: [f32; 2],
 }
 
-/// The loss gradient with respect to one [`Splat2d`]'s rasterizer inputs.
+/// The loss gradient with respect to one [`Splat2d`]'s rasterizer inputs
+/// (10 f32, 40 bytes: the layout of `shaders/splat_raster_bwd.wgsl`'s slots).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Pod, Zeroable)]
 pub struct Splat2dGrad {
@@ -264,6 +265,9 @@ pub struct Splat2dGrad {
     pub conic: [f32; 3],
     pub colour: [f32; 3],
     pub opacity: f32,
+    /// With respect to the splat's depth, through the expected-depth
+    /// render (zero when no depth loss is given).
+    pub depth: f32,
 }
 
 /// What the forward rasterizer leaves per pixel for the backward pass.
@@ -273,6 +277,9 @@ pub struct RasterOutput {
     pub image: Vec<f32>,
     /// Transmittance left after the last contributor.
     pub final_transmittance: Vec<f32>,
+    /// The depth composited like a colour over a zero background,
+    /// `Σ_i d_i α_i T_i` (the expected depth is this over `1 - T`).
+    pub depth: Vec<f32>,
     /// One past the position (within the pixel's tile range) of the last
     /// Gaussian composited; the backward pass starts there.
     pub last_contributor: Vec<u32>,
