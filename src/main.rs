@@ -41,6 +41,37 @@ struct ViewArgs {
     nadir_crop_deg: f32,
 }
 
+/// LiDAR depth supervision of `train` (off unless --depth-weight is given).
+#[derive(clap::Args, Debug, Clone, Copy)]
+struct DepthArgs {
+    /// Train with the dataset's LiDAR depth (lidar_depth.ply, which fuse writes): the
+    /// depth loss's weight at its first iteration (10 is the default schedule's).
+    #[arg(long)]
+    depth_weight: Option<f32>,
+    /// The depth loss's weight at the last iteration, log-linear from --depth-weight
+    /// (default: a fifth of it).
+    #[arg(long, requires = "depth_weight")]
+    depth_final_weight: Option<f32>,
+    /// The first iteration with the depth loss.
+    #[arg(long, default_value_t = 1, requires = "depth_weight")]
+    depth_from: u32,
+    /// Huber's knee on the relative depth residual.
+    #[arg(long, default_value_t = 0.1, requires = "depth_weight")]
+    depth_huber: f32,
+}
+
+impl DepthArgs {
+    fn params(self) -> Option<omnisplat::splat::train::DepthParams> {
+        self.depth_weight.map(|w| omnisplat::splat::train::DepthParams {
+            weight: w,
+            final_weight: self.depth_final_weight.unwrap_or(w / 5.0),
+            from: self.depth_from,
+            huber: self.depth_huber,
+            ..Default::default()
+        })
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Print the compute device: adapter, backend, limits, whether it is software.
@@ -295,6 +326,8 @@ enum Command {
         /// At most this many Gaussians after a densification.
         #[arg(long)]
         max_gaussians: Option<u32>,
+        #[command(flatten)]
+        depth: DepthArgs,
     },
     /// Vanilla, no-prism and ours(n) trained and evaluated alike over seeds; tables in RUN/sweep.
     Sweep {
@@ -917,6 +950,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             white_background,
             vram_budget,
             max_gaussians,
+            depth,
         } => {
             let absolute = |p: &std::path::Path| {
                 std::fs::canonicalize(p).map_err(|e| omnisplat::Error::io(p, e))
@@ -938,6 +972,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                             white_background,
                             ..Default::default()
                         }),
+                        depth: depth.params(),
                         ..Default::default()
                     },
                     downscale,

@@ -173,6 +173,8 @@ pub fn stages(options: &RunOptions) -> Result<Vec<Box<dyn Stage>>> {
                 // faces against the ERP camera, scored on the same held-out
                 // panoramas.
                 erp_variants: vec![crate::stages::fuse::ours_name(options.prism.n)],
+                // ... and with the LiDAR as depth supervision.
+                erp_depth_variants: vec![crate::stages::fuse::ours_name(options.prism.n)],
                 params: params.clone(),
             }));
         }

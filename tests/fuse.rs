@@ -124,6 +124,11 @@ fn panorama_path(run: &Path, frame: u32) -> PathBuf {
     run.join("log").join(format!("pano_{frame:06}.png"))
 }
 
+/// Their ground-truth depth, `gt/depth/` beside the log's folder.
+fn truth_path(run: &Path, frame: u32) -> PathBuf {
+    run.join("gt/depth").join(format!("pano_{frame:06}.png"))
+}
+
 /// The synthetic run: ingest (a log of three 32 x 16 panoramas), sfm (3
 /// images, 2 points, and the rig poses of its keyframes in poses.json: the
 /// F faces' poses, since an F face looks along the panorama's z), colorize
@@ -196,6 +201,22 @@ fn synthetic_run(run: &Path, decision: Decision) {
     let (sfm_points, rgb) = lidar_in_sfm();
     let s = world_from_sfm();
     let world: Vec<DVec3> = sfm_points.iter().map(|p| s.transform_point(*p)).collect();
+    // The dense map's voxel, which fuse hands the trainer as the LiDAR
+    // points' spacing.
+    stage(
+        run,
+        "lidar-map",
+        serde_json::json!({"dense_map": {"voxel_m": 0.05}}),
+        |_| Vec::new(),
+    );
+    // The log's ground-truth depth of each panorama (a synthetic log's).
+    std::fs::create_dir_all(run.join("gt/depth")).unwrap();
+    for frame in 1..=3u32 {
+        let d: Vec<f32> = (0..32 * 16).map(|i| 1.0 + (i + frame) as f32 * 0.01).collect();
+        omnisplat::splat::depth::truth_png(&d, 32, 16)
+            .save(truth_path(run, frame))
+            .unwrap();
+    }
     stage(run, "colorize", serde_json::json!({}), |dir| {
         write_scan(
             &dir.join("coloured_map.ply"),
@@ -345,9 +366,11 @@ fn each_variant_is_a_colmap_dataset_with_the_lidar_in_the_sfm_frame() {
     assert_eq!(record.counts["ours_n2_points_lidar"], 8);
     assert_eq!(record.counts["lidar_reinforcement"], true);
     assert_eq!(record.counts["gate_decision"], "icp");
-    // Hard links on one file system (a temp folder): 3 faces and 3
-    // panoramas x 4 datasets.
-    assert_eq!(record.counts["images_linked"], 24);
+    // Hard links on one file system (a temp folder): 3 faces, 3 panoramas,
+    // their 3 ground-truth depths and the LiDAR points x 4 datasets.
+    assert_eq!(record.counts["images_linked"], 40);
+    assert_eq!(record.counts["truth_depth_panoramas"], 3);
+    assert_eq!(record.counts["lidar_depth_points"], 60);
     assert_eq!(record.counts["panoramas"], 3);
     assert_eq!(record.counts["images_copied"], 0);
     let md = std::fs::read_to_string(dir.join("fusion.md")).unwrap();
@@ -544,6 +567,43 @@ fn each_variant_is_also_a_panorama_dataset_posed_as_its_front_faces() {
             .unwrap_err()
             .to_string()
             .contains("cannot be downscaled by 3"));
+        // Depth: the unit in metres, the whole map in the model's frame as
+        // LiDAR targets (spacing: the map's voxel in model units), and the
+        // log's ground truth of each panorama.
+        use omnisplat::splat::depth::{DepthIndex, LIDAR_POINTS_FILE};
+        let index = DepthIndex::read(&data).unwrap().expect("depth.json");
+        assert_eq!(index.metres_per_unit, world_from_sfm().scale);
+        let lidar = index.lidar.expect("LiDAR points");
+        assert_eq!(lidar.points, LIDAR_POINTS_FILE);
+        assert!((lidar.point_spacing - 0.05 / 2.5).abs() < 1e-12);
+        let (want, _) = lidar_in_sfm();
+        assert_eq!(lidar.points_count, want.len() as u64);
+        let got = omnisplat::io::pointcloud::read_scan(&data.join(LIDAR_POINTS_FILE))
+            .unwrap()
+            .cloud
+            .points;
+        for (g, w) in got.iter().zip(&want) {
+            let g = DVec3::new(g[0] as f64, g[1] as f64, g[2] as f64);
+            assert!((g - *w).length() < 1e-5, "{g} vs {w}");
+        }
+        assert!(index.truth.is_some());
+        for frame in 1..=3u32 {
+            assert_eq!(
+                std::fs::read(data.join("depth_gt").join(format!("{frame:06}.png"))).unwrap(),
+                std::fs::read(truth_path(&run, frame)).unwrap()
+            );
+        }
+        // What the trainer makes of them: targets on the panoramas, truth
+        // in model units (metres / 2.5).
+        let mut d = erp_dataset::load(&data, 1, 0.0).unwrap();
+        let s = d
+            .attach_lidar_depth(&omnisplat::splat::depth::SparseDepthParams::default())
+            .unwrap();
+        assert_eq!(s.points, want.len() as u64);
+        assert!(d.views.iter().any(|v| v.depth.as_ref().unwrap().count > 0));
+        assert_eq!(d.attach_truth_depth(1).unwrap(), Some(2.5));
+        let t = d.views[0].truth_depth.as_ref().unwrap();
+        assert!((t[0] - 1.01 / 2.5).abs() < 1e-3, "{}", t[0]);
     }
 }
 
@@ -586,6 +646,11 @@ fn gate_off_writes_only_vanilla_and_records_the_decision() {
     assert_eq!(names, ["vanilla"]);
     assert!(dir.join("vanilla/init.ply").is_file());
     assert!(!dir.join("no-prism").exists() && !dir.join("ours_n5").exists());
+    // No LiDAR, so no depth targets; the unit in metres is still there.
+    let index = omnisplat::splat::depth::DepthIndex::read(&dir.join("vanilla"))
+        .unwrap()
+        .unwrap();
+    assert!(index.lidar.is_none() && !dir.join("vanilla/lidar_depth.ply").exists());
     let md = std::fs::read_to_string(dir.join("fusion.md")).unwrap();
     assert!(md.contains("off: only the vanilla dataset"), "{md}");
 }

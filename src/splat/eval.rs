@@ -2,7 +2,9 @@
 //! score it against its image (PSNR, SSIM as the loss defines it: the
 //! original 3DGS's `metrics.py` uses the same function, and LPIPS-AlexNet
 //! when its weights are installed, [`super::lpips`]), per image and as
-//! means, with the renders saved beside the ground truth.
+//! means, with the renders saved beside the ground truth; where a view has
+//! ground-truth depth, its expected-depth render against it too
+//! ([`super::depth::score_depth`]).
 
 use std::path::Path;
 
@@ -14,6 +16,7 @@ use crate::io::image::{save_png, PackedImage};
 use crate::kernels::{splat_project_fwd, splat_raster_fwd};
 
 use super::dataset::View;
+use super::depth::{score_depth, DepthScore};
 use super::lpips::Lpips;
 use super::metrics;
 use super::model::Model;
@@ -26,6 +29,8 @@ pub struct ViewScore {
     pub ssim: f64,
     /// LPIPS (AlexNet) against the image; None without the weights.
     pub lpips: Option<f64>,
+    /// The depth render against the view's ground truth, where it has one.
+    pub depth: Option<DepthScore>,
 }
 
 /// Render `view` with `model` at its full degree.
@@ -35,9 +40,19 @@ pub fn render(
     view: &View,
     background: [f32; 3],
 ) -> Result<Vec<f32>> {
+    Ok(render_output(compute, model, view, background)?.image)
+}
+
+/// [`render`]'s whole rasterizer output: image, transmittance, depth.
+pub fn render_output(
+    compute: &Compute,
+    model: &Model,
+    view: &View,
+    background: [f32; 3],
+) -> Result<crate::splat::types::RasterOutput> {
     let splats =
         splat_project_fwd::project(compute, &model.gaussians, &view.camera, model.sh_degree)?;
-    Ok(splat_raster_fwd::rasterize(compute, &splats, &view.camera, background)?.image)
+    splat_raster_fwd::rasterize(compute, &splats, &view.camera, background)
 }
 
 /// An interleaved RGB [0, 1] image as 8-bit (rounded, clamped).
@@ -63,7 +78,12 @@ pub fn evaluate(
     let mut scores = Vec::with_capacity(views.len());
     let bar = crate::progress::bar(views.len() as u64, "eval");
     for view in views {
-        let img = render(compute, model, view, background)?;
+        let out = render_output(compute, model, view, background)?;
+        let depth = view
+            .truth_depth
+            .as_ref()
+            .map(|truth| score_depth(&out.depth, &out.final_transmittance, truth));
+        let img = out.image;
         let (w, h) = (view.camera.width, view.camera.height);
         if let Some(dir) = save {
             let file = Path::new(&view.name).with_extension("png");
@@ -85,6 +105,7 @@ pub fn evaluate(
                 .filter(|_| w.min(h) >= super::lpips::MIN_SIDE)
                 .map(|l| l.distance(&img, &view.image, w, h))
                 .transpose()?,
+            depth,
         });
         bar.inc(1);
     }
@@ -120,6 +141,7 @@ mod tests {
             psnr: 20.0,
             ssim: 0.5,
             lpips,
+            depth: None,
         }
     }
 

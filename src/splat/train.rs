@@ -96,9 +96,13 @@ pub struct DepthParams {
 
 impl Default for DepthParams {
     fn default() -> Self {
+        // Tuned on tests/splat_depth_train.rs (AbsRel 0.078 -> 0.028 there;
+        // 0.5 -> 0.05 left 0.071, 5 -> 5 reached 0.016): the loss is a mean
+        // over the target's pixels and Adam steps by the sign of the sum, so
+        // the weight sets its share against the photometric gradient.
         DepthParams {
-            weight: 0.5,
-            final_weight: 0.05,
+            weight: 10.0,
+            final_weight: 2.0,
             from: 1,
             huber: splat_depth_loss::HUBER,
             min_opacity: splat_depth_loss::MIN_OPACITY,

@@ -25,7 +25,15 @@
 //! `panoramas/<frame>.<ext>` (the registered keyframes' ERP images from the
 //! log, linked the same way) and `panoramas.json` (their SfM rig poses,
 //! `T_rig_sfm` of `sfm/poses.json`, in the model's frame), which
-//! `omnisplat train --camera erp` trains from. `fusion.csv` / `fusion.md`
+//! `omnisplat train --camera erp` trains from. For depth
+//! ([`crate::splat::depth`]), each folder has `depth.json` (the model unit
+//! in metres: the alignment's scale), and with the LiDAR kept
+//! `lidar_depth.ply`: the whole coloured map in the model's frame (float x
+//! y z; written once and linked into every folder, vanilla's too, so a
+//! vanilla init can be trained with LiDAR depth), with the map's voxel as
+//! its point spacing; on a log with ground-truth depth
+//! (`gt/depth/<frame>.png`, a synthetic log) `depth_gt/<frame>.png` for
+//! each panorama. `fusion.csv` / `fusion.md`
 //! tabulate each variant: points from SfM, points from LiDAR, init.ply
 //! bytes, folder.
 //!
@@ -46,6 +54,8 @@ use crate::gpu::Compute;
 use crate::io::colmap::{self, Model, Point3D};
 use crate::io::gaussian_ply::{write_gaussian_ply, GaussianCloud, MAX_SH_DEGREE};
 use crate::io::pointcloud::read_scan;
+use crate::io::pointcloud::{write_scan, PointCloud, ScanFormat};
+use crate::splat::depth::{DepthIndex, LidarPoints, DEPTH_FILE, LIDAR_POINTS_FILE, TRUTH_DIR};
 use crate::splat::erp_dataset::{Panorama, Panoramas, PANORAMAS_DIR, PANORAMAS_FILE};
 use crate::stages::sfm::PoseRow;
 use crate::stages::{Context, Stage};
@@ -360,11 +370,45 @@ fn place_images(
     Ok(())
 }
 
-/// The images every dataset folder gets: the model's (source, name under
-/// `images/`) and the keyframes' panoramas.
+/// The files every dataset folder gets: the model's images (source, name
+/// under `images/`), the keyframes' panoramas, their ground-truth depth
+/// (when the log has it for every one) and the depth index with the
+/// LiDAR points it names (source).
 struct DatasetImages {
     faces: Vec<(PathBuf, PathBuf)>,
     panoramas: Vec<(PathBuf, Panorama)>,
+    truth: Vec<(PathBuf, PathBuf)>,
+    depth: DepthIndex,
+    lidar_points: Option<PathBuf>,
+}
+
+/// A log's ground-truth depth of each panorama, `gt/depth/<frame>.png`
+/// beside the frames' folder (a synthetic log's layout): all or nothing.
+fn truth_depths(panoramas: &[(PathBuf, Panorama)]) -> Vec<(PathBuf, PathBuf)> {
+    let found: Option<Vec<(PathBuf, PathBuf)>> = panoramas
+        .iter()
+        .map(|(src, p)| {
+            let stem = src.file_stem()?;
+            let log = src.parent()?.parent()?;
+            let truth = log.join("gt").join("depth").join(stem).with_extension("png");
+            truth
+                .is_file()
+                .then(|| (truth, Path::new(&p.name).with_extension("png")))
+        })
+        .collect();
+    found.unwrap_or_default()
+}
+
+/// The dense map's voxel (the lidar-map stage's `dense_map.voxel_m`), metres.
+fn dense_map_voxel_m(run: &Path) -> Result<f64> {
+    let path = run.join("lidar-map").join("stage.json");
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let record: StageRecord = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::bad_file(&path, format!("not a stage record: {e}")))?;
+    record.parameters["dense_map"]["voxel_m"]
+        .as_f64()
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .ok_or_else(|| Error::bad_file(&path, "no dense_map.voxel_m: not a lidar-map record"))
 }
 
 /// Everything one dataset folder gets; returns init.ply's size.
@@ -384,6 +428,17 @@ fn write_dataset(
         .map(|(src, p)| (src.clone(), PathBuf::from(&p.name)))
         .collect();
     place_images(writer, variant, PANORAMAS_DIR, &files, placed)?;
+    place_images(writer, variant, TRUTH_DIR, &images.truth, placed)?;
+    if let Some(src) = &images.lidar_points {
+        place_images(
+            writer,
+            variant,
+            "",
+            &[(src.clone(), PathBuf::from(LIDAR_POINTS_FILE))],
+            placed,
+        )?;
+    }
+    writer.write(&format!("{variant}/{DEPTH_FILE}"), &images.depth.to_json())?;
     let index = Panoramas::new(panoramas.iter().map(|(_, p)| p.clone()).collect());
     writer.write(&format!("{variant}/{PANORAMAS_FILE}"), &index.to_json())?;
     let sparse = writer.dir().join(variant).join("sparse").join("0");
@@ -443,9 +498,15 @@ pub fn run_into(
         }
         images.push((src, rel));
     }
-    let images = DatasetImages {
+    let panoramas = keyframe_panoramas(run)?;
+    let truth = truth_depths(&panoramas);
+    let metres_per_unit = alignment.world_from_sfm.scale;
+    let mut images = DatasetImages {
         faces: images,
-        panoramas: keyframe_panoramas(run)?,
+        panoramas,
+        truth,
+        depth: DepthIndex::new(metres_per_unit, None, false),
+        lidar_points: None,
     };
     let variants = if alignment.lidar_reinforcement {
         lidar_variants(run, params)?
@@ -464,6 +525,30 @@ pub fn run_into(
         lidar.push(lidar_in_sfm_frame(&v.cloud, &sfm_from_world, writer)?);
     }
 
+    // The LiDAR for depth: the whole coloured map (the no-prism variant's
+    // cloud, first of the list), once, linked into every folder.
+    if let Some((points, _)) = lidar.first() {
+        let voxel_m = dense_map_voxel_m(run)?;
+        let cloud = PointCloud {
+            points: points.iter().map(|p| p.as_vec3().to_array()).collect(),
+            intensity: None,
+            time_offset_ns: None,
+            rgb: None,
+        };
+        let path = writer.dir().join(LIDAR_POINTS_FILE);
+        write_scan(&path, &cloud, ScanFormat::Ply)?;
+        writer.record_output(LIDAR_POINTS_FILE);
+        images.lidar_points = Some(path);
+        images.depth.lidar = Some(LidarPoints {
+            points: LIDAR_POINTS_FILE.into(),
+            point_spacing: voxel_m / metres_per_unit,
+            points_count: cloud.points.len() as u64,
+        });
+    }
+    images.depth = DepthIndex {
+        truth: DepthIndex::new(metres_per_unit, None, !images.truth.is_empty()).truth,
+        ..images.depth
+    };
     let mut placed = Placed::default();
     let sfm_points = sfm.points.len() as u64;
     let mut rows = Vec::new();
@@ -512,6 +597,11 @@ pub fn run_into(
     writer.count("sfm_points", sfm_points);
     writer.count("images", images.faces.len());
     writer.count("panoramas", images.panoramas.len());
+    writer.count("truth_depth_panoramas", images.truth.len());
+    writer.count(
+        "lidar_depth_points",
+        images.depth.lidar.as_ref().map_or(0, |l| l.points_count),
+    );
     writer.count("images_linked", placed.linked);
     writer.count("images_copied", placed.copied);
     writer.count("sh_degree", params.sh_degree);

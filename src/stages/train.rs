@@ -34,7 +34,8 @@ use serde::Serialize;
 use crate::artifacts::StageWriter;
 use crate::error::{Error, Result};
 use crate::gpu::Compute;
-use crate::splat::dataset::{Dataset, Split, ViewCamera};
+use crate::splat::dataset::{Dataset, LidarDepthSummary, Split, ViewCamera};
+use crate::splat::depth::{mean_score, DepthScore, SparseDepthParams};
 use crate::splat::eval::{self, ViewScore};
 use crate::splat::lpips::Lpips;
 use crate::splat::memory_plan::{self, Footprint, MemoryEstimate, MemoryPlan};
@@ -138,6 +139,8 @@ pub struct TrainResult {
     /// model otherwise), when the dataset has them: one yardstick for
     /// both cameras.
     pub panorama: Option<PanoramaScore>,
+    /// With LiDAR depth supervision: what the targets covered.
+    pub lidar_depth: Option<LidarDepthSummary>,
 }
 
 /// Mean scores over the held-out panoramas.
@@ -147,16 +150,23 @@ pub struct PanoramaScore {
     pub psnr: f64,
     pub ssim: f64,
     pub lpips: Option<f64>,
+    /// The depth render against ground truth (a synthetic log's), over
+    /// every held-out panorama's covered pixels; RMSE in metres.
+    pub depth: Option<DepthScore>,
 }
 
 impl PanoramaScore {
-    fn of(scores: &[ViewScore]) -> PanoramaScore {
+    fn of(scores: &[ViewScore], metres_per_unit: Option<f64>) -> PanoramaScore {
         let (psnr, ssim) = eval::means(scores);
+        let depths: Vec<DepthScore> = scores.iter().filter_map(|s| s.depth).collect();
+        let depth = metres_per_unit
+            .and_then(|m| mean_score(&depths).map(|d| DepthScore { rmse: d.rmse * m, ..d }));
         PanoramaScore {
             views: scores.len() as u64,
             psnr,
             ssim,
             lpips: eval::mean_lpips(scores),
+            depth,
         }
     }
 }
@@ -220,8 +230,24 @@ pub fn train_into(
     prefix: &str,
     writer: &mut StageWriter,
 ) -> Result<TrainResult> {
-    let dataset = Dataset::open(dir, params.camera, params.downscale, params.nadir_crop_deg)?;
+    let mut dataset = Dataset::open(dir, params.camera, params.downscale, params.nadir_crop_deg)?;
     let (train, test) = dataset.split(params.split)?;
+    let lidar_depth = match params.train.depth {
+        Some(_) => Some(dataset.attach_lidar_depth(&SparseDepthParams::default())?),
+        None => None,
+    };
+    if let Some(s) = &lidar_depth {
+        tracing::info!(
+            "{variant}: LiDAR depth targets from {} points cover {:.1} % of the pixels of {} views",
+            s.points,
+            100.0 * s.coverage,
+            s.views
+        );
+    }
+    let metres_per_unit = match params.camera {
+        ViewCamera::Erp => dataset.attach_truth_depth(params.downscale)?,
+        ViewCamera::Pinhole => dataset.metres_per_unit()?,
+    };
     // Before training, so damaged weights fail the stage early.
     let lpips = lpips_or_warn(writer)?;
     let model = initial_model(compute, &dataset, init, params.train.sh_degree)?;
@@ -361,7 +387,16 @@ pub fn train_into(
     save(writer, &model, iterations)?;
     writer.write_csv(
         &format!("{prefix}train_log.csv"),
-        &["iteration", "loss", "l1", "ssim", "psnr", "seconds"],
+        &[
+            "iteration",
+            "loss",
+            "l1",
+            "ssim",
+            "psnr",
+            "depth_loss",
+            "depth_rel",
+            "seconds",
+        ],
         log.iter().map(|r| {
             vec![
                 r.iteration.to_string(),
@@ -369,6 +404,12 @@ pub fn train_into(
                 format!("{:.6}", r.l1),
                 format!("{:.6}", r.ssim),
                 format!("{:.4}", r.psnr),
+                format!("{:.6}", r.depth_loss),
+                if r.depth_rel.is_nan() {
+                    String::new()
+                } else {
+                    format!("{:.5}", r.depth_rel)
+                },
                 format!("{:.3}", r.seconds),
             ]
         }),
@@ -387,10 +428,17 @@ pub fn train_into(
     warn_unscored(writer, lpips.is_some(), &scores);
     let (test_psnr, test_ssim) = eval::means(&scores);
     let panorama = match params.camera {
-        ViewCamera::Erp => Some(PanoramaScore::of(&scores)),
-        ViewCamera::Pinhole => {
-            score_panoramas(compute, &model, dir, params, lpips.as_ref(), prefix, writer)?
-        }
+        ViewCamera::Erp => Some(PanoramaScore::of(&scores, metres_per_unit)),
+        ViewCamera::Pinhole => score_panoramas(
+            compute,
+            &model,
+            dir,
+            params,
+            lpips.as_ref(),
+            prefix,
+            writer,
+            metres_per_unit,
+        )?,
     };
     Ok(TrainResult {
         variant: variant.to_string(),
@@ -415,6 +463,7 @@ pub fn train_into(
         memory,
         camera: params.camera,
         panorama,
+        lidar_depth,
     })
 }
 
@@ -422,6 +471,7 @@ pub fn train_into(
 /// panoramas of its dataset folder, rendered as ERP into `{prefix}test_erp/`
 /// with `{prefix}eval_erp.csv`; None (and a stage warning where they exist
 /// but cannot be read at this downscale) without them.
+#[allow(clippy::too_many_arguments)]
 fn score_panoramas(
     compute: &Compute,
     model: &Model,
@@ -430,6 +480,7 @@ fn score_panoramas(
     lpips: Option<&Lpips>,
     prefix: &str,
     writer: &mut StageWriter,
+    metres_per_unit: Option<f64>,
 ) -> Result<Option<PanoramaScore>> {
     use crate::splat::erp_dataset;
     if !dir.join(erp_dataset::PANORAMAS_FILE).is_file() {
@@ -438,14 +489,15 @@ fn score_panoramas(
     // A panorama is its own camera-centre group: both splits hold out
     // every 8th, the keyframes the cube faces' split holds out.
     let split = params.split;
-    let held = match erp_dataset::load_where(dir, params.downscale, 0.0, &|i| split.holds_out(i, i))
-    {
-        Ok(d) => d,
-        Err(e) => {
-            writer.warn(format!("held-out panoramas not scored: {e}"));
-            return Ok(None);
-        }
-    };
+    let mut held =
+        match erp_dataset::load_where(dir, params.downscale, 0.0, &|i| split.holds_out(i, i)) {
+            Ok(d) => d,
+            Err(e) => {
+                writer.warn(format!("held-out panoramas not scored: {e}"));
+                return Ok(None);
+            }
+        };
+    held.attach_truth_depth(params.downscale)?;
     let views: Vec<_> = held.views.iter().collect();
     let scores = eval::evaluate(
         compute,
@@ -457,7 +509,7 @@ fn score_panoramas(
     )?;
     record_renders(writer, &format!("{prefix}test_erp"), &scores)?;
     write_scores(writer, &format!("{prefix}eval_erp.csv"), &scores)?;
-    Ok(Some(PanoramaScore::of(&scores)))
+    Ok(Some(PanoramaScore::of(&scores, metres_per_unit)))
 }
 
 fn png_name(view: &str) -> String {
@@ -509,13 +561,15 @@ fn warn_unscored(writer: &mut StageWriter, have_lpips: bool, scores: &[ViewScore
 fn write_scores(writer: &mut StageWriter, name: &str, scores: &[ViewScore]) -> Result<()> {
     writer.write_csv(
         name,
-        &["view", "psnr", "ssim", "lpips"],
+        &["view", "psnr", "ssim", "lpips", "depth_abs_rel", "depth_coverage"],
         scores.iter().map(|s| {
             vec![
                 s.name.clone(),
                 format!("{:.4}", s.psnr),
                 format!("{:.5}", s.ssim),
                 s.lpips.map_or(String::new(), |v| format!("{v:.5}")),
+                s.depth.map_or(String::new(), |d| format!("{:.5}", d.abs_rel)),
+                s.depth.map_or(String::new(), |d| format!("{:.4}", d.coverage)),
             ]
         }),
     )
@@ -555,6 +609,16 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
         if let Some(l) = p.lpips {
             writer.count(&k("test_erp_lpips"), (l * 1e5).round() / 1e5);
         }
+        if let Some(d) = &p.depth {
+            writer.count(&k("test_erp_depth_abs_rel"), (d.abs_rel * 1e5).round() / 1e5);
+            writer.count(&k("test_erp_depth_rmse_m"), (d.rmse * 1e4).round() / 1e4);
+            writer.count(&k("test_erp_depth_coverage"), (d.coverage * 1e4).round() / 1e4);
+        }
+    }
+    writer.count(&k("depth_supervised"), r.lidar_depth.is_some());
+    if let Some(s) = &r.lidar_depth {
+        writer.count(&k("lidar_depth_points"), s.points);
+        writer.count(&k("lidar_depth_coverage"), (s.coverage * 1e5).round() / 1e5);
     }
     writer.count(&k("peak_device_bytes"), r.peak_device_bytes);
     writer.count(&k("state_bytes_per_gaussian"), r.state_bytes_per_gaussian);
@@ -680,23 +744,40 @@ fn dataset_files(dir: &Path, init: &Init, camera: ViewCamera) -> Result<Vec<Path
         Init::Ply(p) => files.push(p.clone()),
         Init::Dataset => files.extend(Some(dir.join("init.ply")).filter(|p| p.is_file())),
     }
+    // The depth index and what it names (LiDAR targets, ground truth).
+    let depth = dir.join(crate::splat::depth::DEPTH_FILE);
+    if depth.is_file() {
+        files.push(depth);
+        files.extend(
+            Some(dir.join(crate::splat::depth::LIDAR_POINTS_FILE)).filter(|p| p.is_file()),
+        );
+    }
     Ok(files)
 }
 
 /// The run's train stage: `vanilla` and `ours_n<N>` from `RUN/fuse` on
-/// their cube faces, and the `erp_variants` again on their panoramas
-/// (`<variant>_erp/`), every one scored on the held-out panoramas too.
+/// their cube faces, the `erp_variants` again on their panoramas
+/// (`<variant>_erp/`), and the `erp_depth_variants` on their panoramas with
+/// the LiDAR depth loss (`<variant>_erp_depth/`), every one scored on the
+/// held-out panoramas too (and, on a synthetic log, their depth).
 #[derive(Debug, Clone)]
 pub struct TrainStage {
     pub variants: Vec<String>,
     /// Variants also trained on their panoramas (`--camera erp`).
     pub erp_variants: Vec<String>,
+    /// Variants also trained on their panoramas with LiDAR depth.
+    pub erp_depth_variants: Vec<String>,
     pub params: TrainStageParams,
 }
 
 /// The name a run gives a variant trained on its panoramas.
 pub fn erp_name(variant: &str) -> String {
     format!("{variant}_erp")
+}
+
+/// The name a run gives a variant trained on its panoramas with depth.
+pub fn erp_depth_name(variant: &str) -> String {
+    format!("{variant}_erp_depth")
 }
 
 impl Stage for TrainStage {
@@ -708,6 +789,7 @@ impl Stage for TrainStage {
         serde_json::json!({
             "variants": self.variants,
             "erp_variants": self.erp_variants,
+            "erp_depth_variants": self.erp_depth_variants,
             "params": self.params,
         })
     }
@@ -722,13 +804,18 @@ impl Stage for TrainStage {
         let trainings = self
             .variants
             .iter()
-            .map(|v| (v, v.clone(), ViewCamera::Pinhole))
+            .map(|v| (v, v.clone(), ViewCamera::Pinhole, false))
             .chain(
                 self.erp_variants
                     .iter()
-                    .map(|v| (v, erp_name(v), ViewCamera::Erp)),
+                    .map(|v| (v, erp_name(v), ViewCamera::Erp, false)),
+            )
+            .chain(
+                self.erp_depth_variants
+                    .iter()
+                    .map(|v| (v, erp_depth_name(v), ViewCamera::Erp, true)),
             );
-        for (v, name, camera) in trainings {
+        for (v, name, camera, with_depth) in trainings {
             let dir = fuse.join(v);
             if !dir.is_dir() {
                 writer.warn(format!(
@@ -736,10 +823,22 @@ impl Stage for TrainStage {
                 ));
                 continue;
             }
-            let params = TrainStageParams {
+            let mut params = TrainStageParams {
                 camera,
                 ..self.params.clone()
             };
+            if with_depth {
+                if crate::splat::depth::DepthIndex::read(&dir)?
+                    .is_none_or(|i| i.lidar.is_none())
+                {
+                    writer.warn(format!(
+                        "fuse wrote no LiDAR depth for {v}/ (the gate may have turned LiDAR off): \
+                         {name} not trained"
+                    ));
+                    continue;
+                }
+                params.train.depth = Some(params.train.depth.unwrap_or_default());
+            }
             let r = train_into(
                 ctx.compute,
                 &dir,
@@ -777,6 +876,9 @@ fn write_results(writer: &mut StageWriter, results: &[TrainResult]) -> Result<()
         "test_erp_psnr",
         "test_erp_ssim",
         "test_erp_lpips",
+        "depth_supervised",
+        "test_erp_depth_abs_rel",
+        "test_erp_depth_rmse_m",
         "train_seconds",
         "gaussians",
         "peak_device_mb",
@@ -799,6 +901,9 @@ fn write_results(writer: &mut StageWriter, results: &[TrainResult]) -> Result<()
             opt(r.panorama.map(|p| p.psnr), 3),
             opt(r.panorama.map(|p| p.ssim), 4),
             opt(r.panorama.and_then(|p| p.lpips), 4),
+            r.lidar_depth.is_some().to_string(),
+            opt(r.panorama.and_then(|p| p.depth).map(|d| d.abs_rel), 4),
+            opt(r.panorama.and_then(|p| p.depth).map(|d| d.rmse), 3),
             format!("{:.1}", r.train_seconds),
             r.gaussians.to_string(),
             format!("{:.1}", r.peak_device_bytes as f64 / 1e6),

@@ -9,6 +9,9 @@
 //! LIDAR.csv             index,timestamp_ns of each sweep's start
 //! calibration.json      T_cam_lidar (LiDAR -> panorama frame) and the camera model
 //! gt/                   ground truth the pipeline never reads
+//! gt/depth/<i>.png      each frame's ray distances: 16-bit grey, millimetres,
+//!                       0 for sky and past 65 m (what `fuse` hands to the
+//!                       trainer's depth evaluation, `splat::depth`)
 //! ```
 //!
 //! With [`SynthParams::lidar_only`] the ERP frames are not rendered: the log
@@ -203,7 +206,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     let dirs: &[&str] = if params.lidar_only {
         &["", "pcd", "gt"]
     } else {
-        &["", "stitching", "pcd", "gt"]
+        &["", "stitching", "pcd", "gt", "gt/depth"]
     };
     for dir in dirs {
         ensure_writable_dir(&out.join(dir))?;
@@ -226,8 +229,14 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
         let t_frame = frame_time_ns(params.seed, i);
         let rig = scene.rig_pose(t_frame);
         if !params.lidar_only {
-            let (image, _) = render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
+            let (image, distance) =
+                render::render_erp(&scene, &(rig * lidar_from_cam), params.erp_width);
             save_png(&out.join("stitching").join(format!("{i:06}.png")), &image)?;
+            save_truth_depth(
+                &out.join("gt").join("depth").join(format!("{i:06}.png")),
+                &distance,
+                params.erp_width,
+            )?;
         }
 
         let t_scan = scan_time_ns(&params.lidar, i);
@@ -316,9 +325,27 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
     Ok(report)
 }
 
+/// A frame's ray distances as [`crate::splat::depth::truth_png`] writes
+/// them, atomically.
+fn save_truth_depth(path: &Path, distance: &[f32], width: u32) -> Result<()> {
+    let png = crate::splat::depth::truth_png(distance, width, width / 2);
+    let mut encoded = Vec::new();
+    image::DynamicImage::ImageLuma16(png)
+        .write_to(
+            &mut std::io::Cursor::new(&mut encoded),
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| Error::bad_file(path, format!("cannot encode PNG: {e}")))?;
+    write_atomic(path, &encoded)
+}
+
 /// Whether `out` already holds a finished synthesis with exactly `params`
-/// (`gt/synth.json` is written last, so a killed synthesis is not complete).
+/// (`gt/synth.json` is written last, so a killed synthesis is not complete;
+/// a log from before the frames' depth was kept is not either).
 pub fn is_complete(out: &Path, params: &SynthParams) -> bool {
+    if !params.lidar_only && !out.join("gt").join("depth").is_dir() {
+        return false;
+    }
     let Ok(bytes) = std::fs::read(out.join("gt").join("synth.json")) else {
         return false;
     };
