@@ -62,13 +62,14 @@ struct DepthArgs {
 
 impl DepthArgs {
     fn params(self) -> Option<omnisplat::splat::train::DepthParams> {
-        self.depth_weight.map(|w| omnisplat::splat::train::DepthParams {
-            weight: w,
-            final_weight: self.depth_final_weight.unwrap_or(w / 5.0),
-            from: self.depth_from,
-            huber: self.depth_huber,
-            ..Default::default()
-        })
+        self.depth_weight
+            .map(|w| omnisplat::splat::train::DepthParams {
+                weight: w,
+                final_weight: self.depth_final_weight.unwrap_or(w / 5.0),
+                from: self.depth_from,
+                huber: self.depth_huber,
+                ..Default::default()
+            })
     }
 }
 
@@ -347,6 +348,10 @@ enum Command {
         /// panoramas, as <variant>_erp); every training is also scored on the held-out panoramas.
         #[arg(long, value_delimiter = ',', default_value = "pinhole")]
         cameras: Vec<omnisplat::splat::dataset::ViewCamera>,
+        /// Also train every panorama variant with the LiDAR depth loss (<variant>_erp_depth;
+        /// needs erp in --cameras).
+        #[arg(long)]
+        depth: bool,
         #[arg(long, default_value_t = 30_000)]
         iterations: u32,
         #[arg(long, default_value_t = 3)]
@@ -1002,6 +1007,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seeds,
             no_prism,
             cameras,
+            depth,
             iterations,
             sh_degree,
             downscale,
@@ -1014,6 +1020,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 no_prism,
                 seeds,
                 cameras,
+                depth,
                 train: stages::train::TrainStageParams {
                     train: omnisplat::splat::train::TrainParams {
                         iterations,

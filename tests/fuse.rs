@@ -212,7 +212,9 @@ fn synthetic_run(run: &Path, decision: Decision) {
     // The log's ground-truth depth of each panorama (a synthetic log's).
     std::fs::create_dir_all(run.join("gt/depth")).unwrap();
     for frame in 1..=3u32 {
-        let d: Vec<f32> = (0..32 * 16).map(|i| 1.0 + (i + frame) as f32 * 0.01).collect();
+        let d: Vec<f32> = (0..32 * 16)
+            .map(|i| 1.0 + (i + frame) as f32 * 0.01)
+            .collect();
         omnisplat::splat::depth::truth_png(&d, 32, 16)
             .save(truth_path(run, frame))
             .unwrap();

@@ -32,7 +32,8 @@ fn truth() -> Gaussians {
         let a = i as f32 * 2.399_963;
         let z = 0.85 - 1.7 * (i as f32 + 0.5) / N as f32;
         let r = (1.0 - z * z).sqrt();
-        g.means.push([2.0 * r * a.cos(), 2.0 * z, 2.0 * r * a.sin()]);
+        g.means
+            .push([2.0 * r * a.cos(), 2.0 * z, 2.0 * r * a.sin()]);
         g.log_scales.push([-1.2, -1.25, -1.3]);
         g.quats.push([1.0, 0.1 * (i % 3) as f32, 0.0, 0.05]);
         g.opacity_logits.push(3.0);
@@ -97,7 +98,12 @@ fn views() -> Vec<View> {
                     .collect(),
             );
             v.image = out.image;
-            v.depth = Some(sparse_depth(&points, &camera, 0.09, &SparseDepthParams::default()));
+            v.depth = Some(sparse_depth(
+                &points,
+                &camera,
+                0.09,
+                &SparseDepthParams::default(),
+            ));
             v
         })
         .collect()
@@ -146,8 +152,16 @@ fn train(compute: &Compute, views: &[View], depth: Option<DepthParams>) -> (f64,
     let v = &views[test];
     let out = render_output(&Compute::Cpu, &m, v, [0.0; 3]).unwrap();
     let psnr = omnisplat::splat::metrics::psnr(&out.image, &v.image);
-    let d = score_depth(&out.depth, &out.final_transmittance, v.truth_depth.as_ref().unwrap());
-    assert!(d.coverage > 0.5, "the model covers {} of the truth", d.coverage);
+    let d = score_depth(
+        &out.depth,
+        &out.final_transmittance,
+        v.truth_depth.as_ref().unwrap(),
+    );
+    assert!(
+        d.coverage > 0.5,
+        "the model covers {} of the truth",
+        d.coverage
+    );
     (psnr, d.abs_rel, last)
 }
 
@@ -158,7 +172,11 @@ fn lidar_targets_cover_the_panoramas_at_the_spheres_depth() {
         let share = t.count as f64 / v.camera.pixels() as f64;
         assert!(share > 0.5, "{}: {share}", v.name);
         // Every target is a distance to the sphere from near its centre.
-        assert!(t.values.iter().filter(|&&z| z > 0.0).all(|&z| (1.6..2.4).contains(&z)));
+        assert!(t
+            .values
+            .iter()
+            .filter(|&&z| z > 0.0)
+            .all(|&z| (1.6..2.4).contains(&z)));
     }
 }
 
@@ -169,8 +187,14 @@ fn depth_supervision_lowers_the_depth_error_without_losing_psnr() {
     let (psnr1, err1, rel1) = train(&Compute::Cpu, &views, Some(DepthParams::default()));
     println!("held-out: without depth {psnr0:.2} dB AbsRel {err0:.4}; with {psnr1:.2} dB AbsRel {err1:.4} (LiDAR residual {rel1:.4})");
     assert!(rel0.is_nan() && rel1.is_finite());
-    assert!(err1 <= 0.7 * err0, "AbsRel {err1} with depth vs {err0} without");
-    assert!(psnr1 >= psnr0 - 0.1, "PSNR {psnr1} with depth vs {psnr0} without");
+    assert!(
+        err1 <= 0.7 * err0,
+        "AbsRel {err1} with depth vs {err0} without"
+    );
+    assert!(
+        psnr1 >= psnr0 - 0.1,
+        "PSNR {psnr1} with depth vs {psnr0} without"
+    );
 }
 
 #[test]
@@ -199,8 +223,14 @@ fn the_gpu_trains_with_depth_as_the_cpu_does() {
     let (rc, mc) = run(&Compute::Cpu);
     let (rg, mg) = run(&gpu);
     for (a, b) in rc.iter().zip(&rg) {
-        assert!((a.depth_loss - b.depth_loss).abs() <= 1e-3 * a.depth_loss + 1e-7, "{a:?} vs {b:?}");
-        assert!((a.depth_rel - b.depth_rel).abs() <= 1e-3 * a.depth_rel, "{a:?} vs {b:?}");
+        assert!(
+            (a.depth_loss - b.depth_loss).abs() <= 1e-3 * a.depth_loss + 1e-7,
+            "{a:?} vs {b:?}"
+        );
+        assert!(
+            (a.depth_rel - b.depth_rel).abs() <= 1e-3 * a.depth_rel,
+            "{a:?} vs {b:?}"
+        );
     }
     let worst = mc
         .gaussians
@@ -228,14 +258,25 @@ fn depth_without_targets_is_refused() {
     )
     .err()
     .expect("refused");
-    assert!(err.to_string().contains("no training view has a LiDAR depth target"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("no training view has a LiDAR depth target"),
+        "{err}"
+    );
     let bad = DepthParams {
         huber: 0.0,
         ..Default::default()
     };
     let views = self::views();
-    let err = Trainer::new(&Compute::Cpu, &views, vec![1], start(), params(10, Some(bad)), 2.0)
-        .err()
-        .expect("refused");
+    let err = Trainer::new(
+        &Compute::Cpu,
+        &views,
+        vec![1],
+        start(),
+        params(10, Some(bad)),
+        2.0,
+    )
+    .err()
+    .expect("refused");
     assert!(err.to_string().contains("Huber"), "{err}");
 }

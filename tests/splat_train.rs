@@ -685,6 +685,7 @@ fn sweep_trains_each_variant_and_seed_and_tabulates_their_records() {
         no_prism: false,
         seeds: vec![0, 3],
         cameras: vec![omnisplat::splat::dataset::ViewCamera::Pinhole],
+        depth: false,
         train: omnisplat::stages::train::TrainStageParams {
             train: TrainParams {
                 densify: None,

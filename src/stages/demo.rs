@@ -98,6 +98,7 @@ pub fn demo_sweep() -> crate::stages::sweep::SweepParams {
         no_prism: false,
         seeds: vec![0, 1, 2],
         cameras: vec![crate::splat::dataset::ViewCamera::Pinhole],
+        depth: false,
         train: crate::stages::train::TrainStageParams::quick(),
     }
 }

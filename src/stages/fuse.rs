@@ -390,7 +390,11 @@ fn truth_depths(panoramas: &[(PathBuf, Panorama)]) -> Vec<(PathBuf, PathBuf)> {
         .map(|(src, p)| {
             let stem = src.file_stem()?;
             let log = src.parent()?.parent()?;
-            let truth = log.join("gt").join("depth").join(stem).with_extension("png");
+            let truth = log
+                .join("gt")
+                .join("depth")
+                .join(stem)
+                .with_extension("png");
             truth
                 .is_file()
                 .then(|| (truth, Path::new(&p.name).with_extension("png")))

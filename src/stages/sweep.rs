@@ -25,7 +25,11 @@
 //! and every training, whichever camera it trained on, is also scored on
 //! the held-out panoramas rendered as ERP (`erp_psnr`, `erp_ssim`,
 //! `erp_lpips`), the yardstick both cameras share. Deltas compare a
-//! variant with vanilla on the same camera.
+//! variant with vanilla on the same camera. With `--depth` every variant
+//! trained on its panoramas is trained once more with the LiDAR depth loss
+//! (`<variant>_erp_depth`), and on a log with ground-truth depth every
+//! training reports the held-out panoramas' depth error (`erp_depth_abs_rel`,
+//! `erp_depth_rmse_m`).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -38,7 +42,7 @@ use crate::gpu::Compute;
 use crate::io::atomic::write_atomic;
 use crate::splat::dataset::ViewCamera;
 use crate::stages::fuse::{ours_name, NO_PRISM, VANILLA};
-use crate::stages::train::{erp_name, Init, TrainDatasetStage, TrainStageParams};
+use crate::stages::train::{erp_depth_name, erp_name, Init, TrainDatasetStage, TrainStageParams};
 use crate::stages::{run_stage, Context, Reuse};
 
 /// What to sweep.
@@ -52,6 +56,8 @@ pub struct SweepParams {
     /// The cameras every variant is trained through (pinhole: the cube
     /// faces; erp: the panoramas).
     pub cameras: Vec<ViewCamera>,
+    /// Also train every panorama variant with LiDAR depth supervision.
+    pub depth: bool,
     /// One budget for all (its `train.seed` and `camera` are replaced by
     /// each seed and camera).
     pub train: TrainStageParams,
@@ -66,6 +72,8 @@ pub struct Variant {
     pub dataset: String,
     pub n: Option<u32>,
     pub camera: ViewCamera,
+    /// Trained with the LiDAR depth loss.
+    pub depth: bool,
 }
 
 impl SweepParams {
@@ -82,15 +90,23 @@ impl SweepParams {
         datasets
             .into_iter()
             .flat_map(|(dataset, n)| {
-                self.cameras.iter().map(move |&camera| Variant {
-                    name: match camera {
-                        ViewCamera::Pinhole => dataset.clone(),
-                        ViewCamera::Erp => erp_name(&dataset),
-                    },
-                    dataset: dataset.clone(),
-                    n,
-                    camera,
-                })
+                let with_depth = self.depth && self.cameras.contains(&ViewCamera::Erp);
+                self.cameras
+                    .iter()
+                    .map(|&camera| (camera, false))
+                    .chain(with_depth.then_some((ViewCamera::Erp, true)))
+                    .map(move |(camera, depth)| Variant {
+                        name: match (camera, depth) {
+                            (ViewCamera::Pinhole, _) => dataset.clone(),
+                            (ViewCamera::Erp, false) => erp_name(&dataset),
+                            (ViewCamera::Erp, true) => erp_depth_name(&dataset),
+                        },
+                        dataset: dataset.clone(),
+                        n,
+                        camera,
+                        depth,
+                    })
+                    .collect::<Vec<_>>()
             })
             .collect()
     }
@@ -110,6 +126,12 @@ impl SweepParams {
         if self.seeds.is_empty() {
             return Err(Error::InvalidArgument(
                 "sweep seeds: the list is empty".into(),
+            ));
+        }
+        if self.depth && !self.cameras.contains(&ViewCamera::Erp) {
+            return Err(Error::InvalidArgument(
+                "sweep --depth trains the panorama variants with depth: add erp to --cameras"
+                    .into(),
             ));
         }
         Ok(())
@@ -178,6 +200,14 @@ pub fn run(compute: &Compute, run: &Path, params: &SweepParams) -> Result<SweepT
         if v.camera == ViewCamera::Erp {
             crate::splat::erp_dataset::Panoramas::read(&dir)?;
         }
+        if v.depth && crate::splat::depth::DepthIndex::read(&dir)?.is_none_or(|i| i.lidar.is_none())
+        {
+            return Err(Error::bad_file(
+                dir.join(crate::splat::depth::DEPTH_FILE),
+                "no LiDAR depth in this dataset (fuse writes it when the gate kept the LiDAR): \
+                 sweep --depth cannot train it",
+            ));
+        }
     }
     let sweep = run.join("sweep");
     std::fs::create_dir_all(&sweep).map_err(|e| Error::io(&sweep, e))?;
@@ -191,6 +221,7 @@ pub fn run(compute: &Compute, run: &Path, params: &SweepParams) -> Result<SweepT
         let mut train = params.train.clone();
         train.train.seed = seed;
         train.camera = v.camera;
+        train.train.depth = v.depth.then(|| train.train.depth.unwrap_or_default());
         let stage = TrainDatasetStage {
             dataset: std::fs::canonicalize(fuse.join(&v.dataset))
                 .map_err(|e| Error::io(fuse.join(&v.dataset), e))?,
@@ -233,6 +264,9 @@ pub struct RunRow {
     pub erp_psnr: Option<f64>,
     pub erp_ssim: Option<f64>,
     pub erp_lpips: Option<f64>,
+    /// The held-out panoramas' depth against ground truth (a synthetic log).
+    pub erp_depth_abs_rel: Option<f64>,
+    pub erp_depth_rmse_m: Option<f64>,
 }
 
 /// One variant over its seeds, with deltas against vanilla.
@@ -241,6 +275,8 @@ pub struct VariantRow {
     pub variant: String,
     pub n: Option<u32>,
     pub camera: ViewCamera,
+    /// Trained with the LiDAR depth loss.
+    pub depth: bool,
     pub seeds: usize,
     pub init_points: u64,
     pub psnr: f64,
@@ -257,6 +293,8 @@ pub struct VariantRow {
     pub erp_psnr: Option<f64>,
     pub erp_ssim: Option<f64>,
     pub erp_lpips: Option<f64>,
+    pub erp_depth_abs_rel: Option<f64>,
+    pub erp_depth_rmse_m: Option<f64>,
     pub delta_psnr: Option<f64>,
     pub delta_ssim: Option<f64>,
     pub delta_lpips: Option<f64>,
@@ -329,6 +367,8 @@ pub fn read_run(dir: &Path, variant: &Variant, seed: u64) -> Result<RunRow> {
         erp_psnr: maybe("test_erp_psnr"),
         erp_ssim: maybe("test_erp_ssim"),
         erp_lpips: maybe("test_erp_lpips"),
+        erp_depth_abs_rel: maybe("test_erp_depth_abs_rel"),
+        erp_depth_rmse_m: maybe("test_erp_depth_rmse_m"),
     })
 }
 
@@ -358,6 +398,7 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
             variant: v.name.clone(),
             n: v.n,
             camera: v.camera,
+            depth: v.depth,
             seeds: rs.len(),
             init_points: rs.first().map_or(0, |r| r.init_points),
             psnr: mean(psnrs.clone()),
@@ -377,6 +418,8 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
             erp_psnr: mean_of(|r| r.erp_psnr),
             erp_ssim: mean_of(|r| r.erp_ssim),
             erp_lpips: mean_of(|r| r.erp_lpips),
+            erp_depth_abs_rel: mean_of(|r| r.erp_depth_abs_rel),
+            erp_depth_rmse_m: mean_of(|r| r.erp_depth_rmse_m),
             delta_psnr: None,
             delta_ssim: None,
             delta_lpips: None,
@@ -385,7 +428,7 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
     };
     let mut rows: Vec<VariantRow> = variants.iter().map(aggregate).collect();
     // Each camera's rows against vanilla through the same camera (its
-    // held-out views are that camera's).
+    // held-out views are that camera's), with or without depth alike.
     let bases: Vec<VariantRow> = variants
         .iter()
         .zip(&rows)
@@ -393,10 +436,9 @@ pub fn tabulate(sweep: &Path, variants: &[Variant], seeds: &[u64]) -> Result<Swe
         .map(|(_, r)| r.clone())
         .collect();
     for base in bases {
-        for r in rows
-            .iter_mut()
-            .filter(|r| r.camera == base.camera && r.variant != base.variant)
-        {
+        for r in rows.iter_mut().filter(|r| {
+            r.camera == base.camera && r.depth == base.depth && r.variant != base.variant
+        }) {
             let d = r.psnr - base.psnr;
             r.delta_psnr = Some(d);
             r.delta_ssim = Some(r.ssim - base.ssim);
@@ -426,7 +468,7 @@ fn signed(x: Option<f64>, digits: usize) -> String {
 }
 
 impl SweepTables {
-    pub const VARIANT_HEADER: [&'static str; 22] = [
+    pub const VARIANT_HEADER: [&'static str; 24] = [
         "variant",
         "n",
         "camera",
@@ -444,6 +486,8 @@ impl SweepTables {
         "erp_psnr",
         "erp_ssim",
         "erp_lpips",
+        "erp_depth_abs_rel",
+        "erp_depth_rmse_m",
         "delta_psnr",
         "delta_ssim",
         "delta_lpips",
@@ -475,6 +519,8 @@ impl SweepTables {
             opt(r.erp_psnr, 3),
             opt(r.erp_ssim, 4),
             opt(r.erp_lpips, 4),
+            opt(r.erp_depth_abs_rel, 4),
+            opt(r.erp_depth_rmse_m, 3),
             signed(r.delta_psnr, 3),
             signed(r.delta_ssim, 4),
             signed(r.delta_lpips, 4),
@@ -504,6 +550,8 @@ impl SweepTables {
             "erp_psnr",
             "erp_ssim",
             "erp_lpips",
+            "erp_depth_abs_rel",
+            "erp_depth_rmse_m",
         ];
         let run_rows = self.runs.iter().map(|r| {
             vec![
@@ -524,6 +572,8 @@ impl SweepTables {
                 opt(r.erp_psnr, 4),
                 opt(r.erp_ssim, 5),
                 opt(r.erp_lpips, 5),
+                opt(r.erp_depth_abs_rel, 5),
+                opt(r.erp_depth_rmse_m, 4),
             ]
         });
         let table_err = |name: &str| {
@@ -585,8 +635,63 @@ mod tests {
             no_prism: false,
             seeds,
             cameras: vec![ViewCamera::Pinhole],
+            depth: false,
             train: TrainStageParams::quick(),
         }
+    }
+
+    #[test]
+    fn depth_variants_train_the_panoramas_again_and_report_the_depth_error() {
+        let tmp = tempfile::tempdir().unwrap();
+        let sweep = tmp.path();
+        let p = SweepParams {
+            cameras: vec![ViewCamera::Pinhole, ViewCamera::Erp],
+            depth: true,
+            ..params(vec![10], vec![0])
+        };
+        let names: Vec<String> = p.variants().into_iter().map(|v| v.name).collect();
+        assert_eq!(
+            names,
+            [
+                "vanilla",
+                "vanilla_erp",
+                "vanilla_erp_depth",
+                "ours_n10",
+                "ours_n10_erp",
+                "ours_n10_erp_depth"
+            ]
+        );
+        for (name, psnr, rel) in [
+            ("vanilla", 20.0, 0.5),
+            ("vanilla_erp", 18.0, 0.4),
+            ("vanilla_erp_depth", 18.5, 0.1),
+            ("ours_n10", 21.0, 0.45),
+            ("ours_n10_erp", 20.0, 0.3),
+            ("ours_n10_erp_depth", 20.25, 0.05),
+        ] {
+            let dir = run_dir(sweep, name, 0);
+            record_with_erp(&dir, psnr, psnr);
+            let path = dir.join("stage.json");
+            let mut rec: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+            rec["counts"]["test_erp_depth_abs_rel"] = rel.into();
+            rec["counts"]["test_erp_depth_rmse_m"] = (10.0 * rel).into();
+            std::fs::write(&path, serde_json::to_vec(&rec).unwrap()).unwrap();
+        }
+        let t = tabulate(sweep, &p.variants(), &p.seeds).unwrap();
+        let row = |name: &str| t.variants.iter().find(|r| r.variant == name).unwrap();
+        assert_eq!(row("ours_n10_erp_depth").erp_depth_abs_rel, Some(0.05));
+        assert_eq!(row("ours_n10_erp_depth").erp_depth_rmse_m, Some(0.5));
+        // Against vanilla on the panoramas with depth; without, as before.
+        assert_eq!(row("ours_n10_erp_depth").delta_psnr, Some(1.75));
+        assert_eq!(row("ours_n10_erp").delta_psnr, Some(2.0));
+        assert_eq!(row("vanilla_erp_depth").delta_psnr, None);
+        let bad = SweepParams {
+            cameras: vec![ViewCamera::Pinhole],
+            depth: true,
+            ..params(vec![10], vec![0])
+        };
+        assert!(bad.check().unwrap_err().to_string().contains("add erp"));
     }
 
     /// A record with its held-out panoramas' PSNR added.

@@ -159,8 +159,12 @@ impl PanoramaScore {
     fn of(scores: &[ViewScore], metres_per_unit: Option<f64>) -> PanoramaScore {
         let (psnr, ssim) = eval::means(scores);
         let depths: Vec<DepthScore> = scores.iter().filter_map(|s| s.depth).collect();
-        let depth = metres_per_unit
-            .and_then(|m| mean_score(&depths).map(|d| DepthScore { rmse: d.rmse * m, ..d }));
+        let depth = metres_per_unit.and_then(|m| {
+            mean_score(&depths).map(|d| DepthScore {
+                rmse: d.rmse * m,
+                ..d
+            })
+        });
         PanoramaScore {
             views: scores.len() as u64,
             psnr,
@@ -561,15 +565,24 @@ fn warn_unscored(writer: &mut StageWriter, have_lpips: bool, scores: &[ViewScore
 fn write_scores(writer: &mut StageWriter, name: &str, scores: &[ViewScore]) -> Result<()> {
     writer.write_csv(
         name,
-        &["view", "psnr", "ssim", "lpips", "depth_abs_rel", "depth_coverage"],
+        &[
+            "view",
+            "psnr",
+            "ssim",
+            "lpips",
+            "depth_abs_rel",
+            "depth_coverage",
+        ],
         scores.iter().map(|s| {
             vec![
                 s.name.clone(),
                 format!("{:.4}", s.psnr),
                 format!("{:.5}", s.ssim),
                 s.lpips.map_or(String::new(), |v| format!("{v:.5}")),
-                s.depth.map_or(String::new(), |d| format!("{:.5}", d.abs_rel)),
-                s.depth.map_or(String::new(), |d| format!("{:.4}", d.coverage)),
+                s.depth
+                    .map_or(String::new(), |d| format!("{:.5}", d.abs_rel)),
+                s.depth
+                    .map_or(String::new(), |d| format!("{:.4}", d.coverage)),
             ]
         }),
     )
@@ -610,9 +623,15 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
             writer.count(&k("test_erp_lpips"), (l * 1e5).round() / 1e5);
         }
         if let Some(d) = &p.depth {
-            writer.count(&k("test_erp_depth_abs_rel"), (d.abs_rel * 1e5).round() / 1e5);
+            writer.count(
+                &k("test_erp_depth_abs_rel"),
+                (d.abs_rel * 1e5).round() / 1e5,
+            );
             writer.count(&k("test_erp_depth_rmse_m"), (d.rmse * 1e4).round() / 1e4);
-            writer.count(&k("test_erp_depth_coverage"), (d.coverage * 1e4).round() / 1e4);
+            writer.count(
+                &k("test_erp_depth_coverage"),
+                (d.coverage * 1e4).round() / 1e4,
+            );
         }
     }
     writer.count(&k("depth_supervised"), r.lidar_depth.is_some());
@@ -748,9 +767,8 @@ fn dataset_files(dir: &Path, init: &Init, camera: ViewCamera) -> Result<Vec<Path
     let depth = dir.join(crate::splat::depth::DEPTH_FILE);
     if depth.is_file() {
         files.push(depth);
-        files.extend(
-            Some(dir.join(crate::splat::depth::LIDAR_POINTS_FILE)).filter(|p| p.is_file()),
-        );
+        files
+            .extend(Some(dir.join(crate::splat::depth::LIDAR_POINTS_FILE)).filter(|p| p.is_file()));
     }
     Ok(files)
 }
@@ -828,9 +846,7 @@ impl Stage for TrainStage {
                 ..self.params.clone()
             };
             if with_depth {
-                if crate::splat::depth::DepthIndex::read(&dir)?
-                    .is_none_or(|i| i.lidar.is_none())
-                {
+                if crate::splat::depth::DepthIndex::read(&dir)?.is_none_or(|i| i.lidar.is_none()) {
                     writer.warn(format!(
                         "fuse wrote no LiDAR depth for {v}/ (the gate may have turned LiDAR off): \
                          {name} not trained"
