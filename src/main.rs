@@ -45,7 +45,8 @@ struct ViewArgs {
 #[derive(clap::Args, Debug, Clone, Copy)]
 struct DepthArgs {
     /// Train with the dataset's LiDAR depth (lidar_depth.ply, which fuse writes): the
-    /// depth loss's weight at its first iteration (10 is the default schedule's).
+    /// depth loss's weight at its first iteration (1 is the default schedule's; more lowers
+    /// the depth error further and costs PSNR early in training).
     #[arg(long)]
     depth_weight: Option<f32>,
     /// The depth loss's weight at the last iteration, log-linear from --depth-weight

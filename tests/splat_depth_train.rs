@@ -121,6 +121,17 @@ fn start() -> Model {
     model(g)
 }
 
+/// The depth loss this scene trains with: weight 10 to 2 (0.5 to 0.05
+/// lowered its error by only 10 % in 300 iterations, 2 to 0.2 by 31 %: the
+/// photometric gradient of 60 opaque splats outweighs a weak one).
+fn toy_depth() -> DepthParams {
+    DepthParams {
+        weight: 10.0,
+        final_weight: 2.0,
+        ..Default::default()
+    }
+}
+
 fn params(iterations: u32, depth: Option<DepthParams>) -> TrainParams {
     TrainParams {
         iterations,
@@ -184,7 +195,7 @@ fn lidar_targets_cover_the_panoramas_at_the_spheres_depth() {
 fn depth_supervision_lowers_the_depth_error_without_losing_psnr() {
     let views = views();
     let (psnr0, err0, rel0) = train(&Compute::Cpu, &views, None);
-    let (psnr1, err1, rel1) = train(&Compute::Cpu, &views, Some(DepthParams::default()));
+    let (psnr1, err1, rel1) = train(&Compute::Cpu, &views, Some(toy_depth()));
     println!("held-out: without depth {psnr0:.2} dB AbsRel {err0:.4}; with {psnr1:.2} dB AbsRel {err1:.4} (LiDAR residual {rel1:.4})");
     assert!(rel0.is_nan() && rel1.is_finite());
     assert!(
@@ -210,7 +221,7 @@ fn the_gpu_trains_with_depth_as_the_cpu_does() {
             &views,
             train.clone(),
             start(),
-            params(20, Some(DepthParams::default())),
+            params(20, Some(toy_depth())),
             SPATIAL,
         )
         .unwrap();
@@ -279,4 +290,75 @@ fn depth_without_targets_is_refused() {
     .err()
     .expect("refused");
     assert!(err.to_string().contains("Huber"), "{err}");
+}
+
+/// A dataset folder's LiDAR: points with a NaN coordinate are skipped and
+/// counted; a folder without `depth.json`, or whose index names no LiDAR,
+/// is refused naming the file.
+#[test]
+fn lidar_files_are_read_with_skips_counted_and_missing_ones_named() {
+    use omnisplat::io::pointcloud::{write_scan, PointCloud, ScanFormat};
+    use omnisplat::splat::depth::{DepthIndex, LidarPoints, DEPTH_FILE, LIDAR_POINTS_FILE};
+    use omnisplat::splat::Dataset;
+    let tmp = tempfile::tempdir().unwrap();
+    let mut data = Dataset {
+        root: tmp.path().to_path_buf(),
+        views: views(),
+        points: Vec::new(),
+        colours: Vec::new(),
+    };
+    let err = data
+        .attach_lidar_depth(&SparseDepthParams::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(DEPTH_FILE) && err.contains("missing"), "{err}");
+    std::fs::write(
+        tmp.path().join(DEPTH_FILE),
+        DepthIndex::new(2.0, None, false).to_json(),
+    )
+    .unwrap();
+    let err = data
+        .attach_lidar_depth(&SparseDepthParams::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no lidar points"), "{err}");
+    let mut points = lidar();
+    points[10] = [f32::NAN, 0.0, 1.0];
+    points[20] = [0.0, f32::INFINITY, 1.0];
+    let cloud = PointCloud {
+        points,
+        intensity: None,
+        time_offset_ns: None,
+        rgb: None,
+    };
+    write_scan(&tmp.path().join(LIDAR_POINTS_FILE), &cloud, ScanFormat::Ply).unwrap();
+    let lidar = LidarPoints {
+        points: LIDAR_POINTS_FILE.into(),
+        point_spacing: 0.09,
+        points_count: 6000,
+    };
+    std::fs::write(
+        tmp.path().join(DEPTH_FILE),
+        DepthIndex::new(2.0, Some(lidar), false).to_json(),
+    )
+    .unwrap();
+    let s = data
+        .attach_lidar_depth(&SparseDepthParams::default())
+        .unwrap();
+    assert_eq!((s.points, s.skipped), (5998, 2));
+    assert_eq!(s.metres_per_unit, 2.0);
+    assert!(data
+        .views
+        .iter()
+        .all(|v| v.depth.as_ref().unwrap().count > 0));
+    // A corrupt index is named too.
+    std::fs::write(tmp.path().join(DEPTH_FILE), b"{ not json").unwrap();
+    let err = data
+        .attach_lidar_depth(&SparseDepthParams::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(DEPTH_FILE) && err.contains("not a depth index"),
+        "{err}"
+    );
 }

@@ -410,4 +410,14 @@ fn cli_trains_on_either_camera_and_scores_both_on_the_held_out_panoramas() {
         "{text}"
     );
     assert!(!tmp.path().join("x").join("stage.json").exists());
+    // Depth supervision on a folder without the LiDAR (no depth.json).
+    let (ok, text) = omnisplat(
+        &[&args[..], &["--depth-weight", "1"]].concat(),
+        &[&data, &tmp.path().join("z")],
+    );
+    assert!(
+        !ok && text.contains("depth.json") && text.contains("LiDAR depth supervision"),
+        "{text}"
+    );
+    assert!(!tmp.path().join("z").join("stage.json").exists());
 }

@@ -102,10 +102,16 @@ fn subfolders(dir: &Path) -> Vec<(String, PathBuf)> {
 pub fn train_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
     subfolders(train_dir)
         .into_iter()
-        .filter(|(v, _)| !v.ends_with("_erp"))
+        .filter(|(v, _)| !on_panoramas(v))
         .map(|(v, p)| (v, p.join("test")))
         .filter(|(_, t)| t.is_dir())
         .collect()
+}
+
+/// Whether the run's training `variant` trained on the panoramas
+/// (`<variant>_erp`, or `<variant>_erp_depth` with LiDAR depth).
+fn on_panoramas(variant: &str) -> bool {
+    variant.ends_with("_erp") || variant.ends_with("_erp_depth")
 }
 
 /// The held-out panoramas of the run's train stage, rendered as ERP by
@@ -115,7 +121,7 @@ pub fn panorama_columns(train_dir: &Path) -> Vec<(String, PathBuf)> {
     subfolders(train_dir)
         .into_iter()
         .map(|(v, p)| {
-            if v.ends_with("_erp") {
+            if on_panoramas(&v) {
                 (format!("{v} (on panoramas)"), p.join("test"))
             } else {
                 (format!("{v} (on faces)"), p.join("test_erp"))
@@ -301,6 +307,8 @@ mod tests {
             ("ours_n5/test_erp/gt", &pano),
             ("ours_n5_erp/test", &pano),
             ("ours_n5_erp/test/gt", &pano),
+            ("ours_n5_erp_depth/test", &pano),
+            ("ours_n5_erp_depth/test/gt", &pano),
         ] {
             std::fs::create_dir_all(train.join(dir)).unwrap();
             let name = if img.width == 64 {
@@ -318,7 +326,14 @@ mod tests {
         );
         let columns = panorama_columns(&train);
         let names: Vec<&str> = columns.iter().map(|c| c.0.as_str()).collect();
-        assert_eq!(names, ["ours_n5 (on faces)", "ours_n5_erp (on panoramas)"]);
+        assert_eq!(
+            names,
+            [
+                "ours_n5 (on faces)",
+                "ours_n5_erp (on panoramas)",
+                "ours_n5_erp_depth (on panoramas)"
+            ]
+        );
         let report = tmp.path().join("report");
         let grid = copy_renders(columns, &report, 4, PANORAMA_DIR).unwrap();
         assert_eq!(grid.rows.len(), 1);

@@ -47,6 +47,8 @@ pub struct View {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct LidarDepthSummary {
     pub points: u64,
+    /// Points skipped for a non-finite coordinate.
+    pub skipped: u64,
     pub views: u64,
     /// Target pixels over all pixels, mean over the views.
     pub coverage: f64,
@@ -255,6 +257,7 @@ impl Dataset {
         }
         Ok(LidarDepthSummary {
             points: points.len() as u64,
+            skipped: scan.dropped_non_finite as u64,
             views: self.views.len() as u64,
             coverage: coverage / self.views.len().max(1) as f64,
             metres_per_unit: index.metres_per_unit,

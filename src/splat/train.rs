@@ -96,13 +96,15 @@ pub struct DepthParams {
 
 impl Default for DepthParams {
     fn default() -> Self {
-        // Tuned on tests/splat_depth_train.rs (AbsRel 0.078 -> 0.028 there;
-        // 0.5 -> 0.05 left 0.071, 5 -> 5 reached 0.016): the loss is a mean
-        // over the target's pixels and Adam steps by the sign of the sum, so
-        // the weight sets its share against the photometric gradient.
+        // The weight sets the loss's share against the photometric gradient
+        // (Adam steps by the sign of their sum). On the demo log's ours_n10
+        // panoramas at 300 iterations, weights 0.2 / 1 / 10 (each to a
+        // fifth) cut the held-out depth error by 68 / 94 / 97 % and cost
+        // 0.6 / 1.3 / 3.1 dB; the toy scene of tests/splat_depth_train.rs
+        // wants 10 (0.5 leaves its error nearly as it was). 1 is the middle.
         DepthParams {
-            weight: 10.0,
-            final_weight: 2.0,
+            weight: 1.0,
+            final_weight: 0.2,
             from: 1,
             huber: splat_depth_loss::HUBER,
             min_opacity: splat_depth_loss::MIN_OPACITY,

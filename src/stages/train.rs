@@ -637,6 +637,7 @@ fn count_result(writer: &mut StageWriter, key: &str, r: &TrainResult) {
     writer.count(&k("depth_supervised"), r.lidar_depth.is_some());
     if let Some(s) = &r.lidar_depth {
         writer.count(&k("lidar_depth_points"), s.points);
+        writer.count(&k("lidar_depth_points_skipped"), s.skipped);
         writer.count(&k("lidar_depth_coverage"), (s.coverage * 1e5).round() / 1e5);
     }
     writer.count(&k("peak_device_bytes"), r.peak_device_bytes);
