@@ -463,25 +463,21 @@ mod tests {
             footprint: 0.0,
             tolerance: 0.03,
         };
-        let t = sparse_depth(&walls(), &cam, 0.05, &p);
         let c = CameraF64::new(&cam);
-        let leaked = (0..cam.pixels()).any(|i| {
-            let (x, y) = (i as u32 % cam.width, i as u32 / cam.width);
-            let ray = c.ray([x as f64 + 0.5, y as f64 + 0.5]);
-            let inside =
-                ray[2] > 0.0 && (ray[0] / ray[2]).abs() < 0.45 && (ray[1] / ray[2]).abs() < 0.45;
-            inside && t.values[i] > 5.0
-        });
-        assert!(leaked);
+        // Whether a pixel looking at the near wall reads the far one.
+        let leaks = |t: &DepthTarget| {
+            (0..cam.pixels()).any(|i| {
+                let (x, y) = (i as u32 % cam.width, i as u32 / cam.width);
+                let ray = c.ray([x as f64 + 0.5, y as f64 + 0.5]);
+                let inside = ray[2] > 0.0
+                    && (ray[0] / ray[2]).abs() < 0.45
+                    && (ray[1] / ray[2]).abs() < 0.45;
+                inside && t.values[i] > 5.0
+            })
+        };
+        assert!(leaks(&sparse_depth(&walls(), &cam, 0.05, &p)));
         let kept = sparse_depth(&walls(), &cam, 0.05, &SparseDepthParams::default());
-        let leaked_kept = (0..cam.pixels()).any(|i| {
-            let (x, y) = (i as u32 % cam.width, i as u32 / cam.width);
-            let ray = c.ray([x as f64 + 0.5, y as f64 + 0.5]);
-            let inside =
-                ray[2] > 0.0 && (ray[0] / ray[2]).abs() < 0.45 && (ray[1] / ray[2]).abs() < 0.45;
-            inside && kept.values[i] > 5.0
-        });
-        assert!(!leaked_kept);
+        assert!(!leaks(&kept));
     }
 
     #[test]
