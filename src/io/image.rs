@@ -82,6 +82,11 @@ pub fn save_png(path: &Path, img: &PackedImage) -> Result<()> {
     } else {
         image::DynamicImage::ImageRgba8(rgba)
     };
+    save_dynamic_png(path, &dynamic)
+}
+
+/// Save any image (a 16-bit grey depth map, say) as PNG, atomically.
+pub fn save_dynamic_png(path: &Path, dynamic: &image::DynamicImage) -> Result<()> {
     let mut encoded = Vec::new();
     dynamic
         .write_to(

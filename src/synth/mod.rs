@@ -329,14 +329,7 @@ pub fn run(params: &SynthParams, out: &Path) -> Result<SynthReport> {
 /// them, atomically.
 fn save_truth_depth(path: &Path, distance: &[f32], width: u32) -> Result<()> {
     let png = crate::splat::depth::truth_png(distance, width, width / 2);
-    let mut encoded = Vec::new();
-    image::DynamicImage::ImageLuma16(png)
-        .write_to(
-            &mut std::io::Cursor::new(&mut encoded),
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| Error::bad_file(path, format!("cannot encode PNG: {e}")))?;
-    write_atomic(path, &encoded)
+    crate::io::image::save_dynamic_png(path, &image::DynamicImage::ImageLuma16(png))
 }
 
 /// Whether `out` already holds a finished synthesis with exactly `params`
